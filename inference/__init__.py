@@ -1,0 +1,1 @@
+"""Hand-written samplers and filters, and the bridge to arviz."""

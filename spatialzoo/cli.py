@@ -1,0 +1,99 @@
+"""The ``spatialzoo`` command line: list, fit, compare, demo, plus chapter-specific subcommands.
+
+Every input is validated before any sampling starts; a ValueError becomes ``error: ...`` on stderr and exit
+status 2.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+from spatialzoo import runner, zoo
+
+
+def _add_run_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", help="model name (see `spatialzoo list`)")
+    parser.add_argument("--data", default=None, help="data file; default: the model's embedded data set")
+    parser.add_argument("--config", default=None, help="JSON file of hyperparameters (every key optional)")
+    parser.add_argument("--chains", type=int, default=4)
+    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--warmup", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+
+
+def _settings(args) -> zoo.RunSettings:
+    return zoo.RunSettings(chains=args.chains, draws=args.draws, warmup=args.warmup, seed=args.seed,
+                           progress=args.progress)
+
+
+def _cmd_list(args, models) -> int:
+    for name, model in models.items():
+        print(f"{name:10s} samplers: {', '.join(model.samplers):20s} {model.summary}")
+    return 0
+
+
+def _cmd_fit(args, models) -> int:
+    model = zoo.get(args.model)
+    idata = runner.fit(model, args.sampler, _settings(args), args.out, args.data, args.config)
+    print(f"wrote {args.out / (args.sampler + '.nc')} ({', '.join(idata.posterior.data_vars)}) and "
+          f"{args.out / 'run.json'}")
+    return 0
+
+
+def _cmd_compare(args, models) -> int:
+    model = zoo.get(args.model)
+    table = runner.compare(model, _settings(args), args.out, args.data, args.config)
+    print(table.to_string(index=False))
+    print(f"wrote {args.out / 'summary.csv'} and figures in {args.out}")
+    return 0
+
+
+def _cmd_demo(args, models) -> int:
+    chosen = {name: models[name] for name in args.models} if args.models else models
+    index = runner.demo(args.out, chosen)
+    print(f"report: {index.resolve()}")
+    return 0
+
+
+def build_parser(models) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="spatialzoo", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="the models and their samplers").set_defaults(func=_cmd_list)
+
+    fit = sub.add_parser("fit", help="run one sampler, write DIR/<sampler>.nc and DIR/run.json")
+    _add_run_flags(fit)
+    fit.add_argument("--sampler", required=True, help="e.g. exact or numpyro (see `spatialzoo list`)")
+    fit.set_defaults(func=_cmd_fit)
+
+    compare = sub.add_parser("compare", help="run every sampler on the same data and compare them with arviz")
+    _add_run_flags(compare)
+    compare.set_defaults(func=_cmd_compare)
+
+    demo = sub.add_parser("demo", help="compare every model on its embedded data and write a report")
+    demo.add_argument("--out", type=Path, default=Path("report"))
+    demo.add_argument("--models", nargs="*", choices=list(models), help="only these models")
+    demo.set_defaults(func=_cmd_demo)
+
+    for model in models.values():
+        if model.add_commands is not None:
+            model.add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    models = zoo.available()
+    args = build_parser(models).parse_args(argv)
+    try:
+        return args.func(args, models)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
