@@ -16,8 +16,14 @@ def _check_positive(name: str, value: float) -> None:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
+def _check_count(name: str, value, minimum: int = 0) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
 def crp_sample(rng: np.random.Generator, n: int, alpha: float) -> np.ndarray:
     """Seat ``n`` customers by the CRP (Eq. 2.81); tables numbered in order of first appearance."""
+    _check_count("n", n)
     _check_positive("alpha", alpha)
     assignment = np.empty(n, dtype=np.int64)
     counts: list[int] = []
@@ -44,6 +50,7 @@ def crp_n_tables_pmf(n: int, alpha: float) -> np.ndarray:
     """Exact distribution of the number of occupied tables after n customers:
     p(K = k) = alpha^k |s(n, k)| Gamma(alpha) / Gamma(alpha + n), with |s| the unsigned Stirling numbers of the
     first kind. Index k of the result is p(K = k) (index 0 is zero for n >= 1)."""
+    _check_count("n", n)
     _check_positive("alpha", alpha)
     log_s = np.full((n + 1, n + 1), -np.inf)
     log_s[0, 0] = 0.0
@@ -65,7 +72,9 @@ def stick_breaking_weights(v: np.ndarray) -> np.ndarray:
 def dp_stick_breaking_sample(rng: np.random.Generator, n: int, alpha: float, truncation: int) -> np.ndarray:
     """Assignments of n points to the atoms of a truncated DP draw (Eqs. 2.86-2.88), relabelled in order of first
     appearance so that they are comparable with ``crp_sample``. The last stick is set to 1 so weights sum to 1."""
+    _check_count("n", n)
     _check_positive("alpha", alpha)
+    _check_count("truncation", truncation, minimum=1)
     v = rng.beta(1.0, alpha, size=truncation)
     v[-1] = 1.0
     weights = stick_breaking_weights(v)
@@ -89,6 +98,7 @@ def ibp_sample(rng: np.random.Generator, n: int, alpha: float, c: float = 1.0) -
     """Binary customer x dish matrix of the two-parameter IBP (Eqs. 2.103-2.105): customer i takes an old dish
     k with probability n_k / (i - 1 + c) and Poisson(c alpha / (i - 1 + c)) new dishes. Columns are dishes in
     order of first tasting."""
+    _check_count("n", n)
     _check_positive("alpha", alpha)
     _check_positive("c", c)
     dish_counts: list[int] = []
@@ -111,15 +121,21 @@ def ibp_log_prob(z, alpha: float, c: float = 1.0) -> float:
     """log-probability of the binary matrix ``z`` (rows = customers in arrival order, columns = dishes in order
     of first tasting) under the sequential process of Eqs. 2.103-2.105. Columns with no customer are ignored.
 
-    Each dish contributes Beta-function terms B(m_k, n - m_k + c) c; each customer i the Poisson term for its
-    n_{i,+} new dishes: Poisson(n_{i,+} | c alpha / (i - 1 + c)). Only the dishes' first-tasting order is fixed,
+    Each dish k, first tasted by customer f_k and taken by m_k customers, contributes
+    B(m_k, n - m_k + c) / B(1, f_k - 1 + c) (its later customers' take / leave decisions, Eq. 2.104); each
+    customer i the Poisson term for its n_{i,+} new dishes: Poisson(n_{i,+} | c alpha / (i - 1 + c)). Only the dishes' first-tasting order is fixed,
     so no 1/prod K_h! symmetry factor appears (it is the left-ordered-form factor of Griffiths & Ghahramani).
     """
     _check_positive("alpha", alpha)
     _check_positive("c", c)
-    z = np.asarray(z, dtype=np.int64)
+    z = np.asarray(z)
+    if z.ndim != 2 or np.any((z != 0) & (z != 1)):
+        raise ValueError(f"z must be a binary customer x dish matrix, got shape {z.shape}")
+    z = z.astype(np.int64)
     z = z[:, z.sum(axis=0) > 0]
     n, _ = z.shape
+    if n == 0:
+        return 0.0
     first = np.argmax(z, axis=0)
     if np.any(np.diff(first) < 0):
         raise ValueError("z: dishes must be ordered by the customer who tasted them first")
@@ -141,7 +157,9 @@ def ibp_stick_breaking_sample(rng: np.random.Generator, n: int, alpha: float, tr
     """Binary matrix of n customers from the truncated c = 1 beta-process stick-breaking construction
     (Eqs. 2.97-2.99): w_i = prod_{k<=i} (1 - v_k), v_k ~ Beta(1, alpha). Columns reordered by first tasting and
     empty columns dropped, comparable with ``ibp_sample(..., c=1)``."""
+    _check_count("n", n)
     _check_positive("alpha", alpha)
+    _check_count("truncation", truncation, minimum=1)
     v = rng.beta(1.0, alpha, size=truncation)
     weights = np.cumprod(1.0 - v)
     z = (rng.random((n, truncation)) < weights).astype(np.int64)

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from scipy import stats
 from scipy.special import logsumexp
-
 from spatialzoo.models import conjugate as C
 
 Z_MAX = 4.5
@@ -24,12 +23,16 @@ def make_prior(d: int) -> C.NormalWishart:
     rng = np.random.default_rng(d)
     a = rng.normal(size=(d, d))
     return C.NormalWishart(
-        mu0=jnp.asarray(rng.normal(size=d)), kappa0=0.6, nu0=d + 2.5, T0=jnp.asarray(a @ a.T + 0.5 * np.eye(d))
+        mu0=jnp.asarray(rng.normal(size=d)),
+        kappa0=0.6,
+        nu0=d + 2.5,
+        T0=jnp.asarray(a @ a.T + 0.5 * np.eye(d)),
     )
 
 
 def stats_of(x):
-    x = jnp.asarray(x)
+    """Sufficient statistics (n, sum x, sum x x^T) of the rows of x (n >= 0)."""
+    x = jnp.asarray(x, dtype=float)
     return x.shape[0], x.sum(axis=0), x.T @ x
 
 
@@ -38,8 +41,10 @@ def gaussian_logpdf(x, mu, sigma):
     d = x.shape[-1]
     chol = np.linalg.cholesky(sigma)
     sol = np.linalg.solve(chol, (x - mu)[..., None])[..., 0]
-    return -0.5 * np.sum(sol**2, axis=-1) - np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1) - 0.5 * d * np.log(
-        2 * np.pi
+    return (
+        -0.5 * np.sum(sol**2, axis=-1)
+        - np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
+        - 0.5 * d * np.log(2 * np.pi)
     )
 
 
@@ -117,23 +122,22 @@ def test_nw_posterior_matches_appendix_a(d):
 def test_nw_predictive_is_ratio_of_marginals(d):
     prior = make_prior(d)
     x = np.random.default_rng(20 + d).normal(size=(6, d))
-    log_marg = [float(C.nw_log_marginal(prior, *stats_of(x[:n]))) if n else 0.0 for n in range(7)]
+    log_marg = [float(C.nw_log_marginal(prior, *stats_of(x[:n]))) for n in range(7)]
+    assert log_marg[0] == pytest.approx(0.0, abs=1e-12)
     for n in range(6):
-        n_, sx, sxx = (0, jnp.zeros(d), jnp.zeros((d, d))) if n == 0 else stats_of(x[:n])
-        lp = float(C.nw_log_predictive(prior, jnp.asarray(x[n]), n_, sx, sxx))
+        lp = float(C.nw_log_predictive(prior, jnp.asarray(x[n]), *stats_of(x[:n])))
         assert lp == pytest.approx(log_marg[n + 1] - log_marg[n], abs=1e-10)
     # So the marginal is the product of the sequential predictives, whatever the order of the points.
-    lp_rev = sum(
-        float(C.nw_log_predictive(prior, jnp.asarray(x[::-1][n]), *((0, jnp.zeros(d), jnp.zeros((d, d))) if n == 0
-                                                                     else stats_of(x[::-1][:n]))))
-        for n in range(6)
-    )
+    rev = x[::-1]
+    lp_rev = sum(float(C.nw_log_predictive(prior, jnp.asarray(rev[n]), *stats_of(rev[:n]))) for n in range(6))
     assert lp_rev == pytest.approx(log_marg[6], abs=1e-10)
 
 
 def test_nw_log_marginal_of_no_points_is_zero():
     prior = make_prior(2)
-    assert float(C.nw_log_marginal(prior, 0, jnp.zeros(2), jnp.zeros((2, 2)))) == pytest.approx(0.0, abs=1e-12)
+    assert float(C.nw_log_marginal(prior, 0, jnp.zeros(2), jnp.zeros((2, 2)))) == pytest.approx(
+        0.0, abs=1e-12
+    )
     batched = C.nw_log_marginal(prior, jnp.zeros(3), jnp.zeros((3, 2)), jnp.zeros((3, 2, 2)))
     np.testing.assert_allclose(np.asarray(batched), 0.0, atol=1e-12)
 
@@ -145,7 +149,7 @@ def test_nw_prior_predictive_matches_monte_carlo():
     rng = np.random.default_rng(123)
     mu, sigma = draw_niw(rng, prior.mu0, prior.kappa0, prior.nu0, prior.T0, 200_000)
     xs = np.asarray(prior.mu0) + np.array([[0.0, 0.0], [1.0, -0.5], [-2.0, 1.5]])
-    stats0 = (0, jnp.zeros(d), jnp.zeros((d, d)))
+    stats0 = stats_of(np.zeros((0, d)))
     df, loc, scale = C.nw_predictive(prior, *stats0)
     wishart_reading = prior._replace(T0=jnp.linalg.inv(prior.T0))
     for x in xs:
@@ -194,7 +198,7 @@ def test_nw_functions_batch_over_clusters():
     prior = make_prior(d)
     rng = np.random.default_rng(4)
     clusters = [rng.normal(size=(m, d)) for m in (0, 1, 5)]
-    per = [(0, jnp.zeros(d), jnp.zeros((d, d))) if len(c) == 0 else stats_of(c) for c in clusters]
+    per = [stats_of(c) for c in clusters]
     n = jnp.asarray([p[0] for p in per], dtype=float)
     sx = jnp.stack([p[1] for p in per])
     sxx = jnp.stack([p[2] for p in per])
@@ -226,7 +230,9 @@ def test_dirmult_predictive_sums_to_one_and_is_ratio_of_marginals(beta):
     for label in range(4):
         more = counts.copy()
         more[:, label] += 1
-        np.testing.assert_allclose(lp[:, label], np.asarray(C.dirmult_log_marginal(more, beta)) - base, atol=1e-12)
+        np.testing.assert_allclose(
+            lp[:, label], np.asarray(C.dirmult_log_marginal(more, beta)) - base, atol=1e-12
+        )
     b = np.broadcast_to(np.asarray(beta, dtype=float), (4,))
     np.testing.assert_allclose(np.exp(lp[1]), (counts[1] + b) / (counts[1] + b).sum(), rtol=1e-12)
 

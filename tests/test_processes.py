@@ -14,7 +14,6 @@ from collections import Counter
 import numpy as np
 import pytest
 from scipy import stats
-
 from spatialzoo.models import processes as P
 
 P_REJECT = 1e-3
@@ -166,7 +165,9 @@ def test_crp_and_stick_breaking_number_of_tables_agree_two_sample():
 def test_short_truncation_is_visible():
     # With 3 sticks at alpha = 5 at most 3 tables can be occupied, unlike the CRP: the comparison can fail.
     rng = np.random.default_rng(3)
-    n_tables = Counter(int(P.dp_stick_breaking_sample(rng, 8, 5.0, truncation=3).max()) + 1 for _ in range(2000))
+    n_tables = Counter(
+        int(P.dp_stick_breaking_sample(rng, 8, 5.0, truncation=3).max()) + 1 for _ in range(2000)
+    )
     assert max(n_tables) <= 3
     assert pooled_chisquare_pvalue(n_tables, pmf_dict(P.crp_n_tables_pmf(8, 5.0))) < P_REJECT
 
@@ -191,7 +192,9 @@ def test_stick_breaking_weights_formula_and_sum():
 def test_relabel_by_first_appearance_batched():
     z = np.array([[4, 4, 2, 7, 2], [0, 1, 0, 1, 3]])
     np.testing.assert_array_equal(P.relabel_by_first_appearance(z), [[0, 0, 1, 2, 1], [0, 1, 0, 1, 2]])
-    np.testing.assert_array_equal(P.relabel_by_first_appearance(z[None]), [[[0, 0, 1, 2, 1], [0, 1, 0, 1, 2]]])
+    np.testing.assert_array_equal(
+        P.relabel_by_first_appearance(z[None]), [[[0, 0, 1, 2, 1], [0, 1, 0, 1, 2]]]
+    )
 
 
 # ----------------------------------------------------------------------------------------------------- IBP
@@ -206,13 +209,16 @@ def ibp_matrices(n: int, max_cols: int):
     """Every binary n x K matrix (K <= max_cols) without empty columns whose columns are ordered by the customer
     who tasted them first: the possible outputs of ``ibp_sample``. Yields (K, z)."""
     by_first = [
-        [col for col in itertools.product((0, 1), repeat=n) if sum(col) and col.index(1) == f] for f in range(n)
+        [col for col in itertools.product((0, 1), repeat=n) if sum(col) and col.index(1) == f]
+        for f in range(n)
     ]
     for k in range(max_cols + 1):
         for sizes in itertools.product(range(k + 1), repeat=n):
             if sum(sizes) != k:
                 continue
-            for blocks in itertools.product(*(itertools.product(by_first[f], repeat=s) for f, s in enumerate(sizes))):
+            for blocks in itertools.product(
+                *(itertools.product(by_first[f], repeat=s) for f, s in enumerate(sizes))
+            ):
                 cols = [col for block in blocks for col in block]
                 yield k, np.array(cols, dtype=np.int64).reshape(k, n).T
 
@@ -222,7 +228,9 @@ def column_class(z) -> tuple:
     return tuple(sorted(tuple(col) for col in np.asarray(z).T))
 
 
-@pytest.mark.parametrize("n, max_cols, count", [(2, 3, 1 + 3 + 7 + 15), (3, 2, 1 + 7 + (16 + 8 + 4 + 4 + 2 + 1))])
+@pytest.mark.parametrize(
+    "n, max_cols, count", [(2, 3, 1 + 3 + 7 + 15), (3, 2, 1 + 7 + (16 + 8 + 4 + 4 + 2 + 1))]
+)
 def test_ibp_enumeration_counts(n, max_cols, count):
     mats = [z for _, z in ibp_matrices(n, max_cols)]
     assert len(mats) == len({z.tobytes() + bytes(z.shape) for z in mats}) == count
@@ -250,7 +258,12 @@ def test_ibp_log_prob_ignores_empty_columns_and_checks_order():
     # two w.p. (1/(1+c)) (c/(1+c)) and 1 new dish ~ Pois(c alpha / (1 + c)).
     a, c = 1.3, 0.7
     r2 = c * a / (1 + c)
-    by_hand = stats.poisson.logpmf(2, a) + math.log(c / (1 + c)) + math.log(1 / (1 + c)) + stats.poisson.logpmf(1, r2)
+    by_hand = (
+        stats.poisson.logpmf(2, a)
+        + math.log(c / (1 + c))
+        + math.log(1 / (1 + c))
+        + stats.poisson.logpmf(1, r2)
+    )
     assert P.ibp_log_prob(np.array([[1, 1, 0], [0, 1, 1]]), a, c) == pytest.approx(by_hand, abs=1e-12)
     with pytest.raises(ValueError, match="z"):
         P.ibp_log_prob(np.array([[0, 1], [1, 1]]), 1.0)
@@ -330,7 +343,9 @@ def test_ibp_stick_breaking_matches_restaurant_up_to_dish_order():
         classes[column_class(z)] += math.exp(P.ibp_log_prob(z, alpha, 1.0))
         wrong[column_class(z)] += math.exp(P.ibp_log_prob(z, alpha, 2.0))
     rng = np.random.default_rng(8)
-    counts = Counter(column_class(P.ibp_stick_breaking_sample(rng, n, alpha, truncation=60)) for _ in range(15000))
+    counts = Counter(
+        column_class(P.ibp_stick_breaking_sample(rng, n, alpha, truncation=60)) for _ in range(15000)
+    )
     assert pooled_chisquare_pvalue(counts, classes) > P_REJECT
     assert pooled_chisquare_pvalue(counts, wrong) < P_REJECT
 
@@ -363,3 +378,44 @@ def test_bad_ibp_concentration_is_refused(bad):
         P.ibp_sample(np.random.default_rng(0), 3, 1.0, bad)
     with pytest.raises(ValueError, match="c must"):
         P.ibp_log_prob(np.ones((2, 1)), 1.0, bad)
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, None, True])
+def test_bad_number_of_customers_is_refused(bad):
+    rng = np.random.default_rng(0)
+    calls = [
+        lambda: P.crp_sample(rng, bad, 1.0),
+        lambda: P.crp_n_tables_pmf(bad, 1.0),
+        lambda: P.dp_stick_breaking_sample(rng, bad, 1.0, 5),
+        lambda: P.ibp_sample(rng, bad, 1.0),
+        lambda: P.ibp_stick_breaking_sample(rng, bad, 1.0, 5),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match="n must"):
+            call()
+
+
+@pytest.mark.parametrize("bad", [0, -3, 4.0])
+def test_bad_truncation_is_refused(bad):
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="truncation"):
+        P.dp_stick_breaking_sample(rng, 3, 1.0, bad)
+    with pytest.raises(ValueError, match="truncation"):
+        P.ibp_stick_breaking_sample(rng, 3, 1.0, bad)
+
+
+@pytest.mark.parametrize("bad", [np.array([[2, 0], [1, 1]]), np.array([1, 0, 1]), np.array([[0.5, 1.0]])])
+def test_ibp_log_prob_refuses_non_binary_matrices(bad):
+    with pytest.raises(ValueError, match="z must be a binary"):
+        P.ibp_log_prob(bad, 1.0)
+
+
+def test_empty_restaurants():
+    rng = np.random.default_rng(0)
+    assert P.crp_sample(rng, 0, 1.0).shape == (0,)
+    np.testing.assert_allclose(P.crp_n_tables_pmf(0, 1.0), [1.0])
+    z = P.ibp_sample(rng, 0, 1.0)
+    assert z.shape == (0, 0)
+    assert P.ibp_log_prob(z, 1.0) == 0.0
+    # Customers who taste nothing: every customer's Poisson draw is 0.
+    assert P.ibp_log_prob(np.zeros((3, 0)), 0.7, 2.0) == pytest.approx(-ibp_rate(3, 0.7, 2.0))
