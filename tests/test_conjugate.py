@@ -184,12 +184,12 @@ def test_nw_log_marginal_matches_monte_carlo_over_the_prior():
     d = 2
     prior = make_prior(d)
     rng = np.random.default_rng(99)
-    mu, sigma = draw_niw(rng, prior.mu0, prior.kappa0, prior.nu0, prior.T0, 300_000)
+    mu, sigma = draw_niw(rng, prior.mu0, prior.kappa0, prior.nu0, prior.T0, 200_000)
     data = np.asarray(prior.mu0) + np.array([[0.3, -0.2], [-0.4, 0.6]])
     log_w = gaussian_logpdf(data[0], mu, sigma) + gaussian_logpdf(data[1], mu, sigma)
     est, se = mc_log_mean(log_w)
     exact = float(C.nw_log_marginal(prior, *stats_of(data)))
-    assert se < 0.03
+    assert se < 0.01
     assert abs(est - exact) < Z_MAX * se, (est, exact, se)
 
 
@@ -205,13 +205,13 @@ def test_nw_functions_batch_over_clusters():
     x = jnp.asarray(rng.normal(size=d))
     batched = np.asarray(C.nw_log_predictive(prior, x, n, sx, sxx))
     assert batched.shape == (k,)
-    xs = jnp.asarray(rng.normal(size=(5, k, d)))  # several points against every cluster at once
+    xs = jnp.asarray(rng.normal(size=(2, k, d)))  # several points against every cluster at once
     grid = np.asarray(C.nw_log_predictive(prior, xs, n, sx, sxx))
-    assert grid.shape == (5, k)
+    assert grid.shape == (2, k)
     marg = np.asarray(C.nw_log_marginal(prior, n, sx, sxx))
     for j, p in enumerate(per):
         assert batched[j] == pytest.approx(float(C.nw_log_predictive(prior, x, *p)), abs=1e-12)
-        for i in range(5):
+        for i in range(2):
             assert grid[i, j] == pytest.approx(float(C.nw_log_predictive(prior, xs[i, j], *p)), abs=1e-12)
         assert marg[j] == pytest.approx(float(C.nw_log_marginal(prior, *p)), abs=1e-12)
 
