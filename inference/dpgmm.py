@@ -47,8 +47,9 @@ class GibbsInfo(NamedTuple):
 
 
 class GibbsKernel(NamedTuple):
-    init: callable
-    step: callable
+    init: callable  # assignment (N,) -> GibbsState
+    step: callable  # (key, GibbsState) -> (GibbsState, GibbsInfo): one sweep in random order
+    point_conditional: callable  # (GibbsState, i) -> normalized log p(c_i = slot | c_-i, x) of Eq. 2.82
 
 
 def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
@@ -109,6 +110,11 @@ def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
         info = GibbsInfo(info.n_changed + moved, info.n_births + (born & moved), info.n_deaths + (died & moved))
         return state, key, info
 
+    def point_conditional(state: GibbsState, i):
+        removed = refresh(state, state.assignment[i], -1.0, x[i])
+        logits = conditional_logits(removed, x[i])
+        return logits - jax.scipy.special.logsumexp(logits)
+
     def step(key, state: GibbsState):
         key_order, key_points = jax.random.split(key)
         order = jax.random.permutation(key_order, n)
@@ -120,7 +126,7 @@ def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
         state, _, info = jax.lax.fori_loop(0, n, body, (state, key_points, GibbsInfo(zero, zero, zero)))
         return state, info
 
-    return GibbsKernel(init, step)
+    return GibbsKernel(init, step, point_conditional)
 
 
 def log_joint_of_state(state: GibbsState, config: model.DPGMMConfig):

@@ -91,7 +91,7 @@ def nw_log_marginal(prior: NormalWishart, n, sx, sxx):
     + d/2 (log kappa0 - log kappa_n). Equals 0 for n = 0.
     """
     d = prior.dim
-    mu_n, kappa_n, nu_n, T_n = nw_posterior(prior, n, sx, sxx)
+    _, kappa_n, nu_n, T_n = nw_posterior(prior, n, sx, sxx)
     n = jnp.asarray(n, dtype=sx.dtype)
     _, logdet_n = jnp.linalg.slogdet(T_n)
     _, logdet_0 = jnp.linalg.slogdet(prior.T0)

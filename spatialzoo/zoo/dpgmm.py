@@ -1,0 +1,121 @@
+"""Zoo adapter for the DP Gaussian mixture (thesis Sec. 2.5.1): data, config, both samplers, figures."""
+
+from pathlib import Path
+from typing import Mapping
+
+import arviz as az
+import matplotlib.pyplot as plt
+import numpy as np
+
+from spatialzoo.data import dpgmm as data
+from spatialzoo.inference import dpgmm as inference
+from spatialzoo.inference.arviz_bridge import to_inference_data
+from spatialzoo.models import dpgmm as model
+from spatialzoo.zoo import RunSettings, ZooModel
+
+POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
+
+
+def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSettings) -> az.InferenceData:
+    """Run ``exact`` (collapsed Gibbs) or ``numpyro`` (NUTS on the truncated twin); same posterior variables."""
+    config.prior(x.shape[1])  # refuses mu0 / T0 / nu0 that do not fit the data before any sampling
+    run = inference.sample_gibbs if sampler == "exact" else inference.sample_nuts
+    draws = run(x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
+                seed=settings.seed, progress=settings.progress)
+    seconds = draws.pop("sampling_seconds")
+    posterior = {name: draws.pop(name) for name in POSTERIOR_VARS}
+    return to_inference_data(
+        posterior,
+        sample_stats=draws,
+        observed_data={"x": x},
+        dims={"assignment": ["point"], "x": ["point", "dim"]},
+        attrs={"sampling_seconds": seconds, "sampler": sampler},
+    )
+
+
+def co_assignment(idata: az.InferenceData) -> np.ndarray:
+    """Posterior probability that points i and j share a cluster, (N, N)."""
+    labels = idata.posterior["assignment"].values.reshape(-1, idata.posterior.sizes["point"])
+    one_hot = np.eye(labels.max() + 1)[labels]
+    return np.einsum("snk,smk->nm", one_hot, one_hot) / labels.shape[0]
+
+
+def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=120):
+    """Fig. 2.5's two panels for one state: the posterior predictive density of a new point given (x, c), and
+    the most likely cluster of a new point (red: a new cluster)."""
+    lo, hi = x.min(axis=0) - 0.02, x.max(axis=0) + 0.02
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], resolution), np.linspace(lo[1], hi[1], resolution))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    log_density, best = (np.asarray(a) for a in model.predictive_grid(x, assignment, config, grid))
+    ax_density.contourf(gx, gy, np.exp(log_density).reshape(gx.shape), levels=20, cmap="viridis")
+    ax_density.scatter(x[:, 0], x[:, 1], s=4, c="white", alpha=0.6)
+    cmap = plt.get_cmap("tab10")
+    colors = np.where(best[:, None] < 0, np.array([[0.85, 0.1, 0.1, 1.0]]), cmap(np.maximum(best, 0) % 10))
+    ax_cluster.imshow(colors.reshape(gx.shape + (4,)), origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]),
+                      aspect="auto", alpha=0.5)
+    ax_cluster.scatter(x[:, 0], x[:, 1], s=5, c=cmap(np.asarray(assignment) % 10))
+    for ax in (ax_density, ax_cluster):
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+
+
+def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> list[Path]:
+    """Per sampler, the Fig. 2.5 panels at its highest-log_joint draw; and the n_clusters posteriors."""
+    out_dir = Path(out_dir)
+    fig, axes = plt.subplots(len(idatas), 2, figsize=(8, 4 * len(idatas)), squeeze=False)
+    for row, (sampler, idata) in enumerate(idatas.items()):
+        lj = idata.posterior["log_joint"].values
+        chain, draw = np.unravel_index(np.argmax(lj), lj.shape)
+        assignment = idata.posterior["assignment"].values[chain, draw]
+        plot_predictive(axes[row, 0], axes[row, 1], x, assignment, config)
+        axes[row, 0].set_title(f"{sampler}: predictive density (best draw)")
+        axes[row, 1].set_title(f"{sampler}: most likely cluster (red = new)")
+    fig.tight_layout()
+    paths = [out_dir / "dpgmm_predictive.png"]
+    fig.savefig(paths[0], dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    top = max(int(idata.posterior["n_clusters"].max()) for idata in idatas.values())
+    ks = np.arange(1, top + 1)
+    width = 0.8 / len(idatas)
+    for i, (sampler, idata) in enumerate(idatas.items()):
+        freq = np.bincount(idata.posterior["n_clusters"].values.ravel(), minlength=top + 1)[1:]
+        ax.bar(ks + i * width - 0.4 + width / 2, freq / freq.sum(), width=width, label=sampler)
+    ax.set_xlabel("occupied clusters")
+    ax.set_ylabel("posterior probability")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "dpgmm_n_clusters.png")
+    fig.savefig(paths[1], dpi=90)
+    plt.close(fig)
+    return paths
+
+
+def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
+    """Markdown: the n_clusters posterior of each sampler and how far their co-assignment matrices differ."""
+    lines = ["Posterior of the number of occupied clusters:", ""]
+    for sampler, idata in idatas.items():
+        values, counts = np.unique(idata.posterior["n_clusters"].values, return_counts=True)
+        probs = ", ".join(f"{v}: {c / counts.sum():.2f}" for v, c in zip(values, counts))
+        lines.append(f"- {sampler}: {probs}")
+    if len(idatas) == 2:
+        a, b = (co_assignment(idata) for idata in idatas.values())
+        lines += ["", f"Pairwise co-assignment probabilities differ between the samplers by at most "
+                      f"{np.abs(a - b).max():.3f} (mean {np.abs(a - b).mean():.4f})."]
+    return "\n".join(lines)
+
+
+MODEL = ZooModel(
+    name="dpgmm",
+    summary="Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs vs truncated NUTS",
+    samplers=("exact", "numpyro"),
+    load_data=data.load,
+    load_config=model.load_config,
+    fit=fit,
+    compare_vars=("n_clusters", "log_joint"),
+    plot=plot,
+    demo_settings=RunSettings(chains=4, draws=300, warmup=200, seed=0),
+    describe=describe,
+)
