@@ -9,10 +9,11 @@ predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates a
 expression. There are N slots, so a new cluster always has room and the kernel is exact. Empty slots all carry
 the prior predictive; only the first empty slot is offered as "the new cluster".
 
-The sampler follows blackjax's shape: ``build_kernel(x, config)`` returns ``init(assignment) -> GibbsState`` and
-``step(key, state) -> (GibbsState, GibbsInfo)``; chains are vmapped and sweeps run in jitted blocks.
+The sampler follows blackjax's shape: ``build_kernel(config, n, d)`` returns ``init(x, assignment) -> GibbsState``
+and ``step(key, state) -> (GibbsState, GibbsInfo)``; chains are vmapped and sweeps run in jitted blocks.
 """
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -30,6 +31,7 @@ from spatialzoo.models.processes import crp_sample, relabel_by_first_appearance
 
 
 class GibbsState(NamedTuple):
+    x: jnp.ndarray  # (N, d) the data
     assignment: jnp.ndarray  # (N,) cluster slot of each point
     counts: jnp.ndarray  # (K,) points per slot
     sx: jnp.ndarray  # (K, d) sum of points per slot
@@ -47,15 +49,14 @@ class GibbsInfo(NamedTuple):
 
 
 class GibbsKernel(NamedTuple):
-    init: callable  # assignment (N,) -> GibbsState
+    init: callable  # (x (N, d), assignment (N,)) -> GibbsState
     step: callable  # (key, GibbsState) -> (GibbsState, GibbsInfo): one sweep in random order
     point_conditional: callable  # (GibbsState, i) -> normalized log p(c_i = slot | c_-i, x) of Eq. 2.82
 
 
-def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
-    """The collapsed Gibbs kernel of Eq. 2.82 for data ``x`` (N, d)."""
-    x = jnp.asarray(x, dtype=jnp.float64)
-    n, d = x.shape
+def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
+    """The collapsed Gibbs kernel of Eq. 2.82 for N = ``n`` points in d = ``d`` dimensions (the data live in
+    the state, so a joint-distribution test can regenerate them between sweeps)."""
     prior = config.prior(d)
     log_alpha = jnp.log(config.alpha)
 
@@ -66,10 +67,11 @@ def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
         log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
         return df, loc, chol, log_norm
 
-    def init(assignment) -> GibbsState:
+    def init(x, assignment) -> GibbsState:
+        x = jnp.asarray(x, dtype=jnp.float64)
         assignment = jnp.asarray(assignment, dtype=jnp.int32)
         counts, sx, sxx = model.cluster_stats(x, assignment, n)
-        return GibbsState(assignment, counts, sx, sxx, *predictive_cache(counts, sx, sxx))
+        return GibbsState(x, assignment, counts, sx, sxx, *predictive_cache(counts, sx, sxx))
 
     def refresh(state: GibbsState, k, sign, xi) -> GibbsState:
         counts = state.counts.at[k].add(sign)
@@ -97,7 +99,7 @@ def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
     def update_point(i, carry):
         state, key, info = carry
         key, sub = jax.random.split(key)
-        xi = x[i]
+        xi = state.x[i]
         old = state.assignment[i]
         state = refresh(state, old, -1.0, xi)
         died = state.counts[old] == 0
@@ -111,8 +113,8 @@ def build_kernel(x, config: model.DPGMMConfig) -> GibbsKernel:
         return state, key, info
 
     def point_conditional(state: GibbsState, i):
-        removed = refresh(state, state.assignment[i], -1.0, x[i])
-        logits = conditional_logits(removed, x[i])
+        removed = refresh(state, state.assignment[i], -1.0, state.x[i])
+        logits = conditional_logits(removed, state.x[i])
         return logits - jax.scipy.special.logsumexp(logits)
 
     def step(key, state: GibbsState):
@@ -139,23 +141,11 @@ def _n_clusters(state: GibbsState):
     return jnp.sum(state.counts > 0)
 
 
-def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
-                 block=25, initial_assignment=None):
-    """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps.
-
-    Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
-    ``initial_assignment`` (chains, N) is given. Returns a dict of (chain, draw, ...) numpy arrays:
-    assignment (relabelled by first appearance), n_clusters, log_joint, and the GibbsInfo fields; plus
-    ``sampling_seconds``. A KeyboardInterrupt stops at the end of the current block and keeps the draws made.
-    """
-    x = np.asarray(x, dtype=float)
-    n = x.shape[0]
-    kernel = build_kernel(x, config)
-    rng = np.random.default_rng(seed)
-    if initial_assignment is None:
-        initial_assignment = np.stack([crp_sample(rng, n, config.alpha) for _ in range(chains)])
-    states = jax.vmap(kernel.init)(jnp.asarray(initial_assignment))
-    keys = jax.random.split(jax.random.PRNGKey(seed), chains)
+@functools.lru_cache(maxsize=8)
+def _block_runner(config: model.DPGMMConfig, n: int, d: int, block: int):
+    """The kernel and a jitted function running ``block`` sweeps of every chain (cached: repeated runs on data
+    of the same shape do not recompile)."""
+    kernel = build_kernel(config, n, d)
 
     def one_sweep(carry, _):
         key, state = carry
@@ -172,6 +162,26 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
         (keys, states), records = jax.vmap(per_chain)(keys, states)
         return keys, states, records
 
+    return kernel, run_block
+
+
+def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
+                 block=25, initial_assignment=None):
+    """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps.
+
+    Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
+    ``initial_assignment`` (chains, N) is given. Returns a dict of (chain, draw, ...) numpy arrays:
+    assignment (relabelled by first appearance), n_clusters, log_joint, and the GibbsInfo fields; plus
+    ``sampling_seconds``. A KeyboardInterrupt stops at the end of the current block and keeps the draws made.
+    """
+    x = np.asarray(x, dtype=float)
+    n = x.shape[0]
+    kernel, run_block = _block_runner(config, n, x.shape[1], block)
+    rng = np.random.default_rng(seed)
+    if initial_assignment is None:
+        initial_assignment = np.stack([crp_sample(rng, n, config.alpha) for _ in range(chains)])
+    states = jax.vmap(kernel.init, in_axes=(None, 0))(jnp.asarray(x), jnp.asarray(initial_assignment))
+    keys = jax.random.split(jax.random.PRNGKey(seed), chains)
     total = warmup + draws
     kept = []
     start = time.perf_counter()
@@ -184,8 +194,8 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
             first_kept = max(warmup - done, 0)
             if first_kept < block:
                 kept.append(jax.tree_util.tree_map(lambda a: a[:, first_kept:], records))
+            bar.update(min(block, total - done))
             done += block
-            bar.update(min(block, total - done + block))
     except KeyboardInterrupt:
         bar.write("interrupted: keeping the draws made so far")
     finally:

@@ -81,6 +81,17 @@ def dp_stick_breaking_sample(rng: np.random.Generator, n: int, alpha: float, tru
     return relabel_by_first_appearance(rng.choice(truncation, size=n, p=weights / weights.sum()))
 
 
+def set_partitions(n: int):
+    """Every set partition of n points, as restricted growth strings (labels in order of first appearance);
+    there are Bell(n) of them. For exact enumeration on tiny problems."""
+    if n == 0:
+        yield ()
+        return
+    for head in set_partitions(n - 1):
+        for label in range(max(head, default=-1) + 2):
+            yield head + (label,)
+
+
 def relabel_by_first_appearance(assignment) -> np.ndarray:
     """Rename cluster ids 0, 1, 2, ... in the order they first appear (works on the last axis)."""
     assignment = np.asarray(assignment)

@@ -59,13 +59,21 @@ def read_config(path: str | None) -> dict | None:
     return raw
 
 
+def load(model: ZooModel, data_path: str | None = None, config_path: str | None = None):
+    """Load and validate a model's data and config (ValueError on bad input, before any work)."""
+    data = model.load_data(data_path)
+    config = model.load_config(read_config(config_path))
+    if model.check is not None:
+        model.check(data, config)
+    return data, config
+
+
 def fit(model: ZooModel, sampler: str, settings: RunSettings, out: Path, data_path: str | None = None,
         config_path: str | None = None) -> az.InferenceData:
     """Validate everything, run one sampler, write ``out/<sampler>.nc`` and ``out/run.json``."""
     if sampler not in model.samplers:
         raise ValueError(f"sampler: {model.name} has samplers {', '.join(model.samplers)}, not {sampler!r}")
-    data = model.load_data(data_path)
-    config = model.load_config(read_config(config_path))
+    data, config = load(model, data_path, config_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -79,8 +87,7 @@ def fit(model: ZooModel, sampler: str, settings: RunSettings, out: Path, data_pa
 def compare(model: ZooModel, settings: RunSettings, out: Path, data_path: str | None = None,
             config_path: str | None = None) -> pd.DataFrame:
     """Run every sampler of ``model`` on the same data and seed; write netCDFs, summary.csv, figures, run.json."""
-    data = model.load_data(data_path)
-    config = model.load_config(read_config(config_path))
+    data, config = load(model, data_path, config_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     idatas, walls = {}, {}

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy import stats
 from spatialzoo.models import processes as P
+from spatialzoo.models.processes import set_partitions
 
 P_REJECT = 1e-3
 MIN_EXPECTED = 5.0
@@ -45,16 +46,6 @@ def pmf_dict(pmf) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------- CRP
-
-
-def set_partitions(n: int):
-    """All set partitions of n points as restricted growth strings (labels in order of first appearance)."""
-    if n == 0:
-        yield ()
-        return
-    for head in set_partitions(n - 1):
-        for label in range(max(head, default=-1) + 2):
-            yield head + (label,)
 
 
 @pytest.mark.parametrize("n, bell", [(1, 1), (2, 2), (3, 5), (4, 15), (5, 52)])

@@ -18,7 +18,7 @@ POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
 
 def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSettings) -> az.InferenceData:
     """Run ``exact`` (collapsed Gibbs) or ``numpyro`` (NUTS on the truncated twin); same posterior variables."""
-    config.prior(x.shape[1])  # refuses mu0 / T0 / nu0 that do not fit the data before any sampling
+    check(x, config)
     run = inference.sample_gibbs if sampler == "exact" else inference.sample_nuts
     draws = run(x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
                 seed=settings.seed, progress=settings.progress)
@@ -31,6 +31,11 @@ def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSet
         dims={"assignment": ["point"], "x": ["point", "dim"]},
         attrs={"sampling_seconds": seconds, "sampler": sampler},
     )
+
+
+def check(x: np.ndarray, config: model.DPGMMConfig) -> None:
+    """Refuse mu0 / T0 / nu0 that do not fit the data's dimension."""
+    config.prior(x.shape[1])
 
 
 def co_assignment(idata: az.InferenceData) -> np.ndarray:
@@ -117,5 +122,6 @@ MODEL = ZooModel(
     compare_vars=("n_clusters", "log_joint"),
     plot=plot,
     demo_settings=RunSettings(chains=4, draws=300, warmup=200, seed=0),
+    check=check,
     describe=describe,
 )

@@ -1,0 +1,226 @@
+"""Correctness of the DP Gaussian mixture's two samplers (thesis Sec. 2.5.1).
+
+Bounds: an empirical frequency p_hat of an event with exact probability p, estimated from a chain whose
+indicator has effective sample size ESS (arviz), has standard error sqrt(p (1 - p) / ESS). Each comparison
+allows Z = 4.5 standard errors plus a 0.005 floor (for events so rare that the ESS estimate is unreliable); over
+the ~100 comparisons of a test the family-wise false-alarm rate of a correct sampler is below 1e-3 under the
+normal approximation, while the negative controls show that the same bounds reject a wrong sampler.
+"""
+
+import dataclasses
+
+import arviz as az
+import numpy as np
+import pytest
+from scipy import stats
+
+from spatialzoo.inference import dpgmm as inference
+from spatialzoo.models import dpgmm as model
+from spatialzoo.models.conjugate import nw_log_predictive, nw_predictive
+from spatialzoo.models.processes import crp_n_tables_pmf, crp_sample, set_partitions
+
+Z = 4.5
+FLOOR = 0.005
+
+X6 = np.array([[-0.03, -0.02], [-0.02, -0.005], [-0.01, -0.03], [0.03, 0.02], [0.02, 0.035], [0.005, 0.005]])
+CONFIG6 = model.load_config(
+    {"alpha": 1.0, "kappa0": 0.2, "nu0": 3.0, "T0": [[0.0004, 0.0], [0.0, 0.0004]], "truncation": 12}
+)
+
+
+def exact_partition_posterior(x, config):
+    """Every set partition of x and its exact posterior probability (CRP prior x NW marginal likelihoods)."""
+    parts = np.array(list(set_partitions(len(x))))
+    log_joint = np.asarray(model.log_joint(x, parts, config))
+    probs = np.exp(log_joint - log_joint.max())
+    return parts, probs / probs.sum()
+
+
+def z_scores(indicators: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """|p_hat - p| / (sqrt(p(1-p)/ESS) + FLOOR / Z) per event; indicators are (chain, draw, event)."""
+    p_hat = indicators.mean(axis=(0, 1))
+    scores = []
+    for j, p in enumerate(probs):
+        series = indicators[..., j].astype(float)
+        ess = az.ess(series) if 0 < series.mean() < 1 else series.size
+        ess = series.size if not np.isfinite(ess) else ess
+        scores.append(abs(p_hat[j] - p) / (np.sqrt(p * (1 - p) / ess) + FLOOR / Z))
+    return np.array(scores)
+
+
+def co_assignment_indicators(assignment):
+    n = assignment.shape[-1]
+    i, j = np.triu_indices(n, k=1)
+    return assignment[..., i] == assignment[..., j], (i, j)
+
+
+def check_against_enumeration(assignment, x, config):
+    """The three comparisons the issue asks for; returns the largest z-score of each."""
+    parts, probs = exact_partition_posterior(x, config)
+    index = {tuple(p): k for k, p in enumerate(parts)}
+    drawn = np.vectorize(lambda *a: index[a], signature="(),(),(),(),(),()->()")(*np.moveaxis(assignment, -1, 0))
+    partition_ind = drawn[..., None] == np.arange(len(parts))
+    k_exact = np.bincount(parts.max(axis=1), weights=probs, minlength=len(x))
+    k_drawn = assignment.max(axis=-1)[..., None] == np.arange(len(x))
+    pair_ind, (i, j) = co_assignment_indicators(assignment)
+    pair_exact = np.array([probs[parts[:, a] == parts[:, b]].sum() for a, b in zip(i, j)])
+    return {
+        "partition": z_scores(partition_ind, probs).max(),
+        "n_clusters": z_scores(k_drawn, k_exact).max(),
+        "co_assignment": z_scores(pair_ind, pair_exact).max(),
+    }
+
+
+def test_log_joint_is_the_chain_rule_of_crp_and_predictives():
+    """log p(x, c) from sufficient statistics equals sum_i [log p(c_i | c_<i) + log t(x_i | x_<i in c_i)]."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(scale=0.03, size=(7, 2))
+    c = np.array([0, 0, 1, 0, 2, 1, 1])
+    prior = CONFIG6.prior(2)
+    total = 0.0
+    for i in range(len(x)):
+        members = x[:i][c[:i] == c[i]]
+        n_k = len(members)
+        seat = n_k if n_k else CONFIG6.alpha
+        total += np.log(seat / (CONFIG6.alpha + i))
+        total += float(nw_log_predictive(prior, x[i], n_k, members.sum(axis=0), members.T @ members))
+    assert np.isclose(float(model.log_joint(x, c, CONFIG6)), total, rtol=0, atol=1e-9)
+
+
+def test_point_conditional_is_eq_2_82():
+    """The kernel's conditional for one point equals the normalized exact joint over its possible moves."""
+    x = X6
+    kernel = inference.build_kernel(CONFIG6, *x.shape)
+    c = np.array([0, 0, 1, 1, 2, 0])
+    state = kernel.init(x, c)
+    for i in range(len(x)):
+        log_cond = np.asarray(kernel.point_conditional(state, i))
+        others = np.delete(c, i)
+        options = sorted(set(others)) + [max(others.max(), c.max()) + 1]
+        joint = []
+        for k in options:
+            trial = c.copy()
+            trial[i] = k
+            joint.append(float(model.log_joint(x, trial, CONFIG6)))
+        joint = np.array(joint) - np.logaddexp.reduce(joint)
+        slots = options[:-1] + [int(np.argmin(np.asarray(state.counts) - (np.arange(len(x)) == c[i]) > 0))]
+        assert np.allclose(log_cond[slots], joint, atol=1e-9)
+        assert np.isclose(np.exp(log_cond).sum(), 1.0)
+
+
+@pytest.fixture(scope="module")
+def gibbs_draws_x6():
+    return inference.sample_gibbs(X6, CONFIG6, chains=4, draws=3000, warmup=100, seed=3, progress=False, block=500)
+
+
+def test_gibbs_matches_exact_enumeration(gibbs_draws_x6):
+    scores = check_against_enumeration(gibbs_draws_x6["assignment"], X6, CONFIG6)
+    assert max(scores.values()) < Z, scores
+
+
+def test_enumeration_check_rejects_a_wrong_posterior(gibbs_draws_x6):
+    """Negative control: the same draws judged against the posterior of alpha = 3 must fail the bounds."""
+    wrong = dataclasses.replace(CONFIG6, alpha=3.0)
+    scores = check_against_enumeration(gibbs_draws_x6["assignment"], X6, wrong)
+    assert scores["n_clusters"] > Z
+
+
+def test_gibbs_log_joint_matches_its_assignments(gibbs_draws_x6):
+    lj = np.asarray(model.log_joint(X6, gibbs_draws_x6["assignment"][:, :50], CONFIG6))
+    assert np.allclose(lj, gibbs_draws_x6["log_joint"][:, :50], atol=1e-8)
+
+
+def test_nuts_matches_exact_enumeration():
+    draws = inference.sample_nuts(X6, CONFIG6, chains=4, draws=1000, warmup=400, seed=4, progress=False)
+    scores = check_against_enumeration(draws["assignment"], X6, CONFIG6)
+    assert max(scores.values()) < Z, scores
+    assert np.allclose(np.asarray(model.log_joint(X6, draws["assignment"][:, :20], CONFIG6)),
+                       draws["log_joint"][:, :20], atol=1e-8)
+
+
+# --- Joint-distribution test (Geweke 2004, "getting it right") --------------------------------------------------
+
+def _regenerate(rng, assignment, config, d):
+    """x ~ p(x | c): per chain and cluster Sigma ~ InvWishart(T0, nu0), mu ~ N(mu0, Sigma / kappa0), then points
+    (scipy, independent of the package's own densities)."""
+    prior = config.prior(d)
+    chains, n = assignment.shape
+    mu0, T0 = np.asarray(prior.mu0), np.asarray(prior.T0)
+    sigma = stats.invwishart(df=prior.nu0, scale=T0).rvs(size=chains * n, random_state=rng)
+    sigma = np.asarray(sigma).reshape(chains, n, d, d)
+    chol = np.linalg.cholesky(sigma)
+    mu = mu0 + np.einsum("cnij,cnj->cni", chol, rng.standard_normal((chains, n, d))) / np.sqrt(prior.kappa0)
+    rows = np.arange(chains)[:, None]
+    eps = np.einsum("cnij,cnj->cni", chol[rows, assignment], rng.standard_normal((chains, n, d)))
+    return mu[rows, assignment] + eps
+
+
+def geweke(sampler_config, prior_config, n=4, d=2, chains=200, iterations=150, seed=0):
+    """Successive-conditional simulator: start each chain from the exact joint, then alternate a Gibbs sweep
+    (with ``sampler_config``) and x ~ p(x | c) (with ``prior_config``). Returns n_clusters and x[0, 0] as
+    (chain, iteration) arrays."""
+    import jax
+
+    rng = np.random.default_rng(seed)
+    kernel = inference.build_kernel(sampler_config, n, d)
+    assignment = np.stack([crp_sample(rng, n, prior_config.alpha) for _ in range(chains)])
+    x = _regenerate(rng, assignment, prior_config, d)
+    step = jax.jit(jax.vmap(lambda key, x, c: kernel.step(key, kernel.init(x, c))[0].assignment))
+    keys = jax.random.split(jax.random.PRNGKey(seed), iterations * chains).reshape(iterations, chains, -1)
+    n_clusters, x00 = [], []
+    for it in range(iterations):
+        assignment = np.asarray(step(keys[it], x, assignment))
+        x = _regenerate(rng, assignment, prior_config, d)
+        n_clusters.append([len(np.unique(row)) for row in assignment])
+        x00.append(x[:, 0, 0])
+    return np.array(n_clusters).T, np.array(x00).T
+
+
+def geweke_scores(n_clusters, x00, config, n=4, d=2):
+    pmf = crp_n_tables_pmf(n, config.alpha)[1:]
+    k_scores = z_scores(n_clusters[..., None] == np.arange(1, n + 1), pmf)
+    prior = config.prior(d)
+    df, loc, scale = (np.asarray(a) for a in nw_predictive(prior, 0, np.zeros(d), np.zeros((d, d))))
+    marginal = stats.t(df=df, loc=loc[0], scale=np.sqrt(scale[0, 0]))
+    cuts = marginal.ppf([0.1, 0.25, 0.5, 0.75, 0.9])
+    x_scores = z_scores(x00[..., None] < cuts, marginal.cdf(cuts))
+    return k_scores.max(), x_scores.max()
+
+
+def test_geweke_joint_distribution():
+    config = model.load_config({"alpha": 1.5, "kappa0": 0.5, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
+    k_score, x_score = geweke_scores(*geweke(config, config), config)
+    assert k_score < Z and x_score < Z, (k_score, x_score)
+
+
+def test_geweke_detects_a_wrong_sampler():
+    """Negative control: a sampler that believes kappa0 is 10x smaller drifts away from the prior."""
+    config = model.load_config({"alpha": 1.5, "kappa0": 0.5, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
+    wrong = model.load_config({"alpha": 1.5, "kappa0": 0.05, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
+    k_score, _ = geweke_scores(*geweke(wrong, config), config)
+    assert k_score > Z
+
+
+def test_same_seed_same_draws():
+    a = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=30, warmup=5, seed=11, progress=False, block=10)
+    b = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=30, warmup=5, seed=11, progress=False, block=10)
+    c = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=30, warmup=5, seed=12, progress=False, block=10)
+    assert np.array_equal(a["assignment"], b["assignment"])
+    assert not np.array_equal(a["assignment"], c["assignment"])
+
+
+def test_interrupt_keeps_the_draws_made(monkeypatch):
+    """A KeyboardInterrupt during the third block returns the draws of the blocks finished before it."""
+    calls = {"n": 0}
+    original = inference.tqdm.update
+
+    def interrupting_update(self, k=1):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return original(self, k)
+
+    monkeypatch.setattr(inference.tqdm, "update", interrupting_update)
+    draws = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=100, warmup=0, seed=0, progress=False, block=10)
+    assert draws["assignment"].shape == (2, 30, 6)
+    assert draws["n_clusters"].shape == (2, 30)
