@@ -17,7 +17,7 @@ demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/spatialzoo demo --out $(REPORT)
 
 test: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python -m pytest -m "not slow" -q
+	MPLBACKEND=Agg $(BIN)/python -m pytest -m "not slow" -q -n 2 --durations=15
 
 test-slow: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -m slow -q
