@@ -4,16 +4,16 @@ Every sampler, hand-written or numpyro, ends in ``to_inference_data`` so that th
 groups, dims and variable names; every diagnostic (ESS, R-hat, traces, ranks, forests) is arviz's own.
 """
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import arviz as az
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
 
 
 def to_inference_data(

@@ -193,7 +193,7 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
             records = jax.tree_util.tree_map(np.asarray, records)
             first_kept = max(warmup - done, 0)
             if first_kept < block:
-                kept.append(jax.tree_util.tree_map(lambda a: a[:, first_kept:], records))
+                kept.append(jax.tree_util.tree_map(lambda a, s=first_kept: a[:, s:], records))
             bar.update(min(block, total - done))
             done += block
     except KeyboardInterrupt:
@@ -224,13 +224,13 @@ def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=50
     NUTS' own statistics: diverging, n_steps, acceptance_rate, energy, step_size.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
-    n, d = x.shape
+    _n, d = x.shape
     prior = config.prior(d)
     kernel = NUTS(model.dpgmm)
     chunk = chunk or max(1, min(draws, 250))
     mcmc = MCMC(kernel, num_warmup=warmup, num_samples=chunk, num_chains=chains, chain_method="vectorized",
                 progress_bar=progress)
-    kwargs = dict(alpha=config.alpha, prior=prior, truncation=config.truncation)
+    kwargs = {"alpha": config.alpha, "prior": prior, "truncation": config.truncation}
     fields = ("diverging", "num_steps", "accept_prob", "energy", "adapt_state.step_size")
     key, key_assign = jax.random.split(jax.random.PRNGKey(seed))
     start = time.perf_counter()

@@ -17,8 +17,8 @@ assignments are summed out in the likelihood (a MixtureSameFamily), so NUTS sees
 assignments are then drawn from their exact conditional for every posterior draw (``assignment_log_probs``).
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import jax
 import jax.numpy as jnp

@@ -43,8 +43,8 @@ def main() -> None:
     nuts_rate = args.chains * (args.draws + args.warmup) / nuts["sampling_seconds"]
 
     rows = []
-    for name, run, rate, extra in (("exact", gibbs, gibbs_rate, f"first-call (compile + 25 sweeps) "
-                                                                 f"{gibbs_compile:.1f} s"),
+    for name, run, rate, extra in (("exact", gibbs, gibbs_rate, (f"first-call (compile + 25 sweeps) "
+                                                                 f"{gibbs_compile:.1f} s")),
                                    ("numpyro", nuts, nuts_rate, "compile included in sampling seconds")):
         ess = {v: float(az.ess(run[v].astype(float))) for v in ("n_clusters", "log_joint")}
         rows.append((name, run["sampling_seconds"], rate, ess, extra))

@@ -3,9 +3,9 @@
 import dataclasses
 import json
 import time
+from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
-from typing import Mapping
 
 import arviz as az
 import numpy as np
@@ -121,8 +121,8 @@ def demo(out: Path, models: Mapping[str, ZooModel]) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sections = ["# spatialzoo demo report", "",
-                "Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
-                "embedded default data, compared with arviz.", ""]
+                ("Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
+                "embedded default data, compared with arviz."), ""]
     for name, model in models.items():
         print(f"== {name}: {model.summary}", flush=True)
         table = compare(model, model.demo_settings, out / name)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 from scipy.special import logsumexp
+
 from spatialzoo.models import conjugate as C
 
 Z_MAX = 4.5

@@ -1,6 +1,5 @@
 """Every teaching notebook executes top to bottom with small settings (SPATIALZOO_SMALL=1)."""
 
-import os
 from pathlib import Path
 
 import nbformat

@@ -14,6 +14,7 @@ from collections import Counter
 import numpy as np
 import pytest
 from scipy import stats
+
 from spatialzoo.models import processes as P
 from spatialzoo.models.processes import set_partitions
 

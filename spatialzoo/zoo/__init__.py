@@ -7,9 +7,10 @@ chapter-specific subcommands. Adding a model means adding a module here; nothing
 
 import importlib
 import pkgutil
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import arviz as az
 

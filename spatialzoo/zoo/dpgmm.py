@@ -1,7 +1,7 @@
 """Zoo adapter for the DP Gaussian mixture (thesis Sec. 2.5.1): data, config, both samplers, figures."""
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import arviz as az
 import matplotlib.pyplot as plt
@@ -107,8 +107,8 @@ def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
         lines.append(f"- {sampler}: {probs}")
     if len(idatas) == 2:
         a, b = (co_assignment(idata) for idata in idatas.values())
-        lines += ["", f"Pairwise co-assignment probabilities differ between the samplers by at most "
-                      f"{np.abs(a - b).max():.3f} (mean {np.abs(a - b).mean():.4f})."]
+        lines += ["", (f"Pairwise co-assignment probabilities differ between the samplers by at most "
+                      f"{np.abs(a - b).max():.3f} (mean {np.abs(a - b).mean():.4f}).")]
     return "\n".join(lines)
 
 
