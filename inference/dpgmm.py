@@ -4,9 +4,9 @@ over the Chinese-restaurant representation, and NUTS on the truncated stick-brea
 Collapsed Gibbs (Eq. 2.82). A sweep visits the points in a random order; point i leaves its cluster and rejoins
 an occupied cluster k with probability proportional to n_k t(x_i | x[k]) or a new one with probability
 proportional to alpha t(x_i | prior), the t densities being the normal-Wishart predictives of Eq. A.7. The state
-keeps, per cluster slot, the sufficient statistics (n, sum x, sum x x^T) and the Cholesky factor of the
-predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates all slots in one vectorized
-expression. There are N slots, so a new cluster always has room and the kernel is exact. Empty slots all carry
+keeps, per cluster slot, the sufficient statistics (n, sum x, sum x x^T) and the inverse Cholesky factor of
+the predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates all slots in one vectorized
+matrix-vector product. There are N slots, so a new cluster always has room and the kernel is exact. Empty slots all carry
 the prior predictive; only the first empty slot is offered as "the new cluster".
 
 The sampler follows blackjax's shape: ``build_kernel(config, n, d)`` returns ``init(x, assignment) -> GibbsState``
@@ -38,7 +38,7 @@ class GibbsState(NamedTuple):
     sxx: jnp.ndarray  # (K, d, d) sum of outer products per slot
     df: jnp.ndarray  # (K,) predictive degrees of freedom (Eq. A.7)
     loc: jnp.ndarray  # (K, d) predictive location
-    chol: jnp.ndarray  # (K, d, d) Cholesky factor of the predictive scale
+    whiten: jnp.ndarray  # (K, d, d) inverse Cholesky factor W of the predictive scale: maha = |W (x - loc)|^2
     log_norm: jnp.ndarray  # (K,) the x-independent part of log t (Eq. A.8)
 
 
@@ -63,9 +63,11 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
     def predictive_cache(counts, sx, sxx):
         df, loc, scale = nw_predictive(prior, counts, sx, sxx)
         chol = jnp.linalg.cholesky(scale)
+        eye = jnp.broadcast_to(jnp.eye(d), chol.shape)
+        whiten = solve_triangular(chol, eye, lower=True)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
         log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
-        return df, loc, chol, log_norm
+        return df, loc, whiten, log_norm
 
     def init(x, assignment) -> GibbsState:
         x = jnp.asarray(x, dtype=jnp.float64)
@@ -77,15 +79,14 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
         counts = state.counts.at[k].add(sign)
         sx = state.sx.at[k].add(sign * xi)
         sxx = state.sxx.at[k].add(sign * jnp.outer(xi, xi))
-        df, loc, chol, log_norm = predictive_cache(counts[k], sx[k], sxx[k])
+        df, loc, whiten, log_norm = predictive_cache(counts[k], sx[k], sxx[k])
         return state._replace(counts=counts, sx=sx, sxx=sxx, df=state.df.at[k].set(df),
-                              loc=state.loc.at[k].set(loc), chol=state.chol.at[k].set(chol),
+                              loc=state.loc.at[k].set(loc), whiten=state.whiten.at[k].set(whiten),
                               log_norm=state.log_norm.at[k].set(log_norm))
 
     def log_predictive(state: GibbsState, xi):
-        diff = xi - state.loc
-        sol = solve_triangular(state.chol, diff[..., None], lower=True)[..., 0]
-        maha = jnp.sum(sol**2, axis=-1)
+        white = jnp.einsum("kij,kj->ki", state.whiten, xi - state.loc)
+        maha = jnp.sum(white**2, axis=-1)
         return state.log_norm - 0.5 * (state.df + d) * jnp.log1p(maha / state.df)
 
     def conditional_logits(state: GibbsState, xi):
