@@ -151,8 +151,13 @@ class Market:
         """All-pairs shortest path lengths on the graph (metres), ``dist[u, v]``."""
         return np.asarray(nx.floyd_warshall_numpy(self.graph, nodelist=range(self.n_nodes), weight="length"))
 
+    @cached_property
+    def paths(self) -> dict[int, dict[int, list[int]]]:
+        """All-pairs shortest paths (node lists), ``paths[u][v]``."""
+        return dict(nx.all_pairs_dijkstra_path(self.graph, weight="length"))
+
     def shortest_path(self, u: int, v: int) -> list[int]:
-        return nx.shortest_path(self.graph, u, v, weight="length")
+        return self.paths[u][v]
 
     @cached_property
     def shelves_of_product(self) -> dict[str, np.ndarray]:
