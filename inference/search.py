@@ -305,6 +305,13 @@ class BeliefSearch:
         w = belief[m.shelf_unit[unseen]] / per_unit[m.shelf_unit[unseen]]
         return np.bincount(m.shelf_access[unseen], weights=w, minlength=m.n_nodes)
 
+    def known_nodes(self, products, observed: np.ndarray) -> np.ndarray:
+        """Access nodes of seen shelves holding any of ``products``."""
+        m = self.market
+        cols = [m.product_index[p] for p in products]
+        seen = m.shelf_product_matrix[:, cols].any(axis=1) & observed
+        return np.unique(m.shelf_access[seen])
+
     def choose_goal(self, state: SearchState, p: np.ndarray) -> int:
         """The node of highest utility (Eq. 4.12) among unvisited nodes and nodes known to hold a target."""
         allowed = ~state.visited | (p > 0)      # a visited node keeps mass only where a target was seen
@@ -338,12 +345,14 @@ class BeliefSearch:
             if not remaining:
                 break
             if stale or goal is None or goal == state.node:
-                p = np.zeros(m.n_nodes)
-                miss = np.ones(m.n_nodes)
-                for t in remaining:
-                    miss *= 1.0 - self.node_probability(t, state.observed)
-                p = 1.0 - miss
-                goal = self.choose_goal(state, p)
+                known = self.known_nodes(remaining, state.observed)
+                if known.size:          # a target already seen: walk straight to it (Sec. 4.3.1)
+                    goal = int(known[np.argmin(m.dist[state.node, known])])
+                else:
+                    miss = np.ones(m.n_nodes)
+                    for t in remaining:
+                        miss *= 1.0 - self.node_probability(t, state.observed)
+                    goal = self.choose_goal(state, 1.0 - miss)
                 stale = False
             nxt = m.paths[state.node][goal][1]
             stale = state.move(m, nxt)
