@@ -650,6 +650,7 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
     from matplotlib.patches import Polygon as MplPolygon
 
     if ax is None:
@@ -658,18 +659,18 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
         vals = np.asarray(unit_values, dtype=float)
         norm = matplotlib.colors.Normalize(0, max(vals.max(), 1e-12))
         cm = matplotlib.colormaps[cmap]
-    for s, poly in enumerate(market.shelf_polygons):
-        if unit_values is not None:
-            colour = cm(norm(vals[market.shelf_unit[s]]))
-        else:
-            colour = TYPE_COLOURS[market.shelf_type[s]]
-        ax.add_patch(MplPolygon(np.asarray(poly.exterior.coords), closed=True, fc=colour, ec="k", lw=0.3))
+    if unit_values is not None:
+        colours = [cm(norm(vals[u])) for u in market.shelf_unit]
+    else:
+        colours = [TYPE_COLOURS[t] for t in market.shelf_type]
+    ax.add_collection(PolyCollection([np.asarray(p.exterior.coords) for p in market.shelf_polygons],
+                                     facecolors=colours, edgecolors="k", linewidths=0.3))
     for o in market.obstacles:
         ax.add_patch(MplPolygon(np.asarray(o), closed=True, fc="#444444", ec="k", lw=0.3))
     if show_graph:
-        for u, v in market.edges:
-            if u < v:
-                ax.plot(*market.node_xy[[u, v]].T, color="#999999", lw=0.5, zorder=1)
+        from matplotlib.collections import LineCollection
+        segs = [market.node_xy[[u, v]] for u, v in market.edges if u < v]
+        ax.add_collection(LineCollection(segs, colors="#999999", linewidths=0.5, zorder=1))
         ax.scatter(*market.node_xy.T, s=5, color="#555555", zorder=2)
     for key, marker in (("entrance", "^"), ("exit", "v"), ("back", "s")):
         ax.scatter(*market.node_xy[market.landmarks[key]], marker=marker, s=50, color="k", zorder=4)

@@ -23,6 +23,7 @@ on a 75/25 split.
 """
 
 import time
+import weakref
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -73,9 +74,17 @@ def shared_products(markets) -> list[str]:
 _local_batch = jax.jit(sm.local_probabilities)
 
 
+def leave_one_out_local_models(markets: list[Market]) -> list[sm.LocalModels]:
+    """For every market, the local models counted on all the other markets."""
+    vocab = sm.vocabulary(markets)
+    arrays = [sm.MarketArrays(m, vocab) for m in markets]
+    return [sm.fit_local_models([a for j, a in enumerate(arrays) if j != k]) for k in range(len(markets))]
+
+
 def training_set(markets: list[Market], observed_fraction=(0.05, 0.5), n_masks: int = 1, seed: int = 0,
-                 products=None) -> TrainingSet:
-    """MaxEnt training examples, leaving each market out in turn (see the module docstring)."""
+                 products=None, local_models=None) -> TrainingSet:
+    """MaxEnt training examples, leaving each market out in turn (see the module docstring); ``local_models``
+    (from :func:`leave_one_out_local_models`) saves recounting them."""
     if len(markets) < 2:
         raise ValueError("data: leave-one-out training needs at least two markets")
     lo_f, hi_f = observed_fraction
@@ -87,8 +96,9 @@ def training_set(markets: list[Market], observed_fraction=(0.05, 0.5), n_masks: 
     products = shared_products(markets) if products is None else list(products)
     u_max = max(m.n_units for m in markets)
     probs, masks, targets, which_m, which_p = [], [], [], [], []
+    local_models = local_models or leave_one_out_local_models(markets)
     for k, held in enumerate(arrays):
-        local = sm.fit_local_models([a for j, a in enumerate(arrays) if j != k])
+        local = local_models[k]
         m = held.market
         for name in products:
             validate_target(m, name)
@@ -215,21 +225,28 @@ class Fusion:
             raise ValueError(f"fusion: method must be 'maxent' or 'pool', got {self.method!r}")
 
 
-def make_belief_fn(fusion: Fusion):
-    """A jitted (relations, observed values, candidates, log odds, attr onehot) -> p(x | z) over units."""
-    if fusion.method == "maxent":
-        w = jnp.asarray(fusion.weights)
+_BELIEF_FNS: dict = {}
+UNIT_PAD = 32
 
-        def belief(rel, observed, cand, log_odds, onehot):
+
+def make_belief_fn(fusion: Fusion):
+    """A jitted (weights, relations, observed values, candidates, log odds, attr onehot) -> p(x | z) over units,
+    shared by every fusion of the same method, kind and models (weights are an argument)."""
+    key = (fusion.method, fusion.kind, fusion.models)
+    if key in _BELIEF_FNS:
+        return _BELIEF_FNS[key]
+    if fusion.method == "maxent":
+        def belief(w, rel, observed, cand, log_odds, onehot):
             probs = sm.local_probabilities(rel, observed, log_odds, onehot)
             return jnp.exp(sm.maxent_log_probs(w, sm.features(probs, fusion.kind), cand))
     else:
         models = fusion.models
 
-        def belief(rel, observed, cand, log_odds, onehot):
+        def belief(w, rel, observed, cand, log_odds, onehot):
             probs = sm.local_probabilities(rel, observed, log_odds, onehot)
             return sm.pool_belief(probs, cand, fusion.kind, models)
-    return jax.jit(belief)
+    _BELIEF_FNS[key] = jax.jit(belief)
+    return _BELIEF_FNS[key]
 
 
 @dataclass
@@ -277,18 +294,28 @@ class BeliefSearch:
             raise ValueError(f"alpha: must lie in [0, 1], got {alpha!r}")
         self.market, self.local, self.fusion, self.alpha = market, local, fusion, alpha
         self.arrays = sm.MarketArrays(market, local.vocab)
-        self._rel = jnp.asarray(self.arrays.relations.astype(float))
+        # units padded to a multiple of UNIT_PAD (never candidates) so that markets share compiled code
+        n_u = market.n_units
+        self._pad = -n_u % UNIT_PAD
+        rel = np.zeros((len(sm.RELATIONS), n_u + self._pad, n_u + self._pad))
+        rel[:, :n_u, :n_u] = self.arrays.relations
+        self._rel = jnp.asarray(rel)
         self._onehot = jnp.asarray(local.vocab.attr_onehot)
+        self._weights = jnp.asarray(fusion.weights if fusion.weights is not None else (0.0,))
         self._belief = make_belief_fn(fusion)
         self.n_updates = 0
 
+    def _belief_inputs(self, product: str, observed: np.ndarray):
+        obs_values = np.pad(self.arrays.observed_values(observed).astype(float), ((0, self._pad), (0, 0)))
+        cand = np.pad(self.arrays.candidates(observed), (0, self._pad))
+        return (self._weights, self._rel, jnp.asarray(obs_values), jnp.asarray(cand),
+                jnp.asarray(self.local.log_odds_of(product)), self._onehot)
+
     def unit_belief(self, product: str, observed: np.ndarray) -> np.ndarray:
         """p(x | z) over the market's units for ``product`` given the seen shelves ``observed``."""
-        obs_values = jnp.asarray(self.arrays.observed_values(observed).astype(float))
-        cand = jnp.asarray(self.arrays.candidates(observed))
         self.n_updates += 1
-        return np.asarray(self._belief(self._rel, obs_values, cand, jnp.asarray(self.local.log_odds_of(product)),
-                                       self._onehot))
+        out = np.asarray(self._belief(*self._belief_inputs(product, observed)))
+        return out[:self.market.n_units]
 
     def node_probability(self, product: str, observed: np.ndarray) -> np.ndarray:
         """Detection probability per node: a seen product's access nodes, else the unit belief spread over the
@@ -368,37 +395,46 @@ def optimal_length(market: Market, start: int, product: str) -> float:
     return float(market.dist[start, market.target_nodes(product)].min())
 
 
-def _nearest_with_unvisited_edge(market: Market, node: int, used: set) -> int | None:
+def _visited(edge, used) -> bool:
+    """An edge counts as visited once the aisle has been walked in either direction."""
+    return edge in used or (edge[1], edge[0]) in used
+
+
+def _nearest_with_unvisited_edge(market: Market, node: int, used) -> int | None:
     g = market.graph
     order = np.argsort(market.dist[node], kind="stable")
     for v in order:
-        if any((int(v), w) not in used for w in g.successors(int(v))):
+        if any(not _visited((int(v), int(w)), used) for w in g.successors(int(v))):
             return int(v)
     return None
 
 
-def exploration_search(market: Market, start: int, product: str, rng, max_steps: int | None = None):
+def exploration_search(market: Market, start: int, product, rng, max_steps: int | None = None):
     """The exploration baseline (Sec. 4.3): a random unvisited edge at each node, else the shortest path to the
-    nearest node with an unvisited outgoing edge. Returns (path, length)."""
-    goal_nodes = set(market.target_nodes(product).tolist())
-    return _edge_walk(market, start, goal_nodes, lambda u, out, used: [], rng, max_steps)
+    nearest node with an unvisited outgoing edge (an edge is visited once walked in either direction). ``product`` may be a list (search for all, any order).
+    Returns (path, length)."""
+    products = [product] if isinstance(product, str) else list(product)
+    goals = [set(market.target_nodes(p).tolist()) for p in products]
+    return _edge_walk(market, start, goals, lambda u, out, used: [], rng, max_steps)
 
 
-def _edge_walk(market, start, goal_nodes, promising, rng, max_steps=None, max_edge_visits=None):
-    """Shared loop of the edge-choosing strategies: ``promising(u, out_edges, used)`` lists preferred edges;
-    else a random unvisited edge; else walk to the nearest node with an unvisited edge."""
+def _edge_walk(market, start, goals, promising, rng, max_steps=None, max_edge_visits=None):
+    """Shared loop of the edge-choosing strategies until every goal set in ``goals`` has been reached:
+    ``promising(u, out_edges, used)`` lists preferred edges; else a random unvisited edge; else walk to the
+    nearest node with an unvisited edge."""
     g = market.graph
     node, path, length = start, [start], 0.0
     used: dict = {}
-    max_steps = max_steps or 100 * market.n_nodes
+    max_steps = max_steps or 100 * market.n_nodes * len(goals)
     steps = 0
-    while node not in goal_nodes:
+    remaining = [s for s in goals if start not in s]
+    while remaining:
         out = [(node, int(w)) for w in g.successors(node)]
         cand = promising(node, out, used)
         if max_edge_visits is not None:
             cand = [e for e in cand if used.get(e, 0) < max_edge_visits]
         if not cand:
-            cand = [e for e in out if e not in used]
+            cand = [e for e in out if not _visited(e, used)]
         if cand:
             route = [cand[int(rng.integers(len(cand)))][1]]
         else:
@@ -411,7 +447,8 @@ def _edge_walk(market, start, goal_nodes, promising, rng, max_steps=None, max_ed
             length += float(market.dist[node, v])
             node = v
             path.append(v)
-            if node in goal_nodes:
+            if any(node in s for s in remaining):
+                remaining = [s for s in remaining if node not in s]
                 break
         steps += 1
         if steps > max_steps:
@@ -421,6 +458,17 @@ def _edge_walk(market, start, goal_nodes, promising, rng, max_steps=None, max_ed
 
 # ===================================================================== reactive decision-tree strategy (Sec. 4.1)
 SUBSETS = ("a", "a-b", "a-c", "a-d")
+
+
+_ATTRS_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def edge_attributes(market: Market, fine: tuple) -> "EdgeAttributes":
+    """The (cached) :class:`EdgeAttributes` of ``market`` over the product vocabulary ``fine``."""
+    per_market = _ATTRS_CACHE.setdefault(market, {})
+    if fine not in per_market:
+        per_market[fine] = EdgeAttributes(market, fine)
+    return per_market[fine]
 
 
 @dataclass(eq=False)
@@ -580,7 +628,7 @@ def tree_examples(attrs: EdgeAttributes, stats: ProductStats, product: str, tole
             for v in m.graph.successors(u):
                 k = attrs.edge_index[(u, int(v))]
                 row = base[k].copy()
-                row[0] = (u, int(v)) in used
+                row[0] = _visited((u, int(v)), used)
                 rows.append(row)
                 labels.append(m.dist[u, v] + d_goal[v] <= d_goal[u] + tolerance)
             used.add((u, nxt))
@@ -667,23 +715,39 @@ class TreePolicy:
     trees: dict
 
 
-def fit_tree_policy(training: list[Market], products, subset: str = "a-d", pruned: bool = False,
-                    seed: int = 0, fine: tuple | None = None, max_depth: int = 4,
-                    prune_fraction: float = 0.25) -> tuple[TreePolicy, ProductStats, tuple]:
-    """Learn the decision trees of Sec. 4.1.2 on the training markets. ``pruned``: max-depth pruning at
-    ``max_depth`` and reduced-error pruning on a ``prune_fraction`` hold-out split (the "a-d, pruned" variant)."""
+@dataclass(frozen=True)
+class TreeData:
+    """Training examples of the reactive strategy: per target product all-column attribute rows and labels."""
+
+    examples: dict
+    stats: ProductStats
+    fine: tuple
+
+
+def tree_training_data(training: list[Market], products, fine: tuple | None = None) -> TreeData:
+    """Edge examples (Sec. 4.1.2.2) for every target product from the training markets."""
     fine = fine or tuple(sorted({p for m in training for p in m.product_names}))
     stats = product_stats(training)
-    attrs = [EdgeAttributes(m, fine) for m in training]
-    columns = attrs[0].subset_columns(subset)
-    rng = np.random.default_rng(seed)
-    trees = {}
+    attrs = [edge_attributes(m, fine) for m in training]
+    examples = {}
     for product in products:
         parts = [tree_examples(a, stats, product) for a in attrs if product in a.market.product_index]
         if not parts:
             raise ValueError(f"target: product {product!r} is in no training market")
-        X = np.concatenate([p[0] for p in parts])[:, columns]
-        y = np.concatenate([p[1] for p in parts])
+        examples[product] = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+    return TreeData(examples, stats, fine)
+
+
+def fit_tree_policy(data: TreeData, subset: str = "a-d", pruned: bool = False, seed: int = 0,
+                    max_depth: int = 4, prune_fraction: float = 0.25) -> TreePolicy:
+    """One ID3 tree per product (scikit-learn, entropy criterion) on the columns of ``subset``. ``pruned``:
+    max-depth pruning at ``max_depth`` and reduced-error pruning on a ``prune_fraction`` split (the
+    "a-d, pruned" variant of Sec. 4.1.3); else grown to purity."""
+    columns = EdgeAttributes(None, data.fine).subset_columns(subset)
+    rng = np.random.default_rng(seed)
+    trees = {}
+    for product, (X_all, y) in data.examples.items():
+        X = X_all[:, columns].astype(np.float32)
         if pruned:
             perm = rng.permutation(len(y))
             n_prune = int(round(prune_fraction * len(y)))
@@ -694,7 +758,7 @@ def fit_tree_policy(training: list[Market], products, subset: str = "a-d", prune
         else:
             clf = DecisionTreeClassifier(criterion="entropy", random_state=seed).fit(X, y)
             trees[product] = as_pruned_tree(clf)
-    return TreePolicy(subset, columns, trees), stats, fine
+    return TreePolicy(subset, columns, trees)
 
 
 class TreeSearch:
@@ -702,10 +766,9 @@ class TreeSearch:
     random unvisited edge; else the nearest node with an unvisited edge. An edge already taken
     ``max_edge_visits`` times is no longer counted as promising (guards against cycles of promising edges)."""
 
-    def __init__(self, market: Market, policy: TreePolicy, stats: ProductStats, fine: tuple,
-                 max_edge_visits: int = 2):
-        self.market, self.policy, self.stats = market, policy, stats
-        self.attrs = EdgeAttributes(market, fine)
+    def __init__(self, market: Market, policy: TreePolicy, data: TreeData, max_edge_visits: int = 2):
+        self.market, self.policy, self.stats = market, policy, data.stats
+        self.attrs = edge_attributes(market, data.fine)
         self.max_edge_visits = max_edge_visits
         self._cache: dict = {}
 
@@ -726,9 +789,9 @@ class TreeSearch:
         def promising(u, out, used):
             ks = [self.attrs.edge_index[e] for e in out]
             x = base[ks].copy()
-            x[:, 0] = [e in used for e in out]
+            x[:, 0] = [_visited(e, used) for e in out]
             keep = tree.predict(x[:, cols].astype(float)) == 1
             return [e for e, k in zip(out, keep) if k]
 
-        return _edge_walk(self.market, start, goal_nodes, promising, rng, max_steps, self.max_edge_visits)
+        return _edge_walk(self.market, start, [goal_nodes], promising, rng, max_steps, self.max_edge_visits)
 

@@ -24,6 +24,7 @@ and its gradient, the difference of empirical and model feature expectations (Eq
 local models are :func:`pool_belief`.
 """
 
+import weakref
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -94,8 +95,20 @@ def vocabulary(markets) -> Vocabulary:
 
 
 # ===================================================================== spatial relations between units
+_RELATIONS_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _unit_min(d: np.ndarray, shelves) -> np.ndarray:
+    """(n_units, n_units) minimum of a shelf-by-shelf matrix over the shelves of each pair of units."""
+    per_col = np.stack([d[:, sh].min(axis=1) for sh in shelves], axis=1)          # (S, U)
+    return np.stack([per_col[sh].min(axis=0) for sh in shelves])                  # (U, U)
+
+
 def unit_relations(market: Market) -> np.ndarray:
-    """(5, n_units, n_units) bool: the reflexive relations of Fig. 4.8 in the order of ``RELATIONS``."""
+    """(5, n_units, n_units) bool: the reflexive relations of Fig. 4.8 in the order of ``RELATIONS``
+    (cached per market)."""
+    if market in _RELATIONS_CACHE:
+        return _RELATIONS_CACHE[market]
     n_u = market.n_units
     shelves = market.unit_shelves
     same = np.eye(n_u, dtype=bool)
@@ -105,10 +118,12 @@ def unit_relations(market: Market) -> np.ndarray:
     shared = np.array([[bool(a & b) for b in access] for a in access])
     d_shelf = np.linalg.norm(market.shelf_xy[:, None] - market.shelf_xy[None], axis=2)
     d_path = market.dist[market.shelf_access][:, market.shelf_access]
-    eucl = np.array([[d_shelf[np.ix_(a, b)].min() < RELATION_DISTANCE for b in shelves] for a in shelves])
-    path = np.array([[d_path[np.ix_(a, b)].min() < RELATION_DISTANCE for b in shelves] for a in shelves])
+    eucl = _unit_min(d_shelf, shelves) < RELATION_DISTANCE
+    path = _unit_min(d_path, shelves) < RELATION_DISTANCE
     rel = np.stack([same, adjacent, shared, eucl, path])
     rel |= same[None]
+    rel.setflags(write=False)
+    _RELATIONS_CACHE[market] = rel
     return rel
 
 

@@ -141,8 +141,14 @@ def test_edge_attributes_follow_table_4_1(markets):
 
 
 def test_tree_search_learns_and_terminates(markets):
-    policy, stats, fine = si.fit_tree_policy(markets[:3], ["yogurt", "beer"], subset="a-d", pruned=True)
-    search = si.TreeSearch(markets[3], policy, stats, fine)
+    data = si.tree_training_data(markets[:3], ["yogurt", "beer"])
+    X, y = data.examples["yogurt"]
+    assert X.shape[0] == y.shape[0] > 100 and 0 < y.mean() < 0.7
+    assert not y[X[:, 0]].any()                    # a visited edge never starts an optimal path
+    policy = si.fit_tree_policy(data, subset="a-d", pruned=True)
+    full = si.fit_tree_policy(data, subset="a-d")
+    assert policy.trees["yogurt"].n_leaves <= min(16, full.trees["yogurt"].n_leaves)
+    search = si.TreeSearch(markets[3], policy, data)
     rng = np.random.default_rng(1)
     for product in ("yogurt", "beer"):
         path, length = search.search(markets[3].landmarks["entrance"], product, rng)
