@@ -418,7 +418,7 @@ def exploration_search(market: Market, start: int, product, rng, max_steps: int 
     return _edge_walk(market, start, goals, lambda u, out, used: [], rng, max_steps)
 
 
-def _edge_walk(market, start, goals, promising, rng, max_steps=None, max_edge_visits=None):
+def _edge_walk(market, start, goals, promising, rng, max_steps=None, skip_visited=False):
     """Shared loop of the edge-choosing strategies until every goal set in ``goals`` has been reached:
     ``promising(u, out_edges, used)`` lists preferred edges; else a random unvisited edge; else walk to the
     nearest node with an unvisited edge."""
@@ -431,8 +431,8 @@ def _edge_walk(market, start, goals, promising, rng, max_steps=None, max_edge_vi
     while remaining:
         out = [(node, int(w)) for w in g.successors(node)]
         cand = promising(node, out, used)
-        if max_edge_visits is not None:
-            cand = [e for e in cand if used.get(e, 0) < max_edge_visits]
+        if skip_visited:
+            cand = [e for e in cand if not _visited(e, used)]
         if not cand:
             cand = [e for e in out if not _visited(e, used)]
         if cand:
@@ -763,13 +763,15 @@ def fit_tree_policy(data: TreeData, subset: str = "a-d", pruned: bool = False, s
 
 class TreeSearch:
     """The reactive strategy in a test market: promising edges by the product's tree, random among them; else a
-    random unvisited edge; else the nearest node with an unvisited edge. An edge already taken
-    ``max_edge_visits`` times is no longer counted as promising (guards against cycles of promising edges)."""
+    random unvisited edge; else the nearest node with an unvisited edge. With ``skip_visited`` (default) a
+    visited edge is never promising: the root split "edge visited -> not promising" of the thesis' learned trees
+    (Fig. 4.4), which our training paths (never revisiting an edge) rarely teach, is enforced; without it the
+    robot can cycle between promising edges."""
 
-    def __init__(self, market: Market, policy: TreePolicy, data: TreeData, max_edge_visits: int = 2):
+    def __init__(self, market: Market, policy: TreePolicy, data: TreeData, skip_visited: bool = True):
         self.market, self.policy, self.stats = market, policy, data.stats
         self.attrs = edge_attributes(market, data.fine)
-        self.max_edge_visits = max_edge_visits
+        self.skip_visited = skip_visited
         self._cache: dict = {}
 
     def _matrix(self, product):
@@ -793,5 +795,5 @@ class TreeSearch:
             keep = tree.predict(x[:, cols].astype(float)) == 1
             return [e for e, k in zip(out, keep) if k]
 
-        return _edge_walk(self.market, start, [goal_nodes], promising, rng, max_steps, self.max_edge_visits)
+        return _edge_walk(self.market, start, [goal_nodes], promising, rng, max_steps, self.skip_visited)
 
