@@ -38,7 +38,7 @@ from pathlib import Path
 import networkx as nx
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import LineString, Point, Polygon
 
 FORMAT = "spatialzoo.search.market/1"
 SHELF_WIDTH = 1.0
@@ -204,7 +204,7 @@ class Market:
 
     def line_of_sight(self, a, b, target_shelf: int | None = None) -> bool:
         """True when the segment a-b crosses no shelf (other than ``target_shelf``) and no obstacle."""
-        tree, n_shelves = self._blockers
+        tree, _ = self._blockers
         hits = tree.query(LineString([tuple(a), tuple(b)]), predicate="intersects")
         return all(h == target_shelf for h in hits)
 
@@ -533,7 +533,7 @@ def _layout(rng) -> dict:
         elif key == ("R",):
             s["zone"] = "cooling" if (cooling_on == "right" and frac > 0.3) else "normal"
         else:
-            _, k, bi, face = key
+            _, k, bi, _ = key
             if k == 0:
                 s["zone"] = "grocery"
             elif freezer_in_gondolas and bi == len(blocks) - 1 and k in (n_gond // 2, n_gond // 2 - 1):
@@ -643,8 +643,9 @@ TYPE_COLOURS = {"normal": "#b0b0b0", "cooling": "#5fa8e8", "freezer": "#2b4fb8",
 
 
 def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=None, title=None,
-                cmap="Reds", show_graph=True):
-    """A Fig. 4.6-style map: shelves coloured by type (or by ``unit_values`` per shelf wall unit), the graph,
+                cmap="Reds", show_graph=True, vmax=None):
+    """A Fig. 4.6-style map: shelves coloured by type (or by ``unit_values`` per shelf wall unit, scaled to
+    ``vmax``, default their maximum), the graph,
     the landmarks, an optional robot ``path`` (node ids) and ``highlight`` nodes (e.g. target access nodes)."""
     import matplotlib
 
@@ -657,7 +658,7 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
         _, ax = plt.subplots(figsize=(0.22 * market.size[0] + 1, 0.22 * market.size[1] + 0.6))
     if unit_values is not None:
         vals = np.asarray(unit_values, dtype=float)
-        norm = matplotlib.colors.Normalize(0, max(vals.max(), 1e-12))
+        norm = matplotlib.colors.Normalize(0, vmax if vmax is not None else max(vals.max(), 1e-12))
         cm = matplotlib.colormaps[cmap]
     if unit_values is not None:
         colours = [cm(norm(vals[u])) for u in market.shelf_unit]

@@ -34,7 +34,6 @@ import optax
 from numpyro.infer import MCMC, NUTS
 from numpyro.infer.util import log_density
 from sklearn.tree import DecisionTreeClassifier
-
 from spatialzoo.data.search import CATEGORIES, Market, validate_target
 from spatialzoo.models import search as sm
 

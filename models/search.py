@@ -35,7 +35,6 @@ import numpyro
 import numpyro.distributions as dist
 import shapely
 from numpyro import handlers
-
 from spatialzoo.data.search import CATEGORIES, SHELF_TYPES, Market
 
 ATTRIBUTES = ("fine category", "coarse category", "shelf type", "edible")

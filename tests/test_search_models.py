@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from spatialzoo.data import search as ds
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
@@ -97,7 +96,7 @@ def test_relations_of_toy_market(toy):
 
 
 def test_local_probabilities_match_naive_bayes_loop(toy):
-    train, vocab, local = toy
+    _, vocab, local = toy
     test = toy_market([[["yogurt"], ["beer"]], [["milk"], ["chips"]], [["beer"]]], name="test")
     arrays = sm.MarketArrays(test, vocab)
     observed = np.array([True, True, False, False, True])
@@ -188,5 +187,5 @@ def test_nuts_posterior_centres_on_map():
     draws = np.asarray(mcmc.get_samples()["weights"])
     sd = draws.std(0)
     assert np.all(np.abs(draws.mean(0) - fit.weights) < 0.5 * sd + 0.05)
-    lap, cov = si.laplace_draws(ts, fit, "cont", 1.0, chains=1, draws=4000, seed=0)
+    _, cov = si.laplace_draws(ts, fit, "cont", 1.0, chains=1, draws=4000, seed=0)
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), sd, rtol=0.25)

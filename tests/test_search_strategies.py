@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from sklearn.tree import DecisionTreeClassifier
-
 from spatialzoo.data import search as ds
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm

@@ -17,24 +17,25 @@ the simulated markets in a reduced setting (``--full`` for the thesis' repetitio
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import arviz as az
+import jax
 import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
 
-from spatialzoo.data import search as ds  # noqa: E402
-from spatialzoo.inference import arviz_bridge  # noqa: E402
-from spatialzoo.inference import search as si  # noqa: E402
-from spatialzoo.models import search as sm  # noqa: E402
-from spatialzoo.zoo import RunSettings, ZooModel  # noqa: E402
+from spatialzoo.data import search as ds
+from spatialzoo.inference import arviz_bridge
+from spatialzoo.inference import search as si
+from spatialzoo.models import search as sm
+from spatialzoo.zoo import RunSettings, ZooModel
 
 
 # ===================================================================== config and data
@@ -109,7 +110,6 @@ def fit(sampler: str, markets, cfg: SearchConfig, settings: RunSettings) -> az.I
         draws, _ = si.laplace_draws(ts, mfit, cfg.feature, cfg.prior_scale, settings.chains, settings.draws,
                                     settings.seed)
         seconds = time.perf_counter() - t0 - mfit.compile_seconds
-        import jax
         lp = -np.asarray(jax.vmap(jax.vmap(nlp))(jnp.asarray(draws))) * len(ts)
         stats = {"lp": lp}
         attrs = {"sampling_seconds": float(seconds), "compile_seconds": float(mfit.compile_seconds),
@@ -417,13 +417,18 @@ def plot_example_run(search: si.BeliefSearch, product: str, out, stages=3):
     result, _ = search.search(start, [product])
     cuts = np.unique(np.linspace(0, len(result.path) - 1, stages).astype(int))
     fig, axes = plt.subplots(1, len(cuts), figsize=(4.2 * len(cuts), 3.8))
-    for ax, cut in zip(np.ravel(axes), cuts):
+    beliefs, lengths = [], []
+    for cut in cuts:
         state = si.SearchState.start(m, start)
         for v in result.path[1:cut + 1]:
             state.move(m, v)
-        belief = search.unit_belief(product, state.observed)
+        beliefs.append(search.unit_belief(product, state.observed))
+        lengths.append(state.length)
+    vmax = max(b.max() for b in beliefs)
+    for ax, cut, belief, length in zip(np.ravel(axes), cuts, beliefs, lengths):
         ds.plot_market(m, ax=ax, unit_values=belief, path=result.path[:cut + 1], highlight=m.target_nodes(product),
-                       title=f"{product}: step {cut}, {state.length:.0f} m", show_graph=False)
+                       title=f"{product}: step {cut}, {length:.0f} m (belief per unit)", show_graph=False,
+                       vmax=vmax)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
