@@ -30,6 +30,7 @@ ValueError naming the field. Visibility (Sec. 4.1.1, 4.2.1) is derived on load: 
 lines of sight (long range), products only within ``PRODUCT_RANGE`` = 2 m (short range).
 """
 
+import itertools
 import json
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -50,35 +51,35 @@ SHELF_TYPES = ("normal", "cooling", "freezer", "counter", "grocery")
 # The product catalogue: 20 coarse categories, 181 fine products. Each entry: name, edible, usual shelf type;
 # a trailing "?" marks one of the 40 products that only some markets carry (141 are in every market).
 _CATALOGUE = {
-    "vegetables & fruits": (True, "grocery", "apples bananas oranges lemons grapes tomatoes cucumbers potatoes "
-                            "onions carrots salad mushrooms peppers garlic avocados? herbs?"),
+    "vegetables & fruits": (True, "grocery", ("apples bananas oranges lemons grapes tomatoes cucumbers potatoes "
+                            "onions carrots salad mushrooms peppers garlic avocados? herbs?")),
     "bakery": (True, "counter", "bread rolls pretzels cake croissants baguette toast donuts?"),
     "meat & sausage": (True, "counter", "beef pork chicken sausage ham salami turkey minced-meat? poultry-cuts?"),
     "cheese": (True, "counter", "cheese-counter gouda brie feta mozzarella cream-cheese parmesan? cheese-slices?"),
     "dairy": (True, "cooling", "milk yogurt butter cream curd kefir buttermilk eggs pudding sour-cream soy-milk?"),
     "chilled food": (True, "cooling", "fresh-pasta ready-salad tofu smoked-fish fresh-juice bacon pesto herring?"),
-    "frozen food": (True, "freezer", "pizza ice-cream frozen-vegetables fish-sticks french-fries "
-                    "frozen-spinach frozen-fish frozen-berries? frozen-meals?"),
+    "frozen food": (True, "freezer", ("pizza ice-cream frozen-vegetables fish-sticks french-fries "
+                    "frozen-spinach frozen-fish frozen-berries? frozen-meals?")),
     "breakfast": (True, "normal", "cereals muesli cornflakes jam honey nut-spread rusks oat-flakes? porridge?"),
-    "coffee & tea": (True, "normal", "coffee espresso tea green-tea cocoa herbal-tea instant-coffee? "
-                     "coffee-pads?"),
+    "coffee & tea": (True, "normal", ("coffee espresso tea green-tea cocoa herbal-tea instant-coffee? "
+                     "coffee-pads?")),
     "baking": (True, "normal", "flour sugar baking-powder yeast icing-sugar ground-almonds baking-mix? vanilla-sugar?"),
     "pasta & rice": (True, "normal", "spaghetti penne rice noodles tortellini couscous? lasagne-sheets? quinoa?"),
-    "canned food": (True, "normal", "canned-tomatoes canned-corn beans canned-fish canned-fruit soup "
-                    "canned-peas pickles? olives?"),
-    "instant meals": (True, "normal", "instant-noodles instant-soup ready-meals sauce-mix mashed-potatoes "
-                      "pasta-sauce instant-rice?"),
-    "spices & sauces": (True, "normal", "salt pepper ketchup mustard mayonnaise vinegar oil spices "
-                        "paprika soy-sauce?"),
-    "sweets": (True, "normal", "chocolate candy gummy-bears cookies chewing-gum chocolate-bars pralines? "
-               "wafers? marzipan?"),
+    "canned food": (True, "normal", ("canned-tomatoes canned-corn beans canned-fish canned-fruit soup "
+                    "canned-peas pickles? olives?")),
+    "instant meals": (True, "normal", ("instant-noodles instant-soup ready-meals sauce-mix mashed-potatoes "
+                      "pasta-sauce instant-rice?")),
+    "spices & sauces": (True, "normal", ("salt pepper ketchup mustard mayonnaise vinegar oil spices "
+                        "paprika soy-sauce?")),
+    "sweets": (True, "normal", ("chocolate candy gummy-bears cookies chewing-gum chocolate-bars pralines? "
+               "wafers? marzipan?")),
     "snacks": (True, "normal", "chips pretzel-sticks peanuts crackers salt-sticks popcorn? dried-fruit? nuts-mix?"),
     "beverages": (True, "normal", "water juice soda cola lemonade apple-juice ice-tea? energy-drink? syrup?"),
     "alcohol": (True, "normal", "beer wine sparkling-wine liquor whisky? cider? vodka?"),
-    "hygiene": (False, "normal", "shampoo soap toothpaste deodorant shower-gel toilet-paper tissues "
-                "hand-cream razors? cotton-pads?"),
-    "household": (False, "normal", "detergent dish-soap sponges trash-bags batteries toilet-cleaner "
-                  "pet-food cat-litter light-bulbs? aluminium-foil?"),
+    "hygiene": (False, "normal", ("shampoo soap toothpaste deodorant shower-gel toilet-paper tissues "
+                "hand-cream razors? cotton-pads?")),
+    "household": (False, "normal", ("detergent dish-soap sponges trash-bags batteries toilet-cleaner "
+                  "pet-food cat-litter light-bulbs? aluminium-foil?")),
 }
 CATEGORIES = tuple(_CATALOGUE)
 PRODUCTS = tuple((name.rstrip("?"), cat, edible, stype, not name.endswith("?"))
@@ -366,7 +367,7 @@ def market_from_json(raw: dict) -> Market:
         raise ValueError(f"shelves: unit ids must be 0..{units_arr.max()} without gaps; missing {missing[:5]}")
     unused = seen - {p for ps in prods for p in ps}
     if unused:
-        raise ValueError(f"products: {len(unused)} products sit in no shelf, e.g. {sorted(unused)[0]!r}")
+        raise ValueError(f"products: {len(unused)} products sit in no shelf, e.g. {min(unused)!r}")
     obstacles = [[(float(x), float(y)) for x, y in o] for o in raw.get("obstacles", [])]
     return Market(name=name, size=tuple(float(v) for v in raw.get("size", node_xy.max(0) + 1)), products=products,
                   node_xy=node_xy, node_flags=node_flags, edges=edges, landmarks=dict(landmarks),
@@ -473,11 +474,11 @@ def _layout(rng) -> dict:
             col.append(add_node(x, rows[bi + 1], main=True, wall=last or wall_col))
         column_nodes.append(col)
     for col in column_nodes:
-        for a, b in zip(col, col[1:]):
+        for a, b in itertools.pairwise(col):
             edges |= {(a, b), (b, a)}
     for r in range(len(rows)):
         row = [next(v for v in col if abs(nodes[v]["y"] - rows[r]) < 1e-9) for col in column_nodes]
-        for a, b in zip(row, row[1:]):
+        for a, b in itertools.pairwise(row):
             edges |= {(a, b), (b, a)}
     front_row = [col[0] for col in column_nodes]
     back_row = [col[-1] for col in column_nodes]

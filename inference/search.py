@@ -22,6 +22,7 @@ from near-optimal paths from every start node of the training markets (Sec. 4.1.
 on a 75/25 split.
 """
 
+import itertools
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ import optax
 from numpyro.infer import MCMC, NUTS
 from numpyro.infer.util import log_density
 from sklearn.tree import DecisionTreeClassifier
+
 from spatialzoo.data.search import CATEGORIES, Market, validate_target
 from spatialzoo.models import search as sm
 
@@ -623,7 +625,7 @@ def tree_examples(attrs: EdgeAttributes, stats: ProductStats, product: str, tole
         target = int(goals[np.argmin(m.dist[s, goals])])
         path = m.paths[s][target]
         used = set()
-        for u, nxt in zip(path, path[1:]):
+        for u, nxt in itertools.pairwise(path):
             for v in m.graph.successors(u):
                 k = attrs.edge_index[(u, int(v))]
                 row = base[k].copy()
@@ -749,7 +751,7 @@ def fit_tree_policy(data: TreeData, subset: str = "a-d", pruned: bool = False, s
         X = X_all[:, columns].astype(np.float32)
         if pruned:
             perm = rng.permutation(len(y))
-            n_prune = int(round(prune_fraction * len(y)))
+            n_prune = round(prune_fraction * len(y))
             grow, hold = perm[n_prune:], perm[:n_prune]
             clf = DecisionTreeClassifier(criterion="entropy", max_depth=max_depth, random_state=seed)
             clf.fit(X[grow], y[grow])

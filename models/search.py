@@ -35,6 +35,7 @@ import numpyro
 import numpyro.distributions as dist
 import shapely
 from numpyro import handlers
+
 from spatialzoo.data.search import CATEGORIES, SHELF_TYPES, Market
 
 ATTRIBUTES = ("fine category", "coarse category", "shelf type", "edible")
@@ -314,9 +315,9 @@ def maxent_model(feats, mask, example, location=None, weight=None, prior_scale=1
         w = numpyro.sample("weights", dist.Normal(0.0, prior_scale).expand([m]).to_event(1))
     logits = jnp.where(mask, feats @ w, _MASKED)      # finite: numpyro validates logits
     n_obs = example.shape[0]
-    with numpyro.plate("observations", n_obs):
-        with handlers.scale(scale=jnp.ones(n_obs) if weight is None else weight):
-            numpyro.sample("location", dist.Categorical(logits=logits[example]), obs=location)
+    share = jnp.ones(n_obs) if weight is None else weight
+    with numpyro.plate("observations", n_obs), handlers.scale(scale=share):
+        numpyro.sample("location", dist.Categorical(logits=logits[example]), obs=location)
 
 
 def pool_belief(probs, mask, kind: str, models=None):

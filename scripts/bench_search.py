@@ -13,10 +13,10 @@ import time
 
 import jax
 import numpy as np
+
 from spatialzoo.data import search as ds
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
-
 from spatialzoo.zoo import search as zs
 
 

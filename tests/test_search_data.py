@@ -6,6 +6,7 @@ import json
 import networkx as nx
 import numpy as np
 import pytest
+
 from spatialzoo.data import search as ds
 
 

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
 from spatialzoo.data import search as ds
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
@@ -72,7 +73,7 @@ def test_counts_match_brute_force_on_all_relations(toy):
     train, vocab, local = toy
     arrays = sm.MarketArrays(train, vocab)
     rel = arrays.relations
-    units = [set(p for s in sh for p in train.shelf_products[s]) for sh in train.unit_shelves]
+    units = [{p for s in sh for p in train.shelf_products[s]} for sh in train.unit_shelves]
     values = {p.name: [(0, p.name), (1, p.category), (2, p.shelf_type), (3, p.edible)] for p in train.products}
     for q_name, j in itertools.product(train.product_names, range(5)):
         q = local.product_index[q_name]

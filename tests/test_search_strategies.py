@@ -1,8 +1,11 @@
 """Search strategies of Chapter 4: utility (Eq. 4.12), termination, baselines, decision trees and REP."""
 
+import itertools
+
 import numpy as np
 import pytest
 from sklearn.tree import DecisionTreeClassifier
+
 from spatialzoo.data import search as ds
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
@@ -21,9 +24,9 @@ def setup(markets):
 
 
 def _check_walk(market, path, length, targets):
-    for u, v in zip(path, path[1:]):
+    for u, v in itertools.pairwise(path):
         assert market.graph.has_edge(u, v)
-    assert length == pytest.approx(sum(market.dist[u, v] for u, v in zip(path, path[1:])))
+    assert length == pytest.approx(sum(market.dist[u, v] for u, v in itertools.pairwise(path)))
     assert any(path[-1] in market.target_nodes(t) for t in targets)
 
 

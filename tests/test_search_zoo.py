@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from spatialzoo.data import search as ds
 
 from spatialzoo import cli
+from spatialzoo.data import search as ds
 from spatialzoo.zoo import RunSettings, available
 from spatialzoo.zoo import search as zs
 

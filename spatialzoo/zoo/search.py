@@ -157,19 +157,19 @@ def plot(idatas, markets, cfg, out_dir) -> list[Path]:
 
 def describe(idatas, markets, cfg) -> str:
     ts = _training(markets, cfg)
-    lines = [f"MaxEnt fusion of the 20 local models ({cfg.feature} features) trained on {len(ts)} leave-one-out "
-             f"examples from {len(markets)} markets; Normal(0, {cfg.prior_scale}) prior on the weights.", ""]
+    lines = [(f"MaxEnt fusion of the 20 local models ({cfg.feature} features) trained on {len(ts)} leave-one-out "
+             f"examples from {len(markets)} markets; Normal(0, {cfg.prior_scale}) prior on the weights."), ""]
     if "map" in idatas:
         w = idatas["map"].posterior["weights"].values.reshape(-1, ts.features(cfg.feature).shape[-1]).mean(0)
         emp, mod = sm.feature_expectations(jnp.asarray(w), jnp.asarray(ts.features(cfg.feature)),
                                            jnp.asarray(ts.mask), jnp.asarray(ts.target))
-        lines += [f"Largest gap between empirical and model feature expectations at the Laplace mean "
-                  f"(Eq. 2.52, shrunk by the prior): {float(jnp.max(jnp.abs(emp - mod))):.3g}.", ""]
+        lines += [(f"Largest gap between empirical and model feature expectations at the Laplace mean "
+                  f"(Eq. 2.52, shrunk by the prior): {float(jnp.max(jnp.abs(emp - mod))):.3g}."), ""]
     if len(idatas) == 2:
         a, b = (idatas[k].posterior["weights"].values.reshape(-1, len(feature_names(cfg.feature)))
                 for k in idatas)
-        lines += [f"Largest difference of posterior means between the samplers: "
-                  f"{np.max(np.abs(a.mean(0) - b.mean(0))):.3g} (posterior sd up to {b.std(0).max():.3g}).", ""]
+        lines += [(f"Largest difference of posterior means between the samplers: "
+                  f"{np.max(np.abs(a.mean(0) - b.mean(0))):.3g} (posterior sd up to {b.std(0).max():.3g})."), ""]
     return "\n".join(lines)
 
 
@@ -388,8 +388,8 @@ class Evaluation:
                     prods = rng.choice(self.shared, size=k, replace=False).tolist()
                     per["maxent (log.)"].append(bs.search(start, prods)[0].length / k)
                     per["exploration"].append(si.exploration_search(m, start, prods, rng)[1] / k)
-            for name in res:
-                res[name].append(np.mean(per[name]))
+            for name, values in per.items():
+                res[name].append(np.mean(values))
         fig, ax = plt.subplots(figsize=(5, 3.5))
         for name, vals in res.items():
             ax.plot(self.s.multi_k, vals, "o-", label=name)
@@ -489,10 +489,10 @@ def evaluate(markets, out, settings: EvalSettings, progress: bool = True, nuts: 
     t_all = time.perf_counter() - t_all
     test = markets[ev.test].name
     md = ["# Chapter 4 evaluation (simulated markets)", "",
-          f"Markets {', '.join(m.name for m in markets)}; test market for Tables 4.2-4.3: {test} (trees and local "
-          f"models learned on the others). Settings: {dataclasses.asdict(settings)}.", "",
-          f"MaxEnt training (training set + three RPROP fits): {ev.train_seconds:.1f} s; Table 4.4 searches: "
-          f"{ev.t44_seconds:.1f} s; whole evaluation: {t_all:.1f} s. {nuts_note}", "",
+          (f"Markets {', '.join(m.name for m in markets)}; test market for Tables 4.2-4.3: {test} (trees and local "
+          f"models learned on the others). Settings: {dataclasses.asdict(settings)}."), "",
+          (f"MaxEnt training (training set + three RPROP fits): {ev.train_seconds:.1f} s; Table 4.4 searches: "
+          f"{ev.t44_seconds:.1f} s; whole evaluation: {t_all:.1f} s. {nuts_note}"), "",
           "`thesis_ratio` is the thesis' number for the same row (real markets; not expected to match).", "",
           "## Table 4.2: 15 products in a fixed order from the entrance", "",
           markdown_table(tables["table_4_2"]), "",
