@@ -1,0 +1,84 @@
+"""Small hand-made scene problems shared by the scene sampler tests."""
+
+import itertools
+import math
+
+import numpy as np
+
+from spatialzoo.data.scene import Scene, SceneData
+from spatialzoo.models import scene as M
+
+
+def association_problem():
+    """Scene 0 (held fixed): two instances of type 0 with parts 0 (label a) and 1 (label b). Scene 1: one
+    instance of type 0 at a fixed pose and three objects whose associations are enumerated."""
+    s0 = Scene("train", 1.0, 1.0, np.array([[-0.25, 0.0], [-0.15, 0.0], [0.25, 0.0], [0.36, 0.01]]),
+               np.array([0, 1, 0, 1]))
+    s1 = Scene("test", 1.0, 1.0, np.array([[0.02, 0.0], [0.1, 0.03], [0.04, 0.1]]), np.array([0, 1, 0]))
+    data = SceneData(("a", "b"), (s0, s1))
+    structure = [[{"pose": (-0.25, 0.0, 0.0), "type": 0, "parts": {0: 0, 1: 1}},
+                  {"pose": (0.25, 0.0, 0.0), "type": 0, "parts": {0: 2, 1: 3}}],
+                 [{"pose": (0.0, 0.0, 0.0), "type": 0, "parts": {}}]]
+    cfg = M.SceneConfig(alpha_eps=3.0, alpha_p=1.0, c_p=1.0, nw_t0=0.004, nw_kappa0=0.5)
+    return data, structure, cfg
+
+
+def enumerate_associations(data, structure, cfg):
+    """Every association of scene 1's three objects to {noise, part 0, part 1, a new part} with the exact
+    posterior probability from the reference joint; keys are tuples of roles per object."""
+    keys, logp = [], []
+    for roles in itertools.product(("noise", 0, 1, "new"), repeat=3):
+        if roles.count(0) > 1 or roles.count(1) > 1:
+            continue
+        parts = {}
+        for i, r in enumerate(roles):
+            if r != "noise":
+                parts[r if r != "new" else f"new{i}"] = i
+        st = [structure[0], [{**structure[1][0], "parts": parts}]]
+        keys.append(roles)
+        logp.append(M.log_joint(st, data, cfg))
+    logp = np.array(logp)
+    p = np.exp(logp - logp.max())
+    return dict(zip(keys, p / p.sum()))
+
+
+def roles_of(state, s=1, j=0):
+    inst = state.scenes[s].instances[j]
+    ts = state.types[inst.type]
+    roles = ["noise"] * 3
+    for k, i in inst.parts:
+        roles[i] = "new" if ts.parts[k].n == 1 else k
+    return tuple(roles)
+
+
+def empty_scene_exact(area, cfg, n_max=9):
+    """Exact p(n_m, n_types) for a scene without objects: Pois(n | alpha_c A) x sum over set partitions of
+    CRP(partition) x prod_types exp(-alpha_p sum_i c / (i - 1 + c)), normalised (the IBP's no-part chance)."""
+    from spatialzoo.models import processes
+
+    def partitions(items):
+        if not items:
+            yield []
+            return
+        first, rest = items[0], items[1:]
+        for part in partitions(rest):
+            for b in range(len(part)):
+                yield part[:b] + [[first] + part[b]] + part[b + 1:]
+            yield [[first]] + part
+
+    table = {}
+    lam = cfg.alpha_c * area
+    for n in range(n_max + 1):
+        logpois = n * math.log(lam) - lam - math.lgamma(n + 1)
+        for part in partitions(list(range(n))):
+            assignment = np.zeros(n, dtype=int)
+            for b, block in enumerate(part):
+                assignment[block] = b
+            lp = logpois + (processes.crp_log_prob(assignment, cfg.alpha_t) if n else 0.0)
+            for block in part:
+                i = np.arange(len(block))
+                lp -= cfg.alpha_p * np.sum(cfg.c_p / (i + cfg.c_p))
+            key = (n, len(part))
+            table[key] = table.get(key, 0.0) + math.exp(lp)
+    z = sum(table.values())
+    return {k: v / z for k, v in table.items()}

@@ -1,0 +1,215 @@
+"""Per-move checks of the exact scene sampler: bookkeeping, exact enumeration, birth density, birth / death."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from test_scene_helpers import association_problem, empty_scene_exact, enumerate_associations, roles_of
+
+from spatialzoo.data import scene as sd
+from spatialzoo.data.scene import Scene, SceneData
+from spatialzoo.inference import scene as I
+from spatialzoo.models import scene as M
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A few default scenes after some sweeps: several types with several parts (matching mode available)."""
+    full = sd.load(None)
+    data = SceneData(full.labels, full.scenes[:4])
+    cfg = M.SceneConfig()
+    problem = I.make_problem(data, cfg)
+    rng = np.random.default_rng(0)
+    state = I.empty_state(problem)
+    counts = {}
+    for _ in range(15):
+        state = I.sweep(rng, problem, state, counts)
+    return problem, state, counts
+
+
+def _freed(problem, state):
+    """The state with each scene's largest instance removed, so that its objects are noise again."""
+    edit = I._Edit(problem, state)
+    for s, sc in enumerate(state.scenes):
+        if sc.instances:
+            edit.detach(s, max(range(len(sc.instances)), key=lambda j: len(sc.instances[j].parts)))
+    return edit.finish()
+
+
+def test_incremental_joint_equals_the_reference_joint(trained):
+    problem, state, _ = trained
+    assert state.types, "the sweeps should have created instances"
+    assert state.log_joint == pytest.approx(M.log_joint(I.structure_of(state), problem.data, problem.config),
+                                            abs=1e-8)
+    rebuilt = I.state_from_structure(problem, I.structure_of(state))
+    assert rebuilt.log_joint == pytest.approx(state.log_joint, abs=1e-8)
+
+
+def test_gibbs_association_is_always_accepted(trained):
+    """The 5.20 weights are exact full conditionals, so the shared MH step must accept every proposal."""
+    _, _, counts = trained
+    proposed, accepted = counts["assoc_existing"]
+    assert proposed > 50 and accepted == proposed
+
+
+def test_association_moves_match_exact_enumeration():
+    """One instance with a fixed pose and three objects: the association moves (5.20, 5.21) alone must visit
+    the 44 possible associations with their exact posterior probabilities."""
+    data, structure, cfg = association_problem()
+    exact = enumerate_associations(data, structure, cfg)
+    problem = I.make_problem(data, cfg, movable=(1,))
+    state = I.state_from_structure(problem, structure)
+    rng = np.random.default_rng(1)
+    n = 6000
+    visits = {}
+    for _ in range(n):
+        state = I.sweep(rng, problem, state, moves=("assoc_existing", "assoc_new"))
+        key = roles_of(state)
+        visits[key] = visits.get(key, 0) + 1
+    assert set(visits) <= set(exact)
+    emp = np.array([visits.get(k, 0) / n for k in exact])
+    ref = np.array(list(exact.values()))
+    assert 0.5 * np.abs(emp - ref).sum() < 0.04
+    for k in sorted(exact, key=exact.get, reverse=True)[:4]:
+        assert abs(visits.get(k, 0) / n - exact[k]) < 5 * math.sqrt(exact[k] * (1 - exact[k]) / n) * 2.5
+
+
+def test_birth_sample_density_equals_birth_log_q(trained):
+    problem, state, _ = trained
+    state = _freed(problem, state)
+    rng = np.random.default_rng(5)
+    modes = set()
+    for s in range(len(problem.data.scenes)):
+        ctx = I._birth_context(problem, state, s)
+        modes |= set(ctx.mode_logw)
+        for _ in range(15):
+            inst, log_q = I.birth_sample(rng, problem, state, s)
+            assert np.isfinite(log_q)
+            assert I.birth_log_q(problem, state, s, inst) == pytest.approx(log_q, abs=1e-9)
+    assert modes == {"uniform", "object", "match"}
+
+
+def _enumerate_targets(noise, part_ids):
+    options = ["noise", I.NEW] + list(part_ids)
+    for roles in itertools.product(options, repeat=len(noise)):
+        used = [r for r in roles if r not in ("noise", I.NEW)]
+        if len(used) == len(set(used)):
+            yield {i: r for i, r in zip(noise, roles) if r != "noise"}
+
+
+def test_birth_associations_sum_to_one(trained):
+    """For a fixed pose and type, q_b's association sequence is a distribution over all associations."""
+    problem, state, _ = trained
+    state = _freed(problem, state)
+    s = min(range(len(problem.data.scenes)), key=lambda s: len(state.scenes[s].noise) if
+            len(state.scenes[s].noise) >= 2 else 99)
+    ctx = I._birth_context(problem, state, s)
+    noise = [int(i) for i in ctx.noise][:4]
+    ctx = ctx._replace(noise=np.array(noise))
+    for t in list(state.types)[:2] + [I.NEW]:
+        ids = list(state.types[t].parts) if t in state.types else []
+        pose = (0.05, -0.1, 0.7)
+        total = 0.0
+        for target in _enumerate_targets(noise, ids):
+            _, lq = I._associations(problem, state, s, ctx, pose, t, target=target)
+            total += math.exp(lq)
+        assert total == pytest.approx(1.0, abs=1e-9)
+
+
+def test_birth_pose_type_density_integrates_to_one(trained):
+    """sum_t integral q(T, t) dT = 1 (quasi-Monte Carlo on a box holding all mass; broad match kernels)."""
+    problem, state, _ = trained
+    state = _freed(problem, state)
+    problem = problem._replace(config=M.SceneConfig(birth_match_sd=0.15, birth_match_kappa=1.0,
+                                                    birth_object_sd=0.12))
+    s = max(range(len(problem.data.scenes)), key=lambda s: len(state.scenes[s].noise))
+    scene = problem.data.scenes[s]
+    ctx = I._birth_context(problem, state, s)
+    assert "match" in ctx.mode_logw
+    hx, hy = scene.width / 2 + 0.75, scene.depth / 2 + 0.75
+    n = 4000
+    rng = np.random.default_rng(2)
+    # stratified (jittered grid) sampling over the box x angle
+    g = int(round(n ** (1 / 3)))
+    cells = np.array(list(itertools.product(range(g), repeat=3)))
+    pts = (cells + rng.random(cells.shape)) / g
+    vals = []
+    for px, py, pt in pts:
+        pose = (-hx + 2 * hx * px, -hy + 2 * hy * py, -math.pi + 2 * math.pi * pt)
+        vals.append(sum(math.exp(I._pose_type_log_q(problem, s, ctx, pose, t)) for t in ctx.crp_log))
+    integral = np.mean(vals) * (2 * hx) * (2 * hy) * 2 * math.pi
+    assert integral == pytest.approx(1.0, abs=0.04)
+
+
+def test_birth_death_reach_the_exact_distribution_of_empty_instances():
+    """A table without objects: birth / death / switch alone must give the exact joint law of the number of
+    instances and of types (the n_m! of 5.9, the CRP of 5.12 and the no-part probability of the IBP)."""
+    cfg = M.SceneConfig(alpha_c=2.0, alpha_t=1.5, alpha_p=0.5, c_p=1.0)
+    data = SceneData(("a",), (Scene("empty", 1.0, 1.0, np.zeros((0, 2)), np.zeros(0, dtype=np.int64)),))
+    exact = empty_scene_exact(1.0, cfg)
+    problem = I.make_problem(data, cfg)
+    state = I.empty_state(problem)
+    rng = np.random.default_rng(3)
+    n = 8000
+    visits = {}
+    for _ in range(n):
+        state = I.sweep(rng, problem, state, moves=("birth", "death", "switch"))
+        key = (len(state.scenes[0].instances), len(state.types))
+        visits[key] = visits.get(key, 0) + 1
+    keys = sorted(set(exact) | set(visits))
+    emp = np.array([visits.get(k, 0) / n for k in keys])
+    ref = np.array([exact.get(k, 0.0) for k in keys])
+    assert 0.5 * np.abs(emp - ref).sum() < 0.04
+    mean_emp = sum(k[0] * v for k, v in visits.items()) / n
+    mean_ref = sum(k[0] * v for k, v in exact.items())
+    assert mean_emp == pytest.approx(mean_ref, abs=0.12)
+
+
+def test_death_then_birth_ratio_is_reversible(trained):
+    """log R_death of removing j equals minus log R_birth of proposing j back (5.17)."""
+    problem, state, _ = trained
+    s = max(range(len(problem.data.scenes)), key=lambda s: len(state.scenes[s].instances))
+    n_m = len(state.scenes[s].instances)
+    for j in range(n_m):
+        edit = I._Edit(problem, state)
+        inst = edit.detach(s, j)
+        after = edit.finish()
+        log_death = after.log_joint - state.log_joint + I.birth_log_q(problem, after, s, inst) + math.log(n_m)
+        edit = I._Edit(problem, after)
+        edit.attach(s, inst, j)
+        back = edit.finish()
+        log_birth = back.log_joint - after.log_joint - math.log(n_m) - I.birth_log_q(problem, after, s, inst)
+        assert back.log_joint == pytest.approx(state.log_joint, abs=1e-8)
+        assert log_birth == pytest.approx(-log_death, abs=1e-8)
+
+
+def test_chains_are_reproducible_and_resume(tmp_path):
+    full = sd.load(None)
+    data = SceneData(full.labels, full.scenes[:2])
+    problem = I.make_problem(data, M.SceneConfig())
+    a = I.run_chains(problem, chains=2, draws=3, warmup=1, seed=4, progress=False)
+    b = I.run_chains(problem, chains=2, draws=3, warmup=1, seed=4, progress=False)
+    np.testing.assert_array_equal(a.draws["log_joint"], b.draws["log_joint"])
+    assert a.draws["cover_of"].shape == (2, 3, data.n_objects)
+    path = I.save_states(tmp_path / "states.json", problem, a.final_states)
+    resumed = I.load_states(path, problem)
+    assert [r.log_joint for r in resumed] == pytest.approx([s.log_joint for s in a.final_states], abs=1e-8)
+    c = I.run_chains(problem, chains=2, draws=2, warmup=0, seed=5, progress=False, init_states=resumed)
+    assert c.draws["log_joint"].shape == (2, 2)
+    with pytest.raises(ValueError, match="init_states"):
+        I.run_chains(problem, chains=3, draws=1, warmup=0, seed=0, progress=False, init_states=resumed)
+
+
+def test_keyboard_interrupt_keeps_the_draws():
+    full = sd.load(None)
+    problem = I.make_problem(SceneData(full.labels, full.scenes[:1]), M.SceneConfig())
+    calls = []
+
+    def stop(chain, state):
+        calls.append(chain)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+
+    res = I.run_chains(problem, chains=2, draws=10, warmup=0, seed=0, progress=False, on_sweep=stop)
+    assert res.interrupted and res.draws["log_joint"].shape == (2, 3)
