@@ -73,6 +73,7 @@ class Problem(NamedTuple):
     data: SceneData
     config: M.SceneConfig
     movable: tuple
+    off_table: tuple  # per scene, the objects outside the table (never noise: its density is zero there)
 
     @property
     def n_labels(self) -> int:
@@ -81,7 +82,9 @@ class Problem(NamedTuple):
 
 def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Problem:
     movable = tuple(range(len(data.scenes))) if movable is None else tuple(movable)
-    return Problem(data, config, movable)
+    off = tuple(frozenset(np.flatnonzero(np.any(np.abs(sc.xy) > np.array([sc.width, sc.depth]) / 2, axis=1)).tolist())
+                for sc in data.scenes)
+    return Problem(data, config, movable, off)
 
 
 # --- building states ------------------------------------------------------------------------------------------
@@ -101,11 +104,15 @@ def _part_log_ml(n, sx, sxx, counts, config) -> float:
     return nw + math.lgamma(len(counts) * beta) - math.lgamma(len(counts) * beta + n) + lab
 
 
-def _scene_factor(problem: Problem, s: int, instances, n_noise: int) -> float:
+def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
+    """The scene's factor of the joint; -inf when a pose or a noise object lies off the table (zero prior)."""
     scene = problem.data.scenes[s]
     if any(not M.pose_on_table(inst.pose, scene) for inst in instances):
         return -math.inf
-    return (M.scene_log_factor(n_noise, len(instances), scene.area, problem.n_labels, problem.config)
+    off = problem.off_table[s]
+    if off and not off.isdisjoint(noise):
+        return -math.inf
+    return (M.scene_log_factor(len(noise), len(instances), scene.area, problem.n_labels, problem.config)
             - float(gammaln(scene.n_objects + 1)))
 
 
@@ -187,11 +194,9 @@ class _Edit:
 
     def finish(self) -> State:
         old = self.state
-        delta = 0.0
         scenes = list(old.scenes)
         for s, (insts, noise) in self.scenes.items():
-            factor = _scene_factor(self.p, s, insts, len(noise))
-            delta += factor - old.scenes[s].log_factor
+            factor = _scene_factor(self.p, s, insts, noise)
             scenes[s] = SceneState(tuple(insts), frozenset(noise), factor)
         types = dict(old.types)
         cfg = self.p.config
@@ -203,25 +208,22 @@ class _Edit:
                         del parts[k]
                     else:
                         parts[k] = part._replace(log_ml=_part_log_ml(part.n, part.sx, part.sxx, part.counts, cfg))
-            if t in old.types:
-                delta -= old.types[t].log_term
             if n_inst == 0:
                 types.pop(t, None)
                 continue
             term = M.ibp_structure_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
             term += sum(q.log_ml for q in parts.values())
             types[t] = TypeState(n_inst, parts, next_part, term, _stack_parts(self.p, parts))
-            delta += term
         crp = M.crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
-        delta += crp - old.crp
-        return State(tuple(scenes), types, self.next_type, crp, old.log_joint + delta)
+        total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
+        return State(tuple(scenes), types, self.next_type, crp, total)
 
 
 def empty_state(problem: Problem) -> State:
     """The starting state of Sec. 5.1.2: every object assigned to its scene's noise process."""
-    scenes = tuple(SceneState((), frozenset(range(sc.n_objects)), _scene_factor(problem, s, (), sc.n_objects))
+    scenes = tuple(SceneState((), frozenset(range(sc.n_objects)), _scene_factor(problem, s, (), range(sc.n_objects)))
                    for s, sc in enumerate(problem.data.scenes))
-    return State(scenes, {}, 0, 0.0, sum(sc.log_factor for sc in scenes))
+    return State(scenes, {}, 0, 0.0, math.fsum(sc.log_factor for sc in scenes))
 
 
 def state_from_structure(problem: Problem, structure) -> State:
@@ -540,6 +542,10 @@ def _association_weights(problem, state, s, j, k):
     others = ts.n_instances - 1
     logw = np.empty(len(free) + 1)
     logw[0] = 0.0
+    if current is not None and current in problem.off_table[s]:
+        logw[:] = -np.inf  # freeing an object that lies off the table has zero probability
+        logw[1 + free.index(current)] = 0.0
+        return [None] + free, logw, current
     if free:
         u = M.to_cover_frame(scene.xy[free], inst.pose)
         lp = _log_pred(problem, u, scene.labels[free], np.array([n], float), sx[None], sxx[None], counts[None])[:, 0]

@@ -211,6 +211,10 @@ def log_joint(structure, data: SceneData, config: SceneConfig) -> float:
     parts: dict = {}
     for sc, scene in zip(structure, data.scenes):
         n_assoc = sum(len(inst["parts"]) for inst in sc)
+        used = {i for inst in sc for i in inst["parts"].values()}
+        off = np.any(np.abs(scene.xy) > np.array([scene.width, scene.depth]) / 2, axis=1)
+        if any(off[i] and i not in used for i in range(scene.n_objects)):
+            return -math.inf  # a noise object off the table: the noise process' density is zero there
         total += scene_log_factor(scene.n_objects - n_assoc, len(sc), scene.area, n_labels, config)
         total -= float(gammaln(scene.n_objects + 1))
         for inst in sc:
