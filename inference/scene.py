@@ -496,12 +496,13 @@ def propose_death(rng, problem, state, s):
     return new, birth_log_q(problem, new, s, inst) + math.log(n_m)
 
 
-def propose_switch(rng, problem, state, s):
-    """Switch (5.18): replace instance j by a fresh draw of q_b on the state without j."""
+def propose_switch(rng, problem, state, s, j=None):
+    """Switch (5.18): replace instance j (uniformly chosen unless given) by a fresh draw of q_b on the state
+    without j; the instance keeps its position, so the death and birth choices cancel."""
     n_m = len(state.scenes[s].instances)
     if n_m == 0:
         return None
-    j = int(rng.integers(n_m))
+    j = int(rng.integers(n_m)) if j is None else j
     edit = _Edit(problem, state)
     old = edit.detach(s, j)
     mid = edit.finish()
@@ -610,8 +611,8 @@ def accept(rng, state: State, proposal) -> tuple[State, bool]:
 
 
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
-    """One iteration: per movable scene a birth-or-death, a switch; per instance a shift, the Gibbs association
-    of every existing part and a new-part +/- move. ``counts`` accumulates [proposed, accepted] per move."""
+    """One iteration: per movable scene two birth-or-death moves; per instance a switch, a shift, the Gibbs
+    association of every existing part and a new-part +/- move. ``counts`` accumulates [proposed, accepted] per move."""
     counts = {} if counts is None else counts
 
     def run(name, proposal):
@@ -630,10 +631,10 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
                     run("birth", propose_birth(rng, problem, state, s))
             elif "death" in moves:
                 run("death", propose_death(rng, problem, state, s))
-        if "switch" in moves:
-            run("switch", propose_switch(rng, problem, state, s))
         j = 0
         while j < len(state.scenes[s].instances):
+            if "switch" in moves:
+                run("switch", propose_switch(rng, problem, state, s, j))
             if "shift" in moves:
                 run("shift", propose_shift(rng, problem, state, s, j))
             if "assoc_existing" in moves:

@@ -1,0 +1,332 @@
+"""Zoo adapter of the Chapter 5 scene model: ``fit scene --sampler exact`` plus the ``parse`` and ``complete``
+verbs, and the figures in the style of thesis Figs. 5.5-5.7 and 5.9."""
+
+import json
+import math
+from pathlib import Path
+
+import arviz as az
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
+
+from spatialzoo.data import scene as sd  # noqa: E402
+from spatialzoo.data.scene import SceneData  # noqa: E402
+from spatialzoo.inference import arviz_bridge  # noqa: E402
+from spatialzoo.inference import scene as I  # noqa: E402
+from spatialzoo.models import scene as M  # noqa: E402
+from spatialzoo.zoo import RunSettings, ZooModel  # noqa: E402
+
+RUN_ATTR = "scene_run"
+
+
+# --- fit ------------------------------------------------------------------------------------------------------
+
+def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_object=0, extra=None):
+    n_scenes = len(data.scenes) - first_scene
+    d = res.draws
+    posterior = {"n_covers": d["n_covers"][..., first_scene:], "n_types": d["n_types"], "n_parts": d["n_parts"],
+                 "log_joint": d["log_joint"], "cover_of": d["cover_of"][..., first_object:],
+                 "part_of": d["part_of"][..., first_object:]}
+    stats = {"lp": d["log_joint"]}
+    for move, (proposed, accepted) in res.counts.items():
+        stats[f"proposed_{move}"] = proposed
+        stats[f"accepted_{move}"] = accepted
+    scenes = data.scenes[first_scene:]
+    xy = np.concatenate([s.xy for s in scenes]) if scenes else np.zeros((0, 2))
+    observed = {"x": xy[:, 0], "y": xy[:, 1],
+                "label": np.concatenate([s.labels for s in scenes]) if scenes else np.zeros(0, np.int64),
+                "scene_of": np.concatenate([np.full(s.n_objects, i) for i, s in enumerate(scenes)])
+                if scenes else np.zeros(0, np.int64)}
+    run = {"data": data.to_json(), "config": M.config_dict(config), "first_scene": first_scene,
+           "states": [I.structure_of(s) for s in res.final_states]}
+    attrs = {"sampling_seconds": float(res.sampling_seconds), "interrupted": int(res.interrupted),
+             RUN_ATTR: json.dumps(run), "labels": json.dumps(list(data.labels))}
+    attrs.update(extra or {})
+    dims = {"n_covers": ["scene"], "cover_of": ["object"], "part_of": ["object"], "x": ["object"],
+            "y": ["object"], "label": ["object"], "scene_of": ["object"]}
+    coords = {"scene": [s.id for s in scenes], "object": np.arange(len(xy))}
+    return arviz_bridge.to_inference_data(posterior, sample_stats=stats, observed_data=observed, dims=dims,
+                                          coords=coords, attrs=attrs)
+
+
+def fit(sampler: str, data: SceneData, config: M.SceneConfig, settings: RunSettings) -> az.InferenceData:
+    if sampler != "exact":
+        raise ValueError(f"sampler: scene has samplers exact, not {sampler!r}")
+    problem = I.make_problem(data, config)
+    res = I.run_chains(problem, settings.chains, settings.draws, settings.warmup, settings.seed, settings.progress)
+    return _to_idata(res, data, config)
+
+
+def run_of(idata: az.InferenceData) -> dict:
+    """The data, config and final chain states a fit or parse stored in its InferenceData."""
+    if RUN_ATTR not in idata.posterior.attrs:
+        raise ValueError("train: the run folder's exact.nc was not written by `spatialzoo fit scene`")
+    return json.loads(idata.posterior.attrs[RUN_ATTR])
+
+
+def _structure(raw):
+    return [[{**inst, "parts": {int(k): int(i) for k, i in inst["parts"].items()}} for inst in sc] for sc in raw]
+
+
+def parse(train_idata: az.InferenceData, new: SceneData, chains_draws: int, warmup: int, seed: int,
+          progress: bool = True):
+    """Parse new scenes with the learned types: every chain's final training state is held fixed and only the
+    new scenes are sampled. Returns (InferenceData over the new scenes, combined problem, ChainResult)."""
+    run = run_of(train_idata)
+    train = sd.validate(run["data"])
+    if tuple(train.labels) != tuple(new.labels):
+        raise ValueError(f"labels: the new scenes' labels {list(new.labels)} differ from the training labels "
+                         f"{list(train.labels)}")
+    config = M.load_config(run["config"])
+    combined = SceneData(train.labels, train.scenes + new.scenes)
+    n_train = len(train.scenes)
+    problem = I.make_problem(combined, config, movable=range(n_train, len(combined.scenes)))
+    inits = [I.state_from_structure(problem, _structure(st) + [[] for _ in new.scenes]) for st in run["states"]]
+    res = I.run_chains(problem, len(inits), chains_draws, warmup, seed, progress, init_states=inits)
+    idata = _to_idata(res, combined, config, first_scene=n_train, first_object=train.n_objects)
+    return idata, problem, res
+
+
+def completion(problem: I.Problem, states, first_scene: int) -> list[dict]:
+    """For every instance of the new scenes and every part of its type it does not use: the probability that
+    the part's object is missing (its activation probability 5.13), its label predictive (5.16) and the mean and
+    covariance in scene coordinates of its location predictive (5.15 transformed by the instance pose)."""
+    cfg = problem.config
+    labels = problem.data.labels
+    out = []
+    for chain, state in enumerate(states):
+        for s in range(first_scene, len(problem.data.scenes)):
+            ranked = sorted(state.scenes[s].instances, key=lambda i: min([o for _, o in i.parts], default=1 << 30))
+            for rank, inst in enumerate(ranked):
+                ts = state.types[inst.type]
+                used = dict(inst.parts)
+                for k, part in ts.parts.items():
+                    if k in used:
+                        continue
+                    kn, vn = cfg.nw_kappa0 + part.n, cfg.nw_nu0 + part.n
+                    mu = part.sx / kn
+                    t_n = cfg.nw_t0 * np.eye(2) + part.sxx - kn * np.outer(mu, mu)
+                    df = vn - 1
+                    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else math.inf)
+                    r = M.rotation(inst.pose[2])
+                    probs = (part.counts + cfg.label_beta) / (part.n + len(labels) * cfg.label_beta)
+                    out.append({
+                        "scene": problem.data.scenes[s].id, "chain": chain, "instance": rank,
+                        "type": int(inst.type), "part": int(k),
+                        "p_missing": float(part.n / (ts.n_instances - 1 + cfg.c_p)),
+                        "label_probabilities": {lab: float(p) for lab, p in zip(labels, probs)},
+                        "mean": M.to_scene_frame(mu[None], inst.pose)[0].tolist(),
+                        "cov": (r @ cov @ r.T).tolist(),
+                    })
+    return out
+
+
+# --- figures --------------------------------------------------------------------------------------------------
+
+def _ellipse(ax, mean, cov, **kw):
+    vals, vecs = np.linalg.eigh(np.asarray(cov))
+    angle = math.degrees(math.atan2(vecs[1, 1], vecs[0, 1]))
+    w, h = 2 * 2 * np.sqrt(np.maximum(vals[::-1], 0))
+    ax.add_patch(Ellipse(mean, w, h, angle=angle, fill=False, **kw))
+
+
+def plot_scenes(problem: I.Problem, state: I.State, scenes, path: Path, title: str, completions=None) -> Path:
+    """Fig. 5.5 / 5.6 style: objects, covers coloured by type, lines from objects to the instance pose coloured
+    by part; optional predicted missing objects (p_missing >= 0.5) as 2-sigma ellipses."""
+    scenes = list(scenes)
+    ncol = min(3, len(scenes))
+    nrow = max(1, math.ceil(len(scenes) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.0 * nrow), squeeze=False)
+    type_ids = sorted(state.types, key=lambda t: -state.types[t].n_instances)
+    tcol = {t: plt.cm.tab10(i % 10) for i, t in enumerate(type_ids)}
+    labels = problem.data.labels
+    for ax, s in zip(axes.flat, scenes):
+        sc = problem.data.scenes[s]
+        ax.add_patch(Rectangle((-sc.width / 2, -sc.depth / 2), sc.width, sc.depth, fill=False, color="0.5"))
+        for inst in state.scenes[s].instances:
+            c = tcol[inst.type]
+            ax.plot(*inst.pose[:2], marker="o", ms=9, color=c, alpha=0.8)
+            ax.arrow(inst.pose[0], inst.pose[1], 0.06 * -math.sin(inst.pose[2]), 0.06 * math.cos(inst.pose[2]),
+                     head_width=0.02, color=c)
+            for k, i in inst.parts:
+                ax.plot([inst.pose[0], sc.xy[i, 0]], [inst.pose[1], sc.xy[i, 1]],
+                        color=plt.cm.Set2(k % 8), lw=1.5)
+        ax.scatter(sc.xy[:, 0], sc.xy[:, 1], s=14, c="k", zorder=3)
+        for (x, y), lab in zip(sc.xy, sc.labels):
+            ax.annotate(labels[lab], (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
+        for e in completions or []:
+            if e["scene"] == sc.id and e["p_missing"] >= 0.5:
+                best = max(e["label_probabilities"], key=e["label_probabilities"].get)
+                _ellipse(ax, e["mean"], e["cov"], color="red", lw=1)
+                ax.annotate(f"{best}?", e["mean"], color="red", fontsize=7)
+        ax.set_aspect("equal")
+        ax.set_xlim(-sc.width / 2 - 0.05, sc.width / 2 + 0.05)
+        ax.set_ylim(-sc.depth / 2 - 0.05, sc.depth / 2 + 0.05)
+        ax.set_title(sc.id, fontsize=8)
+    for ax in axes.flat[len(scenes):]:
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_types(problem: I.Problem, state: I.State, path: Path, max_types: int = 3) -> Path:
+    """Fig. 5.7 style: each big type's parts as predictive 2-sigma ellipses in the cover frame, with activation
+    probability and most likely label."""
+    cfg = problem.config
+    types = sorted(state.types, key=lambda t: -state.types[t].n_instances)[:max_types]
+    fig, axes = plt.subplots(1, max(1, len(types)), figsize=(4.2 * max(1, len(types)), 4), squeeze=False)
+    for ax, t in zip(axes.flat, types):
+        ts = state.types[t]
+        for k, part in ts.parts.items():
+            kn = cfg.nw_kappa0 + part.n
+            mu = part.sx / kn
+            t_n = cfg.nw_t0 * np.eye(2) + part.sxx - kn * np.outer(mu, mu)
+            df = cfg.nw_nu0 + part.n - 1
+            _ellipse(ax, mu, t_n * (kn + 1) / (kn * df), color=plt.cm.Set2(k % 8), lw=2)
+            p_act = part.n / (ts.n_instances + cfg.c_p)
+            probs = (part.counts + cfg.label_beta) / (part.n + len(problem.data.labels) * cfg.label_beta)
+            lab = int(np.argmax(probs))
+            ax.annotate(f"{p_act:.2f} act.\n{probs[lab]:.2f} {problem.data.labels[lab]}", mu, fontsize=7)
+        ax.set_aspect("equal")
+        ax.set_xlim(-0.35, 0.35)
+        ax.set_ylim(-0.35, 0.35)
+        ax.set_xlabel("[m]")
+        ax.set_title(f"type {t}: {ts.n_instances} instances, {len(ts.parts)} parts", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_traces(idata: az.InferenceData, path: Path) -> Path:
+    """Fig. 5.9 style: log joint, total parts and types per chain over the kept sweeps."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for ax, var in zip(axes, ("log_joint", "n_parts", "n_types")):
+        vals = idata.posterior[var].values
+        for c in range(vals.shape[0]):
+            ax.plot(vals[c], lw=1)
+        ax.set_ylabel(var)
+    axes[-1].set_xlabel("sweep (after warm-up)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _best_state(idata):
+    run = run_of(idata)
+    data = sd.validate(run["data"])
+    config = M.load_config(run["config"])
+    problem = I.make_problem(data, config)
+    states = [I.state_from_structure(problem, _structure(st)) for st in run["states"]]
+    best = max(range(len(states)), key=lambda c: states[c].log_joint)
+    return problem, states[best], run["first_scene"]
+
+
+def plot(idatas, data, config, out_dir: Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    idata = idatas["exact"]
+    problem, state, first = _best_state(idata)
+    shown = list(range(first, min(first + 6, len(problem.data.scenes))))
+    return [plot_scenes(problem, state, shown, out_dir / "scene_parses.png", "parsed scenes (best chain)"),
+            plot_types(problem, state, out_dir / "scene_types.png"),
+            plot_traces(idata, out_dir / "scene_traces.png")]
+
+
+def describe(idatas, data, config) -> str:
+    idata = idatas["exact"]
+    post = idata.posterior
+    types = post["n_types"].values.ravel()
+    values, counts = np.unique(types, return_counts=True)
+    lines = [f"Scene model: posterior mode of the number of cover types {int(values[np.argmax(counts)])} "
+             f"(P = {counts.max() / counts.sum():.2f}); mean covers per scene "
+             f"{float(post['n_covers'].values.mean()):.2f}; mean parts {float(post['n_parts'].values.mean()):.1f}.",
+             "", "| move | proposed | accepted | rate |", "|---|---|---|---|"]
+    for move in I.MOVES:
+        p = int(idata.sample_stats[f"proposed_{move}"].values.sum())
+        a = int(idata.sample_stats[f"accepted_{move}"].values.sum())
+        lines.append(f"| {move} | {p} | {a} | {a / p if p else float('nan'):.3f} |")
+    return "\n".join(lines)
+
+
+# --- the parse and complete verbs ------------------------------------------------------------------------------
+
+def _load_train(run_dir) -> az.InferenceData:
+    path = Path(run_dir) / "exact.nc"
+    if not path.exists():
+        raise ValueError(f"train: {str(path)!r} not found (run `spatialzoo fit scene --sampler exact --out DIR`)")
+    return az.from_netcdf(str(path))
+
+
+def _parse_args(args):
+    if args.draws < 1 or args.warmup < 0 or args.seed < 0:
+        raise ValueError("draws must be >= 1, warmup and seed >= 0")
+    new = sd.load(args.data)
+    train = _load_train(args.train)
+    return train, new
+
+
+def _cmd_parse(args, models) -> int:
+    train, new = _parse_args(args)
+    idata, _, res = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
+    out = Path(args.out)
+    arviz_bridge.save(idata, out / "exact.nc")
+    plot({"exact": idata}, None, None, out)
+    print(f"parsed {len(new.scenes)} scenes; wrote {out / 'exact.nc'} and figures in {out}")
+    return 0
+
+
+def _cmd_complete(args, models) -> int:
+    train, new = _parse_args(args)
+    idata, problem, res = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
+    first = len(problem.data.scenes) - len(new.scenes)
+    entries = completion(problem, res.final_states, first)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    arviz_bridge.save(idata, out / "exact.nc")
+    (out / "completion.json").write_text(json.dumps({"entries": entries}, indent=1))
+    best = max(range(len(res.final_states)), key=lambda c: res.final_states[c].log_joint)
+    shown = list(range(first, min(first + 6, len(problem.data.scenes))))
+    plot_scenes(problem, res.final_states[best], shown, out / "scene_completion.png",
+                "completed scenes (best chain; red: predicted missing objects)",
+                [e for e in entries if e["chain"] == best])
+    print(f"wrote {out / 'completion.json'} ({len(entries)} part predictions) and {out / 'scene_completion.png'}")
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    for name, func, helptext in (("parse", _cmd_parse, "parse new scenes with the types learned by a fit"),
+                                 ("complete", _cmd_complete, "predict the missing objects of partial scenes")):
+        p = subparsers.add_parser(name, help=f"scene: {helptext}")
+        p.add_argument("model", choices=["scene"])
+        p.add_argument("--train", required=True, help="output folder of `spatialzoo fit scene`")
+        p.add_argument("--data", required=True, help="scene file (JSON)")
+        p.add_argument("--out", required=True, type=Path)
+        p.add_argument("--draws", type=int, default=100)
+        p.add_argument("--warmup", type=int, default=50)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--no-progress", dest="progress", action="store_false")
+        p.set_defaults(func=func)
+
+
+MODEL = ZooModel(
+    name="scene",
+    summary="Ch. 5 hierarchical nonparametric scene model (covers, types, parts), exact MH",
+    samplers=("exact",),
+    load_data=sd.load,
+    load_config=M.load_config,
+    fit=fit,
+    compare_vars=("log_joint", "n_types", "n_parts", "n_covers"),
+    plot=plot,
+    demo_settings=RunSettings(chains=2, draws=20, warmup=10, seed=0, progress=False),
+    describe=describe,
+    add_commands=add_commands,
+)
