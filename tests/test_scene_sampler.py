@@ -118,7 +118,7 @@ def test_birth_associations_sum_to_one(trained):
 
 
 def test_birth_pose_type_density_integrates_to_one(trained):
-    """sum_t integral q(T, t) dT = 1 (quasi-Monte Carlo on a box holding all mass; broad match kernels)."""
+    """sum_t integral q(T, t) dT = 1 (Monte Carlo on a box holding all the mass; broad match kernels)."""
     problem, state, _ = trained
     state = _freed(problem, state)
     problem = problem._replace(config=M.SceneConfig(birth_match_sd=0.15, birth_match_kappa=1.0,
@@ -127,19 +127,19 @@ def test_birth_pose_type_density_integrates_to_one(trained):
     scene = problem.data.scenes[s]
     ctx = I._birth_context(problem, state, s)
     assert "match" in ctx.mode_logw
-    hx, hy = scene.width / 2 + 0.75, scene.depth / 2 + 0.75
-    n = 4000
+    centres = ctx.match[4].reshape(-1, 2)  # the matching mode's pose centres, which may lie off the table
+    hx = max(scene.width / 2, np.abs(centres[:, 0]).max()) + 0.75
+    hy = max(scene.depth / 2, np.abs(centres[:, 1]).max()) + 0.75
+    n = 10000
     rng = np.random.default_rng(2)
-    # stratified (jittered grid) sampling over the box x angle
-    g = int(round(n ** (1 / 3)))
-    cells = np.array(list(itertools.product(range(g), repeat=3)))
-    pts = (cells + rng.random(cells.shape)) / g
     vals = []
-    for px, py, pt in pts:
+    for px, py, pt in rng.random((n, 3)):
         pose = (-hx + 2 * hx * px, -hy + 2 * hy * py, -math.pi + 2 * math.pi * pt)
         vals.append(sum(math.exp(I._pose_type_log_q(problem, s, ctx, pose, t)) for t in ctx.crp_log))
-    integral = np.mean(vals) * (2 * hx) * (2 * hy) * 2 * math.pi
-    assert integral == pytest.approx(1.0, abs=0.04)
+    vals = np.array(vals) * (2 * hx) * (2 * hy) * 2 * math.pi
+    integral, se = vals.mean(), vals.std() / math.sqrt(n)
+    assert se < 0.05  # catches any wrong factor of the mixture (1 / n_eps, 2 pi, pair normalisation)
+    assert abs(integral - 1.0) < 4 * se
 
 
 def test_birth_death_reach_the_exact_distribution_of_empty_instances():
