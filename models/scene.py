@@ -41,14 +41,13 @@ joint. ``sample_prior`` simulates the same model forward with the process draws 
 
 import functools
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Mapping
 
 import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 from scipy.special import betaln, gammaln
-
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
 

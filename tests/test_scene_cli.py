@@ -5,9 +5,9 @@ import json
 import arviz as az
 import numpy as np
 import pytest
+from spatialzoo.data import default_path
 
 from spatialzoo import cli
-from spatialzoo.data import default_path
 
 
 def _subset(tmp_path, name, n):
@@ -30,7 +30,7 @@ def fitted(tmp_path_factory):
 
 
 def test_fit_writes_the_posterior_variables(fitted):
-    _, out, raw = fitted
+    out, raw = fitted[1], fitted[2]
     idata = az.from_netcdf(str(out / "exact.nc"))
     post = idata.posterior
     n_obj = sum(len(s["objects"]) for s in raw["scenes"])
@@ -47,7 +47,7 @@ def test_fit_writes_the_posterior_variables(fitted):
 
 
 def test_parse_and_complete(fitted, tmp_path):
-    tmp, out, _ = fitted
+    out = fitted[1]
     test, _ = _subset(tmp_path, "test", 2)
     inc, inc_raw = _subset(tmp_path, "incomplete", 2)
     rc = cli.main(["parse", "scene", "--train", str(out), "--data", str(test), "--draws", "2", "--warmup", "1",
@@ -69,7 +69,7 @@ def test_parse_and_complete(fitted, tmp_path):
 
 
 def test_bad_inputs_exit_with_a_message(fitted, tmp_path, capsys):
-    tmp, out, raw = fitted
+    raw = fitted[2]
     bad = json.loads(json.dumps(raw))
     bad["scenes"][0]["objects"][0]["x"] = 99.0
     path = tmp_path / "bad.json"

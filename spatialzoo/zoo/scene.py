@@ -9,16 +9,16 @@ import arviz as az
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Ellipse, Rectangle
 
-from spatialzoo.data import scene as sd  # noqa: E402
-from spatialzoo.data.scene import SceneData  # noqa: E402
-from spatialzoo.inference import arviz_bridge  # noqa: E402
-from spatialzoo.inference import scene as I  # noqa: E402
-from spatialzoo.models import scene as M  # noqa: E402
-from spatialzoo.zoo import RunSettings, ZooModel  # noqa: E402
+from spatialzoo.data import scene as sd
+from spatialzoo.data.scene import SceneData
+from spatialzoo.inference import arviz_bridge
+from spatialzoo.inference import scene as I
+from spatialzoo.models import scene as M
+from spatialzoo.zoo import RunSettings, ZooModel
 
 RUN_ATTR = "scene_run"
 
@@ -26,7 +26,6 @@ RUN_ATTR = "scene_run"
 # --- fit ------------------------------------------------------------------------------------------------------
 
 def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_object=0, extra=None):
-    n_scenes = len(data.scenes) - first_scene
     d = res.draws
     posterior = {"n_covers": d["n_covers"][..., first_scene:], "n_types": d["n_types"], "n_parts": d["n_parts"],
                  "log_joint": d["log_joint"], "cover_of": d["cover_of"][..., first_object:],
@@ -246,10 +245,10 @@ def describe(idatas, data, config) -> str:
     post = idata.posterior
     types = post["n_types"].values.ravel()
     values, counts = np.unique(types, return_counts=True)
-    lines = [f"Scene model: posterior mode of the number of cover types {int(values[np.argmax(counts)])} "
-             f"(P = {counts.max() / counts.sum():.2f}); mean covers per scene "
-             f"{float(post['n_covers'].values.mean()):.2f}; mean parts {float(post['n_parts'].values.mean()):.1f}.",
-             "", "| move | proposed | accepted | rate |", "|---|---|---|---|"]
+    head = (f"Scene model: posterior mode of the number of cover types {int(values[np.argmax(counts)])} "
+            f"(P = {counts.max() / counts.sum():.2f}); mean covers per scene "
+            f"{float(post['n_covers'].values.mean()):.2f}; mean parts {float(post['n_parts'].values.mean()):.1f}.")
+    lines = [head, "", "| move | proposed | accepted | rate |", "|---|---|---|---|"]
     for move in I.MOVES:
         p = int(idata.sample_stats[f"proposed_{move}"].values.sum())
         a = int(idata.sample_stats[f"accepted_{move}"].values.sum())
@@ -276,7 +275,7 @@ def _parse_args(args):
 
 def _cmd_parse(args, models) -> int:
     train, new = _parse_args(args)
-    idata, _, res = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
+    idata, _, _ = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
     out = Path(args.out)
     arviz_bridge.save(idata, out / "exact.nc")
     plot({"exact": idata}, None, None, out)
@@ -303,8 +302,9 @@ def _cmd_complete(args, models) -> int:
 
 
 def add_commands(subparsers) -> None:
-    for name, func, helptext in (("parse", _cmd_parse, "parse new scenes with the types learned by a fit"),
-                                 ("complete", _cmd_complete, "predict the missing objects of partial scenes")):
+    verbs = (("parse", _cmd_parse, "parse new scenes with the types learned by a fit"),
+             ("complete", _cmd_complete, "predict the missing objects of partial scenes"))
+    for name, func, helptext in verbs:
         p = subparsers.add_parser(name, help=f"scene: {helptext}")
         p.add_argument("model", choices=["scene"])
         p.add_argument("--train", required=True, help="output folder of `spatialzoo fit scene`")
