@@ -36,7 +36,8 @@ def test_fit_writes_the_posterior_variables(fitted):
     n_obj = sum(len(s["objects"]) for s in raw["scenes"])
     assert post["n_covers"].dims == ("chain", "draw", "scene") and post["n_covers"].shape == (2, 4, 3)
     assert post["cover_of"].shape == (2, 4, n_obj) and post["part_of"].shape == (2, 4, n_obj)
-    for var in ("n_types", "n_parts", "log_joint"):
+    np.testing.assert_array_equal(post["total_covers"].values, post["n_covers"].values.sum(-1))
+    for var in ("n_types", "n_parts", "log_joint", "total_covers"):
         assert post[var].dims == ("chain", "draw")
     assert np.all(post["cover_of"].values >= -1)
     for move in ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new"):

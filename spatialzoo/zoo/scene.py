@@ -27,9 +27,11 @@ RUN_ATTR = "scene_run"
 
 def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_object=0, extra=None):
     d = res.draws
-    posterior = {"n_covers": d["n_covers"][..., first_scene:], "n_types": d["n_types"], "n_parts": d["n_parts"],
-                 "log_joint": d["log_joint"], "cover_of": d["cover_of"][..., first_object:],
-                 "part_of": d["part_of"][..., first_object:]}
+    # Counts are stored as floats: arviz's rank plot fails on an integer variable that is constant.
+    covers = d["n_covers"][..., first_scene:].astype(float)
+    posterior = {"n_covers": covers, "total_covers": covers.sum(-1), "n_types": d["n_types"].astype(float),
+                 "n_parts": d["n_parts"].astype(float), "log_joint": d["log_joint"],
+                 "cover_of": d["cover_of"][..., first_object:], "part_of": d["part_of"][..., first_object:]}
     stats = {"lp": d["log_joint"]}
     for move, (proposed, accepted) in res.counts.items():
         stats[f"proposed_{move}"] = proposed
@@ -324,7 +326,7 @@ MODEL = ZooModel(
     load_data=sd.load,
     load_config=M.load_config,
     fit=fit,
-    compare_vars=("log_joint", "n_types", "n_parts", "n_covers"),
+    compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
     plot=plot,
     demo_settings=RunSettings(chains=2, draws=20, warmup=10, seed=0, progress=False),
     describe=describe,
