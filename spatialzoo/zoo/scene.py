@@ -73,7 +73,7 @@ def _structure(raw):
     return [[{**inst, "parts": {int(k): int(i) for k, i in inst["parts"].items()}} for inst in sc] for sc in raw]
 
 
-def parse(train_idata: az.InferenceData, new: SceneData, chains_draws: int, warmup: int, seed: int,
+def parse(train_idata: az.InferenceData, new: SceneData, draws: int, warmup: int, seed: int,
           progress: bool = True):
     """Parse new scenes with the learned types: every chain's final training state is held fixed and only the
     new scenes are sampled. Returns (InferenceData over the new scenes, combined problem, ChainResult)."""
@@ -87,7 +87,7 @@ def parse(train_idata: az.InferenceData, new: SceneData, chains_draws: int, warm
     n_train = len(train.scenes)
     problem = I.make_problem(combined, config, movable=range(n_train, len(combined.scenes)))
     inits = [I.state_from_structure(problem, _structure(st) + [[] for _ in new.scenes]) for st in run["states"]]
-    res = I.run_chains(problem, len(inits), chains_draws, warmup, seed, progress, init_states=inits)
+    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits)
     idata = _to_idata(res, combined, config, first_scene=n_train, first_object=train.n_objects)
     return idata, problem, res
 
@@ -328,7 +328,7 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
     plot=plot,
-    demo_settings=RunSettings(chains=2, draws=20, warmup=10, seed=0, progress=False),
+    demo_settings=RunSettings(chains=2, draws=15, warmup=10, seed=0, progress=False),
     describe=describe,
     add_commands=add_commands,
 )
