@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from spatialzoo.data import default_path
 
 LABELS = ("bowl", "spoon", "plate", "knife", "fork", "glass", "vase", "salt")

@@ -23,9 +23,10 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.special import gammaln, i0e
+from tqdm.auto import tqdm
+
 from spatialzoo.data.scene import SceneData
 from spatialzoo.models import scene as M
-from tqdm.auto import tqdm
 
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new")

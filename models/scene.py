@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 from scipy.special import betaln, gammaln
+
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
 

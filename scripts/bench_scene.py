@@ -11,6 +11,7 @@ import time
 
 import arviz as az
 import numpy as np
+
 from spatialzoo.data import scene as sd
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 from sklearn.metrics import adjusted_rand_score
+
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.inference import arviz_bridge
-
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
 

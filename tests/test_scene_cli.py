@@ -5,9 +5,9 @@ import json
 import arviz as az
 import numpy as np
 import pytest
-from spatialzoo.data import default_path
 
 from spatialzoo import cli
+from spatialzoo.data import default_path
 
 
 def _subset(tmp_path, name, n):

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 

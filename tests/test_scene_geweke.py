@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 

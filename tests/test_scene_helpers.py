@@ -4,6 +4,7 @@ import itertools
 import math
 
 import numpy as np
+
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import scene as M
 

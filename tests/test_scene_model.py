@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import gammaln
+
 from spatialzoo.data import scene as sd
 from spatialzoo.models import conjugate, processes
 from spatialzoo.models import scene as M

@@ -5,11 +5,12 @@ import math
 
 import numpy as np
 import pytest
+from test_scene_helpers import association_problem, empty_scene_exact, enumerate_associations, roles_of
+
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
-from test_scene_helpers import association_problem, empty_scene_exact, enumerate_associations, roles_of
 
 
 @pytest.fixture(scope="module")
