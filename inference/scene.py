@@ -57,7 +57,7 @@ class TypeState(NamedTuple):
     parts: dict  # part id -> Part (never mutated)
     next_part: int
     log_term: float
-    arrays: tuple  # (ids, n, sx, sxx, counts) of the parts, stacked for vectorized predictives
+    arrays: tuple  # ``_stack_parts``: the parts' statistics stacked for vectorized predictives
 
 
 class State(NamedTuple):
@@ -253,16 +253,26 @@ def structure_of(state: State) -> list:
 # --- predictive pieces --------------------------------------------------------------------------------------
 
 def _stack_parts(problem: Problem, parts: dict) -> tuple:
+    """(ids, n, sx, sxx, counts) of a type's parts, plus the matching-mode pieces (5.22) of its ordered part
+    pairs: (pair ids a, pair ids b, predictive means of a and b, log label predictives of a and b)."""
     if not parts:
-        return [], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, problem.n_labels))
+        return [], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, problem.n_labels)), None
+    cfg = problem.config
     ids = list(parts)
     qs = [parts[k] for k in ids]
-    return (ids, np.array([q.n for q in qs], dtype=float), np.array([q.sx for q in qs]),
-            np.array([q.sxx for q in qs]), np.array([q.counts for q in qs]))
+    n = np.array([q.n for q in qs], dtype=float)
+    sx, counts = np.array([q.sx for q in qs]), np.array([q.counts for q in qs])
+    pairs = None
+    if len(ids) >= 2:
+        mu = sx / (cfg.nw_kappa0 + n)[:, None]
+        logm = np.log(counts + cfg.label_beta) - np.log(n + problem.n_labels * cfg.label_beta)[:, None]
+        a, b = np.nonzero(~np.eye(len(ids), dtype=bool))
+        pairs = (np.asarray(ids)[a], np.asarray(ids)[b], mu[a], mu[b], logm[a], logm[b])
+    return ids, n, sx, np.array([q.sxx for q in qs]), counts, pairs
 
 
 def _type_arrays(problem: Problem, ts: TypeState | None):
-    return _stack_parts(problem, {}) if ts is None else ts.arrays
+    return (_stack_parts(problem, {}) if ts is None else ts.arrays)[:5]
 
 
 def _log_pred(problem: Problem, u, labels, n, sx, sxx, counts):
@@ -335,14 +345,12 @@ def _birth_context(problem: Problem, state: State, s: int) -> _BirthContext:
     if len(noise) >= 2:
         pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b = [], [], [], [], [], [], []
         for t, ts in state.types.items():
-            ids, n, sx, _, counts = _type_arrays(problem, ts)
-            if len(ids) < 2:
+            pairs = ts.arrays[5]
+            if pairs is None:
                 continue
-            mu = sx / (cfg.nw_kappa0 + n)[:, None]
-            logm = np.log(counts + cfg.label_beta) - np.log(n + problem.n_labels * cfg.label_beta)[:, None]
-            a, b = np.nonzero(~np.eye(len(ids), dtype=bool))
-            pair_t.append(np.full(len(a), t)), pa.append(np.asarray(ids)[a]), pb.append(np.asarray(ids)[b])
-            mu_a.append(mu[a]), mu_b.append(mu[b]), lab_a.append(logm[a]), lab_b.append(logm[b])
+            pair_t.append(np.full(len(pairs[0]), t))
+            for out, part in zip((pa, pb, mu_a, mu_b, lab_a, lab_b), pairs):
+                out.append(part)
         if pair_t:  # a list of arrays until concatenated
             xy, labels = scene.xy[noise], scene.labels[noise]
             dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
@@ -456,18 +464,19 @@ def _associations(problem: Problem, state: State, s: int, ctx: _BirthContext, po
     return tuple(parts), float(log_q)
 
 
-def birth_sample(rng, problem: Problem, state: State, s: int):
-    """Draw a new instance C = (T, t, d) from q_b on ``state``: (Instance with NEW markers, log q_b(C))."""
-    ctx = _birth_context(problem, state, s)
+def birth_sample(rng, problem: Problem, state: State, s: int, ctx: _BirthContext | None = None):
+    """Draw a new instance C = (T, t, d) from q_b on ``state``: (Instance with NEW markers, log q_b(C)).
+    ``ctx`` (``_birth_context`` of the same state and scene) may be passed to avoid recomputing it."""
+    ctx = _birth_context(problem, state, s) if ctx is None else ctx
     pose, t = _sample_pose_type(rng, problem, s, ctx)
     parts, log_qd = _associations(problem, state, s, ctx, pose, t, rng=rng)
     return Instance(pose, t, parts), _pose_type_log_q(problem, s, ctx, pose, t) + log_qd
 
 
-def birth_log_q(problem: Problem, state: State, s: int, inst: Instance) -> float:
+def birth_log_q(problem: Problem, state: State, s: int, inst: Instance, ctx: _BirthContext | None = None) -> float:
     """log q_b(C) of proposing ``inst`` from ``state`` (which must not contain it): parts and types of ``inst``
     absent from ``state`` count as new ones."""
-    ctx = _birth_context(problem, state, s)
+    ctx = _birth_context(problem, state, s) if ctx is None else ctx
     t = inst.type if inst.type in state.types else NEW
     ts = state.types.get(t)
     target = {i: (k if ts is not None and k in ts.parts else NEW) for k, i in inst.parts}
@@ -507,8 +516,9 @@ def propose_switch(rng, problem, state, s, j=None):
     edit = _Edit(problem, state)
     old = edit.detach(s, j)
     mid = edit.finish()
-    inst, log_q_new = birth_sample(rng, problem, mid, s)
-    log_q_old = birth_log_q(problem, mid, s, old)
+    ctx = _birth_context(problem, mid, s)
+    inst, log_q_new = birth_sample(rng, problem, mid, s, ctx)
+    log_q_old = birth_log_q(problem, mid, s, old, ctx)
     edit = _Edit(problem, mid)
     edit.attach(s, inst, j)
     return edit.finish(), log_q_old - log_q_new
