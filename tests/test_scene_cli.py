@@ -69,6 +69,17 @@ def test_parse_and_complete(fitted, tmp_path):
         assert e["scene"] in {s["id"] for s in inc_raw["scenes"]}
 
 
+def test_resume_continues_the_saved_chains(fitted, tmp_path):
+    out = fitted[1]
+    rc = cli.main(["resume", "scene", "--train", str(out), "--draws", "2", "--warmup", "0", "--no-progress",
+                   "--out", str(tmp_path / "more")])
+    assert rc == 0
+    first = az.from_netcdf(str(out / "exact.nc"))
+    more = az.from_netcdf(str(tmp_path / "more" / "exact.nc"))
+    assert more.posterior["log_joint"].shape == (2, 2)
+    assert more.posterior["n_covers"].shape[-1] == first.posterior["n_covers"].shape[-1]
+
+
 def test_bad_inputs_exit_with_a_message(fitted, tmp_path, capsys):
     raw = fitted[2]
     bad = json.loads(json.dumps(raw))

@@ -1,5 +1,5 @@
-"""Zoo adapter of the Chapter 5 scene model: ``fit scene --sampler exact`` plus the ``parse`` and ``complete``
-verbs, and the figures in the style of thesis Figs. 5.5-5.7 and 5.9."""
+"""Zoo adapter of the Chapter 5 scene model: ``fit scene --sampler exact`` plus the ``parse``, ``complete`` and
+``resume`` verbs, and the figures in the style of thesis Figs. 5.5-5.7 and 5.9."""
 
 import json
 import math
@@ -303,14 +303,40 @@ def _cmd_complete(args, models) -> int:
     return 0
 
 
+def resume(idata: az.InferenceData, draws: int, warmup: int, seed: int, progress: bool = True):
+    """Continue the chains of a fit (or parse) from their saved final states, on the same data; the scenes a
+    parse held fixed stay fixed."""
+    run = run_of(idata)
+    data = sd.validate(run["data"])
+    config = M.load_config(run["config"])
+    first = run["first_scene"]
+    problem = I.make_problem(data, config, movable=range(first, len(data.scenes)))
+    inits = [I.state_from_structure(problem, _structure(st)) for st in run["states"]]
+    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits)
+    n_first = sum(sc.n_objects for sc in data.scenes[:first])
+    return _to_idata(res, data, config, first_scene=first, first_object=n_first)
+
+
+def _cmd_resume(args, models) -> int:
+    if args.draws < 1 or args.warmup < 0 or args.seed < 0:
+        raise ValueError("draws must be >= 1, warmup and seed >= 0")
+    idata = resume(_load_train(args.train), args.draws, args.warmup, args.seed, args.progress)
+    out = Path(args.out)
+    arviz_bridge.save(idata, out / "exact.nc")
+    print(f"resumed {idata.posterior.sizes['chain']} chains for {args.draws} draws; wrote {out / 'exact.nc'}")
+    return 0
+
+
 def add_commands(subparsers) -> None:
     verbs = (("parse", _cmd_parse, "parse new scenes with the types learned by a fit"),
-             ("complete", _cmd_complete, "predict the missing objects of partial scenes"))
+             ("complete", _cmd_complete, "predict the missing objects of partial scenes"),
+             ("resume", _cmd_resume, "continue the chains of a fit or parse from their saved states"))
     for name, func, helptext in verbs:
         p = subparsers.add_parser(name, help=f"scene: {helptext}")
         p.add_argument("model", choices=["scene"])
-        p.add_argument("--train", required=True, help="output folder of `spatialzoo fit scene`")
-        p.add_argument("--data", required=True, help="scene file (JSON)")
+        p.add_argument("--train", required=True, help="output folder of `spatialzoo fit scene` (or parse)")
+        if name != "resume":
+            p.add_argument("--data", required=True, help="scene file (JSON)")
         p.add_argument("--out", required=True, type=Path)
         p.add_argument("--draws", type=int, default=100)
         p.add_argument("--warmup", type=int, default=50)
