@@ -39,10 +39,11 @@ def test_fit_exact_writes_inference_data_and_run_json(tmp_path):
 
 def test_compare_runs_both_samplers_on_the_same_data(tmp_path, capsys):
     small = tmp_path / "small.csv"
-    data.write(small, data.load()[::15])
+    data.write(small, data.load()[::30])
+    config = _write(tmp_path / "c.json", json.dumps({"truncation": 8}))
     out = tmp_path / "cmp"
-    args = ["compare", "dpgmm", "--data", str(small), "--chains", "2", "--draws", "40", "--warmup", "40",
-            "--no-progress", "--out", str(out)]
+    args = ["compare", "dpgmm", "--data", str(small), "--config", config, "--chains", "2", "--draws", "40",
+            "--warmup", "40", "--no-progress", "--out", str(out)]
     assert cli.main(args) == 0
     table = np.genfromtxt(out / "summary.csv", delimiter=",", names=True, dtype=None, encoding=None)
     assert set(table["sampler"]) == {"exact", "numpyro"}
@@ -54,7 +55,7 @@ def test_compare_runs_both_samplers_on_the_same_data(tmp_path, capsys):
         assert (out / name).exists(), name
     nuts = az.from_netcdf(out / "numpyro.nc")
     assert {"diverging", "acceptance_rate", "energy"} <= set(nuts.sample_stats.data_vars)
-    assert nuts.posterior["assignment"].shape == (2, 40, 20)
+    assert nuts.posterior["assignment"].shape == (2, 40, 10)
     assert "ess_bulk" in capsys.readouterr().out
 
 

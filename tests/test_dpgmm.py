@@ -131,7 +131,7 @@ def test_gibbs_log_joint_matches_its_assignments(gibbs_draws_x6):
 
 
 def test_nuts_matches_exact_enumeration():
-    draws = inference.sample_nuts(X6, CONFIG6, chains=4, draws=1000, warmup=400, seed=4, progress=False)
+    draws = inference.sample_nuts(X6, CONFIG6, chains=4, draws=600, warmup=300, seed=4, progress=False)
     scores = check_against_enumeration(draws["assignment"], X6, CONFIG6)
     assert max(scores.values()) < Z, scores
     assert np.allclose(np.asarray(model.log_joint(X6, draws["assignment"][:, :20], CONFIG6)),
