@@ -79,9 +79,12 @@ def plot_diagnostics(idatas: Mapping[str, az.InferenceData], var_names: list[str
         # Rank plots of integer draws crash in arviz 0.2x when a variable is constant; ranks of the float copy
         # are the same ranks.
         as_float = az.InferenceData(posterior=idata.posterior[list(var_names)].astype(float))
-        for kind, axes in (("trace", lambda: az.plot_trace(idata, var_names=list(var_names), compact=True)),
-                           ("rank", lambda: az.plot_rank(as_float, var_names=list(var_names)))):
-            fig = np.ravel(axes())[0].figure
+        for kind in ("trace", "rank"):
+            if kind == "trace":
+                axes = az.plot_trace(idata, var_names=list(var_names), compact=True)
+            else:
+                axes = az.plot_rank(as_float, var_names=list(var_names))
+            fig = np.ravel(axes)[0].figure
             fig.suptitle(f"{sampler}: {kind} plot")
             fig.tight_layout()
             path = out_dir / f"{kind}_{sampler}.png"
