@@ -1,0 +1,231 @@
+"""The antenna-centric RFID sensor model of Sec. 3.1 (Eqs. 3.1-3.3), learned from counts (Sec. 3.2.1), and its
+declarative numpyro twin for tag mapping.
+
+The model lives on a 2-D grid over the tag position Delta = (u, v) relative to the antenna (u forwards, v to the
+left). Per cell it holds the detection probability p(d | Delta) (Beta posterior mean of positive and negative
+counts) and a Gaussian over log-RSSI (mean and spread). The likelihood of an observation is Eq. (3.3):
+
+    combined:   p(s, d=1 | Delta) = N(log s; mu(Delta), sigma(Delta)^2) p(d=1 | Delta)
+    detection:  p(d=1 | Delta)                       (Vorst et al., the thesis' "tag detection model")
+    rssi:       N(log s; mu(Delta), sigma(Delta)^2)  (conditioned on the detection, "signal strength model")
+
+and, as optional negative information, p(d=0 | Delta) = 1 - p(d=1 | Delta) for a tag not detected. The grids are
+read by bilinear interpolation between cell centres (of p, mu and log sigma), one code path for numpy and for
+jax, so that the particle filter and NUTS target exactly the same posterior and the twin is differentiable.
+"""
+
+from dataclasses import dataclass, replace
+
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+KINDS = ("combined", "detection", "rssi")
+_LOG_2PI = float(np.log(2 * np.pi))
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Cells of ``cell`` metres over u in [u_min, u_max], v in [v_min, v_max] around the antenna."""
+
+    u_min: float = -2.0
+    u_max: float = 5.0
+    v_min: float = -3.5
+    v_max: float = 3.5
+    cell: float = 0.25
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(round((self.u_max - self.u_min) / self.cell)), int(round((self.v_max - self.v_min) / self.cell)))
+
+    def centres(self) -> tuple[np.ndarray, np.ndarray]:
+        nu, nv = self.shape
+        return (self.u_min + (np.arange(nu) + 0.5) * self.cell, self.v_min + (np.arange(nv) + 0.5) * self.cell)
+
+    def index(self, rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell indices (iu, iv) of relative positions (..., 2) and a mask of those inside the grid."""
+        iu = np.floor((rel[..., 0] - self.u_min) / self.cell).astype(int)
+        iv = np.floor((rel[..., 1] - self.v_min) / self.cell).astype(int)
+        nu, nv = self.shape
+        inside = (iu >= 0) & (iu < nu) & (iv >= 0) & (iv < nv)
+        return iu, iv, inside
+
+    @property
+    def reach(self) -> float:
+        """The largest distance from the antenna that the grid covers (the maximum reading range)."""
+        return float(max(abs(self.u_min), abs(self.u_max), abs(self.v_min), abs(self.v_max)))
+
+
+def bilinear(grid: Grid, values, rel, xp=np):
+    """Bilinear interpolation of cell-centre ``values`` (nu, nv) or (nu, nv, k) at relative positions ``rel`` (..., 2); clamped
+    to the outermost cell centres outside the grid. ``xp`` is numpy or jax.numpy."""
+    nu, nv = grid.shape
+    fu = xp.clip((rel[..., 0] - grid.u_min) / grid.cell - 0.5, 0.0, nu - 1.0)
+    fv = xp.clip((rel[..., 1] - grid.v_min) / grid.cell - 0.5, 0.0, nv - 1.0)
+    iu = xp.clip(xp.floor(fu), 0, nu - 2).astype(int)
+    iv = xp.clip(xp.floor(fv), 0, nv - 2).astype(int)
+    wu, wv = fu - iu, fv - iv
+    if values.ndim == 3:  # stacked grids (nu, nv, k): interpolate all k at once
+        wu, wv = wu[..., None], wv[..., None]
+    v00, v10 = values[iu, iv], values[iu + 1, iv]
+    v01, v11 = values[iu, iv + 1], values[iu + 1, iv + 1]
+    return (1 - wu) * (1 - wv) * v00 + wu * (1 - wv) * v10 + (1 - wu) * wv * v01 + wu * wv * v11
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The grid sensor model of Eq. (3.3); ``kind`` selects the combined model or one of its two components."""
+
+    grid: Grid
+    p_detect: np.ndarray  # (nu, nv) in (0, 1)
+    rssi_mean: np.ndarray  # (nu, nv) mean of log-RSSI
+    rssi_sd: np.ndarray  # (nu, nv) > 0
+    kind: str = "combined"
+    n_pos: np.ndarray | None = None  # the counts it was learned from (None for hand-made models)
+    n_neg: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        for name in ("p_detect", "rssi_mean", "rssi_sd"):
+            if np.shape(getattr(self, name)) != self.grid.shape:
+                raise ValueError(f"{name} must have the grid's shape {self.grid.shape}")
+
+    def with_kind(self, kind: str) -> "SensorModel":
+        return replace(self, kind=kind)
+
+    def log_likelihood(self, rel, log_rssi, detected, negative: bool = True, xp=np):
+        """log p(z | Delta) per observation: detections (``detected`` True) by Eq. (3.3) or its components;
+        non-detections by log(1 - p) when ``negative`` (and for the detection-bearing kinds), else 0."""
+        p = bilinear(self.grid, xp.asarray(self.p_detect), rel, xp)
+        out = xp.zeros(p.shape)
+        if self.kind in ("combined", "detection"):
+            out = out + xp.where(detected, xp.log(p), xp.log1p(-p) if negative else 0.0)
+        if self.kind in ("combined", "rssi"):
+            mu = bilinear(self.grid, xp.asarray(self.rssi_mean), rel, xp)
+            log_sd = bilinear(self.grid, xp.log(xp.asarray(self.rssi_sd)), rel, xp)
+            z = (log_rssi - mu) * xp.exp(-log_sd)
+            out = out + xp.where(detected, -0.5 * z * z - log_sd - 0.5 * _LOG_2PI, 0.0)
+        return out
+
+
+@dataclass(frozen=True)
+class Counts:
+    """Sufficient statistics of Sec. 3.2.1 per cell: positive and negative detection events, and the sum and sum
+    of squares of the log-RSSI of the positive ones."""
+
+    n_pos: np.ndarray
+    n_neg: np.ndarray
+    s1: np.ndarray
+    s2: np.ndarray
+
+    def __add__(self, other: "Counts") -> "Counts":
+        return Counts(self.n_pos + other.n_pos, self.n_neg + other.n_neg, self.s1 + other.s1, self.s2 + other.s2)
+
+
+def count_events(grid: Grid, antenna_poses: np.ndarray, tag_xy: np.ndarray, det_cycle: np.ndarray,
+                 det_antenna: np.ndarray, det_tag: np.ndarray, det_log_rssi: np.ndarray,
+                 chunk: int = 512) -> Counts:
+    """Register every (cycle, antenna, tag) as a positive event (detected) or a negative one (not detected) at the
+    tag's position relative to the antenna (Sec. 3.2.1). ``antenna_poses`` (T, A, 3); ``tag_xy`` (G, 2) the
+    (known or estimated) tag locations; the detections as parallel arrays of cycle, antenna, tag index, log-RSSI.
+    """
+    from spatialzoo.data.rfid import relative_position
+
+    n_cycles = antenna_poses.shape[0]
+    nu, nv = grid.shape
+    total = np.zeros(nu * nv)
+    for start in range(0, n_cycles, chunk):
+        rel = relative_position(antenna_poses[start:start + chunk, :, None, :], tag_xy[None, None])
+        iu, iv, inside = grid.index(rel)
+        total += np.bincount((iu * nv + iv)[inside], minlength=nu * nv)
+    rel = relative_position(antenna_poses[det_cycle, det_antenna], tag_xy[det_tag])
+    iu, iv, inside = grid.index(rel)
+    flat = (iu * nv + iv)[inside]
+    pos = np.bincount(flat, minlength=nu * nv)
+    s1 = np.bincount(flat, det_log_rssi[inside], minlength=nu * nv)
+    s2 = np.bincount(flat, det_log_rssi[inside] ** 2, minlength=nu * nv)
+    shape = (nu, nv)
+    return Counts(pos.reshape(shape).astype(float), np.maximum(total - pos, 0).reshape(shape).astype(float),
+                  s1.reshape(shape), s2.reshape(shape))
+
+
+def learn(grid: Grid, counts: Counts, beta_prior=(0.5, 10.0), rssi_prior_weight: float = 2.0,
+          min_sd: float = 0.05, kind: str = "combined") -> SensorModel:
+    """The model of Eq. (3.3) from counts: p = (n+ + a) / (n+ + n- + a + b) (Beta posterior mean) and per-cell
+    log-RSSI mean and variance shrunk towards the global ones with ``rssi_prior_weight`` pseudo-observations."""
+    a, b = beta_prior
+    if a <= 0 or b <= 0:
+        raise ValueError(f"beta_prior must be two positive numbers, got {beta_prior!r}")
+    p = (counts.n_pos + a) / (counts.n_pos + counts.n_neg + a + b)
+    n = counts.n_pos
+    n_all = n.sum()
+    if n_all < 2:
+        raise ValueError("counts: fewer than two detections inside the grid; cannot learn the RSSI model")
+    m0 = counts.s1.sum() / n_all
+    v0 = max(counts.s2.sum() / n_all - m0 * m0, min_sd**2)
+    k0 = rssi_prior_weight
+    mean_n = np.divide(counts.s1, n, out=np.full_like(n, m0), where=n > 0)
+    ss = np.maximum(counts.s2 - n * mean_n**2, 0.0)
+    mu = (counts.s1 + k0 * m0) / (n + k0)
+    var = (ss + k0 * v0 + n * k0 / (n + k0) * (mean_n - m0) ** 2) / (n + k0)
+    return SensorModel(grid, p, mu, np.sqrt(np.maximum(var, min_sd**2)), kind, counts.n_pos, counts.n_neg)
+
+
+def cone_model(grid: Grid, log_rssi: np.ndarray, p_inside: float = 0.2, p_outside: float = 0.005,
+               half_angle: float = np.deg2rad(60), reach: float = 3.0, kind: str = "combined") -> SensorModel:
+    """A plain, plausible starting model for bootstrapping (Sec. 3.2.2, after Haehnel et al.): detections with
+    probability ``p_inside`` inside a cone in front of the antenna, RSSI falling linearly with distance from the
+    90% to the 10% quantile of the observed log-RSSI, with the observed spread."""
+    cu, cv = grid.centres()
+    u, v = np.meshgrid(cu, cv, indexing="ij")
+    r = np.hypot(u, v)
+    inside = (u > 0) & (np.abs(np.arctan2(v, u)) < half_angle) & (r < reach)
+    p = np.where(inside, p_inside, p_outside)
+    hi, lo = np.quantile(log_rssi, [0.9, 0.1])
+    mu = hi - (hi - lo) * np.clip(r / reach, 0.0, 1.5)
+    sd = np.full(grid.shape, float(np.std(log_rssi)))
+    return SensorModel(grid, p, mu, sd, kind)
+
+
+def symmetric_kl(a: SensorModel, b: SensorModel) -> dict[str, float]:
+    """The average over grid cells of the symmetric Kullback-Leibler divergence between two models' detection
+    Bernoullis and between their log-RSSI Gaussians (Fig. 3.6 b-c)."""
+    p, q = np.clip(a.p_detect, 1e-9, 1 - 1e-9), np.clip(b.p_detect, 1e-9, 1 - 1e-9)
+    kl_det = (p - q) * (np.log(p) - np.log(q)) + (q - p) * (np.log1p(-p) - np.log1p(-q))
+    va, vb = a.rssi_sd**2, b.rssi_sd**2
+    dm2 = (a.rssi_mean - b.rssi_mean) ** 2
+    kl_rssi = 0.5 * ((va + dm2) / vb + (vb + dm2) / va) - 1.0
+    return {"detection": float(kl_det.mean()), "rssi": float(kl_rssi.mean())}
+
+
+# ------------------------------------------------------------------------------------------------- numpyro twin
+def tag_locations_model(antenna: jnp.ndarray, tag_index: jnp.ndarray, log_rssi: jnp.ndarray,
+                        detected: jnp.ndarray, box_low: jnp.ndarray, box_high: jnp.ndarray,
+                        sensor: SensorModel):
+    """Tag locations given known antenna poses and readings (Sec. 3.3, the batch form of Eq. 3.4).
+
+    Each tag's location has a uniform prior over the box of the maximum reading range around the antenna pose
+    at its first detection (``box_low``, ``box_high``: (G, 2)); every reading r (antenna pose ``antenna[r]``, tag
+    ``tag_index[r]``, ``detected[r]``, ``log_rssi[r]``, ignored when not detected) has the likelihood of the
+    bilinearly interpolated sensor model. Rows with ``detected`` False are the optional negative information.
+    """
+    with numpyro.plate("tag", box_low.shape[0]):
+        tag_x = numpyro.sample("tag_x", dist.Uniform(box_low[:, 0], box_high[:, 0]))
+        tag_y = numpyro.sample("tag_y", dist.Uniform(box_low[:, 1], box_high[:, 1]))
+    xy = jnp.stack([tag_x[tag_index], tag_y[tag_index]], axis=-1)
+    dx, dy = xy[:, 0] - antenna[:, 0], xy[:, 1] - antenna[:, 1]
+    c, s = jnp.cos(antenna[:, 2]), jnp.sin(antenna[:, 2])
+    rel = jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    # one gather for the three grids: (nu, nv, 3) -> (R, 3)
+    stacked = jnp.stack([jnp.asarray(sensor.p_detect), jnp.asarray(sensor.rssi_mean),
+                         jnp.log(jnp.asarray(sensor.rssi_sd))], axis=-1)
+    p, mu, log_sd = jnp.moveaxis(bilinear(sensor.grid, stacked, rel, jnp), -1, 0)
+    with numpyro.plate("reading", tag_index.shape[0]):
+        if sensor.kind in ("combined", "detection"):
+            numpyro.sample("detected", dist.Bernoulli(probs=p), obs=detected.astype(jnp.float64))
+        if sensor.kind in ("combined", "rssi"):
+            sd = jnp.exp(log_sd)
+            with numpyro.handlers.mask(mask=detected):
+                numpyro.sample("log_rssi", dist.Normal(mu, sd), obs=log_rssi)
