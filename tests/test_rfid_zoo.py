@@ -1,0 +1,61 @@
+"""The rfid zoo adapter and CLI: fit with both samplers, config validation."""
+
+import json
+
+import arviz as az
+import numpy as np
+import pytest
+
+from spatialzoo import cli
+from spatialzoo.zoo import RunSettings
+from spatialzoo.zoo import rfid as zoo_rfid
+
+
+@pytest.fixture(scope="module")
+def office():
+    return zoo_rfid.load_data(None)
+
+
+def test_cli_fit_pf_writes_inference_data(tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"n_particles": 200}))
+    rc = cli.main(["fit", "rfid", "--sampler", "pf", "--chains", "2", "--draws", "100", "--config", str(cfg),
+                   "--no-progress", "--out", str(tmp_path)])
+    assert rc == 0
+    idata = az.from_netcdf(tmp_path / "pf.nc")
+    assert idata.posterior.tag_x.dims == ("chain", "draw", "tag") and idata.posterior.tag_x.shape == (2, 100, 28)
+    assert idata.posterior.attrs["sampling_seconds"] > 0
+    assert json.loads((tmp_path / "run.json").read_text())["model"] == "rfid"
+
+
+def test_fit_pf_maps_tags_close_to_truth(office):
+    idata = zoo_rfid.fit("pf", office, zoo_rfid.load_config({"n_particles": 1000}),
+                         RunSettings(chains=2, draws=200, seed=1, progress=False))
+    table = zoo_rfid.tag_error_table({"pf": idata}, office)
+    assert table.median_error_m[0] < 0.2 and table.mean_error_m[0] < 0.5
+    # the draws are resampled particles: chains agree for most tags
+    summary = az.summary(idata, var_names=["tag_x"], round_to="none")
+    assert np.mean(summary.r_hat < 1.1) > 0.8
+
+
+@pytest.mark.slow
+def test_fit_numpyro_maps_tags_close_to_truth(office):
+    cfg = zoo_rfid.load_config({"n_particles": 300})
+    settings = RunSettings(chains=1, draws=60, warmup=60, seed=0, progress=False)
+    nuts = zoo_rfid.fit("numpyro", office, cfg, settings)
+    assert set(nuts.posterior.data_vars) == {"tag_x", "tag_y"} and "diverging" in nuts.sample_stats
+    table = zoo_rfid.tag_error_table({"numpyro": nuts}, office)
+    assert table.median_error_m[0] < 0.2
+
+
+@pytest.mark.parametrize("raw, field", [({"n_particles": 1}, "n_particles"), ({"kind": "both"}, "kind"),
+                                        ({"sensor": "magic"}, "sensor"), ({"bogus": 1}, "unknown"),
+                                        ({"negative": "yes"}, "negative"), ({"max_range": 0.1}, "max_range")])
+def test_bad_config_refused(raw, field):
+    with pytest.raises(ValueError, match=field):
+        zoo_rfid.load_config(raw)
+
+
+def test_cli_bad_data_is_an_error(tmp_path, capsys):
+    rc = cli.main(["fit", "rfid", "--sampler", "pf", "--data", str(tmp_path / "nope"), "--out", str(tmp_path)])
+    assert rc == 2 and "readings" in capsys.readouterr().err
