@@ -426,3 +426,14 @@ def write_defaults(directory: str | Path | None = None) -> list[Path]:
     """Regenerate the shipped office log (seed 0) in ``directory`` (default: data/default)."""
     directory = Path(directory) if directory else Path(__file__).parent / "default"
     return save_log(office_log(0), directory / "rfid_office")
+
+
+def concatenate_logs(logs: list[RFIDLog]) -> RFIDLog:
+    """One log made of several runs in the same world, one after the other (time stamps shifted)."""
+    readings, poses, offset = [], [], 0.0
+    for log in logs:
+        readings.append(log.readings.assign(t=log.readings.t + offset - log.poses.t.iloc[0]))
+        poses.append(log.poses.assign(t=log.poses.t + offset - log.poses.t.iloc[0]))
+        offset += log.duration + DT
+    return validate_log(RFIDLog(pd.concat(readings, ignore_index=True), pd.concat(poses, ignore_index=True),
+                                logs[0].antennas, logs[0].world))

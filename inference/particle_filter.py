@@ -17,8 +17,16 @@ from abc import ABC, abstractmethod
 from typing import Callable, NamedTuple
 
 import numpy as np
-from scipy.special import logsumexp
 from tqdm.auto import tqdm
+
+
+def logsumexp(a: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
+    """log sum exp along ``axis`` (a lean version of scipy's for the filter's inner loop; rows that are all
+    -inf give -inf)."""
+    m = np.max(a, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
+    return out if keepdims else np.squeeze(out, axis=axis)
 
 
 class StateSpaceModel(ABC):
@@ -130,7 +138,8 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
     try:
         for t in steps:
             if t > 0:
-                need = effective_sample_size(log_w) < ess_fraction * n_particles
+                w = np.exp(log_w)  # normalized
+                need = 1.0 / np.sum(w * w, axis=-1) < ess_fraction * n_particles
                 if need.any():
                     x, log_w = _resample_rows(rng, model, x, log_w, need, liu_west_gamma)
                     n_resampled += need

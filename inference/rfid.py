@@ -198,3 +198,173 @@ def cone_centroids(log: RFIDLog, tag_ids, ahead: float = 1.0) -> np.ndarray:
     counts = np.bincount(d.tag, minlength=len(tag_ids))
     sums = np.stack([np.bincount(d.tag, pts[:, j], minlength=len(tag_ids)) for j in range(2)], axis=1)
     return sums / np.maximum(counts, 1)[:, None]
+
+
+# -------------------------------------------------------------------------------------------- bootstrapping
+class BootstrapRecord(NamedTuple):
+    iteration: int
+    kind: str
+    mean_error_m: float
+    median_error_m: float
+    kl_detection: float
+    kl_rssi: float
+
+
+def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
+              settings: MappingSettings = MappingSettings(), reference: sensor_models.SensorModel | None = None,
+              grid: sensor_models.Grid = sensor_models.Grid(), seed: int = 0, progress: bool = False):
+    """Sec. 3.2.2: start from the plain cone model, then alternate (a) mapping the tags with the current model
+    (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the final
+    model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the
+    tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model)."""
+    from tqdm.auto import tqdm
+
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+    reference = reference or semi_autonomous_model([log], grid)
+    sensor = sensor_models.cone_model(grid, np.log(log.readings.rssi.to_numpy()), kind=kind)
+    records = []
+    for it in tqdm(range(iterations + 1), disable=not progress, desc=f"bootstrap {kind}", leave=False):
+        tm = map_tags(log, sensor.with_kind(kind), settings, seed=seed + it)
+        err = tag_errors(tm, log)
+        kl = sensor_models.symmetric_kl(sensor, reference)
+        records.append(BootstrapRecord(it, kind, float(err.mean()), float(np.median(err)), kl["detection"],
+                                       kl["rssi"]))
+        if it == iterations:
+            break
+        d = detections(log, tm.tag_ids)
+        counts = sensor_models.count_events(grid, log.antenna_poses(), tm.mean, d.cycle, d.antenna, d.tag,
+                                            d.log_rssi)
+        sensor = sensor_models.learn(grid, counts, kind=kind)
+    return sensor, tm, records
+
+
+# ------------------------------------------------------------------------------------ Monte Carlo localization
+class GridObservation:
+    """The grid sensor model as the observation of MCL: log p(z | Delta(antenna pose, l_g)) per particle."""
+
+    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray):
+        self.sensor, self.tag_xy = sensor, np.asarray(tag_xy, float)
+
+    def __call__(self, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
+        return self.sensor.log_likelihood(relative_position(antenna_pose, self.tag_xy[tag]), log_rssi, True)
+
+
+class Localization(pf.StateSpaceModel):
+    """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
+
+    Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
+    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation: the sum
+    over the cycle's detections of ``observation(antenna_pose, tag, log_rssi)``; particles in occupied cells
+    get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
+    """
+
+    def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
+                 n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0):
+        self.obs, self.motion, self.antennas, self.world = observation, motion, antennas, world
+        self.det, self.n_steps, self.start = det, n_cycles, np.asarray(start, float)
+        self.start_sd, self.log_occupied = np.asarray(start_sd, float), log_occupied
+        order = np.argsort(det.cycle, kind="stable")
+        cyc = det.cycle[order]
+        self._rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
+                                                 np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
+        self._cum = np.cumsum(motion.transition, axis=1)
+
+    def initial(self, rng, n):
+        x = np.empty((1, n, 7))
+        x[0, :, :3] = self.start + self.start_sd * rng.standard_normal((n, 3))
+        m = rng.integers(0, 7, n)
+        x[0, :, 3:6] = self.motion.velocity_mean[m] + self.motion.velocity_sd[m] * rng.standard_normal((n, 3))
+        x[0, :, 6] = m
+        return x
+
+    def transition(self, rng, t, x):
+        x = x.copy()
+        m = x[0, :, 6].astype(int)
+        new = np.minimum((self._cum[m] < rng.random((len(m), 1))).sum(1), 6)
+        changed = new != m
+        k = new[changed]
+        x[0, changed, 3:6] = (self.motion.velocity_mean[k]
+                              + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3)))
+        x[0, :, 6] = new
+        dt, th = self.motion.dt, x[0, :, 2]
+        c, s = np.cos(th), np.sin(th)
+        x[0, :, 0] += dt * (c * x[0, :, 3] - s * x[0, :, 4])
+        x[0, :, 1] += dt * (s * x[0, :, 3] + c * x[0, :, 4])
+        x[0, :, 2] = (th + dt * x[0, :, 5] + np.pi) % (2 * np.pi) - np.pi
+        return x
+
+    def log_observation(self, t, x):
+        from spatialzoo.data.rfid import antenna_poses
+
+        out = np.where(self.world.occupied(x[0, :, 0], x[0, :, 1]), self.log_occupied, 0.0)
+        rows = self._rows[t]
+        if len(rows):
+            ant = antenna_poses(x[0, :, :3], self.antennas)  # (N, A, 3)
+            for k in rows:
+                out = out + self.obs(ant[:, self.det.antenna[k]], self.det.tag[k], self.det.log_rssi[k])
+        return out[None]
+
+
+class LocalizationResult(NamedTuple):
+    mean_pose: np.ndarray  # (T, 3) weighted mean (circular mean of theta)
+    best_pose: np.ndarray  # (T, 3) highest-weight particle at each step
+    seconds: float
+
+
+def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
+             seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15)) -> LocalizationResult:
+    """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
+    filter starts around the log's first true pose. ValueError when a reading names a tag not in the map."""
+    import time
+
+    det = detections(log, tag_ids)
+    start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
+    model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd)
+
+    def summarize(t, x, lw):
+        w = np.exp(lw[0])
+        mean = [w @ x[0, :, 0], w @ x[0, :, 1], np.arctan2(w @ np.sin(x[0, :, 2]), w @ np.cos(x[0, :, 2]))]
+        return np.concatenate([mean, x[0, int(np.argmax(lw[0])), :3]])
+
+    t0 = time.perf_counter()
+    out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
+    seconds = time.perf_counter() - t0
+    s = np.array(out.summaries)
+    return LocalizationResult(s[:, :3], s[:, 3:], seconds)
+
+
+def localization_errors(result: LocalizationResult, log: RFIDLog) -> dict[str, float]:
+    """Average position (m) and orientation (deg) errors of the mean and best-particle estimates."""
+    truth = log.poses[["x", "y", "theta"]].to_numpy(float)[: len(result.mean_pose)]
+    out = {}
+    for name, est in (("mean", result.mean_pose), ("best", result.best_pose)):
+        out[f"position_error_m_{name}"] = float(np.mean(np.hypot(*(est[:, :2] - truth[:, :2]).T)))
+        dth = (est[:, 2] - truth[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out[f"orientation_error_deg_{name}"] = float(np.degrees(np.mean(np.abs(dth))))
+    return out
+
+
+class GPObservation:
+    """A GP signal-strength map (``models.rfid.GPSignalMap``) as the observation of MCL."""
+
+    def __init__(self, gp: sensor_models.GPSignalMap):
+        self.gp = gp
+
+    def __call__(self, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
+        return sensor_models.gp_log_likelihood(self.gp, antenna_pose, tag, log_rssi)
+
+
+def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:
+    """Train one GP map per tag in ``tag_ids`` on the detections of ``logs`` at their (known) antenna poses."""
+    poses = [[] for _ in tag_ids]
+    values = [[] for _ in tag_ids]
+    for log in logs:
+        d = detections(log, tag_ids)
+        ant = log.antenna_poses()[d.cycle, d.antenna]
+        for g in range(len(tag_ids)):
+            sel = d.tag == g
+            poses[g].append(ant[sel])
+            values[g].append(d.log_rssi[sel])
+    return sensor_models.fit_gp_maps([np.concatenate(p) for p in poses], [np.concatenate(v) for v in values],
+                                     kind, **kwargs)

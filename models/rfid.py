@@ -15,6 +15,7 @@ jax, so that the particle filter and NUTS target exactly the same posterior and 
 """
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import jax.numpy as jnp
 import numpy as np
@@ -95,18 +96,22 @@ class SensorModel:
     def with_kind(self, kind: str) -> "SensorModel":
         return replace(self, kind=kind)
 
-    def log_likelihood(self, rel, log_rssi, detected, negative: bool = True, xp=np):
+    @cached_property
+    def stacked(self) -> np.ndarray:
+        """(nu, nv, 3): p, mu and log sigma, interpolated together."""
+        return np.stack([self.p_detect, self.rssi_mean, np.log(self.rssi_sd)], axis=-1)
+
+    def log_likelihood(self, rel, log_rssi, detected, negative: bool = True):
         """log p(z | Delta) per observation: detections (``detected`` True) by Eq. (3.3) or its components;
         non-detections by log(1 - p) when ``negative`` (and for the detection-bearing kinds), else 0."""
-        p = bilinear(self.grid, xp.asarray(self.p_detect), rel, xp)
-        out = xp.zeros(p.shape)
+        vals = bilinear(self.grid, self.stacked, rel)
+        p, mu, log_sd = vals[..., 0], vals[..., 1], vals[..., 2]
+        out = np.zeros(p.shape)
         if self.kind in ("combined", "detection"):
-            out = out + xp.where(detected, xp.log(p), xp.log1p(-p) if negative else 0.0)
+            out = out + np.where(detected, np.log(p), np.log1p(-p) if negative else 0.0)
         if self.kind in ("combined", "rssi"):
-            mu = bilinear(self.grid, xp.asarray(self.rssi_mean), rel, xp)
-            log_sd = bilinear(self.grid, xp.log(xp.asarray(self.rssi_sd)), rel, xp)
-            z = (log_rssi - mu) * xp.exp(-log_sd)
-            out = out + xp.where(detected, -0.5 * z * z - log_sd - 0.5 * _LOG_2PI, 0.0)
+            z = (log_rssi - mu) * np.exp(-log_sd)
+            out = out + np.where(detected, -0.5 * z * z - log_sd - 0.5 * _LOG_2PI, 0.0)
         return out
 
 
@@ -229,3 +234,103 @@ def tag_locations_model(antenna: jnp.ndarray, tag_index: jnp.ndarray, log_rssi: 
             sd = jnp.exp(log_sd)
             with numpyro.handlers.mask(mask=detected):
                 numpyro.sample("log_rssi", dist.Normal(mu, sd), obs=log_rssi)
+
+
+# ------------------------------------------------------------------------------------------------ motion model
+@dataclass(frozen=True)
+class MotionModel:
+    """The 7-state motion model of Sec. 3.4: p(m_{t+1} | m_t) and per-state Gaussians over the cart-frame
+    velocities (v_x, v_y, v_theta) (Eqs. 3.13-3.15)."""
+
+    transition: np.ndarray  # (7, 7), rows sum to one
+    velocity_mean: np.ndarray  # (7, 3)
+    velocity_sd: np.ndarray  # (7, 3)
+    dt: float = 0.1
+
+
+def learn_motion_model(trajectories, n_states: int = 7, dt: float = 0.1, prior_count: float = 0.5,
+                       min_sd: float = 0.01) -> MotionModel:
+    """Learn the motion model from labelled trajectories: arrays (T, 4) of x, y, theta, motion_state sampled
+    every ``dt`` seconds. Velocities are finite differences in the cart frame; unseen states get zero mean and
+    a wide spread."""
+    counts = np.full((n_states, n_states), prior_count)
+    vel, lab = [], []
+    for traj in trajectories:
+        traj = np.asarray(traj, float)
+        m = traj[:, 3].astype(int)
+        np.add.at(counts, (m[:-1], m[1:]), 1.0)
+        d = np.diff(traj[:, :3], axis=0)
+        c, s = np.cos(traj[:-1, 2]), np.sin(traj[:-1, 2])
+        dth = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        vel.append(np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], dth], axis=1) / dt)
+        lab.append(m[:-1])
+    vel, lab = np.concatenate(vel), np.concatenate(lab)
+    mean = np.zeros((n_states, 3))
+    sd = np.full((n_states, 3), 0.5)
+    for k in range(n_states):
+        if np.sum(lab == k) >= 2:
+            mean[k] = vel[lab == k].mean(0)
+            sd[k] = np.maximum(vel[lab == k].std(0), min_sd)
+    return MotionModel(counts / counts.sum(1, keepdims=True), mean, sd, dt)
+
+
+# ----------------------------------------------------------------------------------- GP signal-strength maps
+@dataclass(frozen=True)
+class GPSignalMap:
+    """Per-tag Gaussian-process maps of log-RSSI over the detecting antenna's position ("point", after Ferris et
+    al.) or pose ("pose": a squared-exponential kernel in (x, y) times exp(-(1 - cos dtheta) / l_theta^2), which
+    respects the wrap-around of angles). Training sets are padded to the same size with inert points (huge noise)
+    so one compiled predictor serves every tag. The observation model is N(log s; mu_g(x), var_g(x) + sn^2)."""
+
+    kind: str
+    inputs: np.ndarray  # (G, M, 3) antenna poses of the training detections
+    alpha: np.ndarray  # (G, M) K^-1 (y - m0)
+    k_inv: np.ndarray  # (G, M, M)
+    mean: float
+    signal_sd: float
+    noise_sd: float
+    length: float
+    length_theta: float
+
+
+def _gp_kernel(a, b, kind, sf, length, length_theta, xp):
+    d2 = (a[..., :, None, 0] - b[..., None, :, 0]) ** 2 + (a[..., :, None, 1] - b[..., None, :, 1]) ** 2
+    k = sf * sf * xp.exp(-0.5 * d2 / length**2)
+    if kind == "pose":
+        k = k * xp.exp(-(1.0 - xp.cos(a[..., :, None, 2] - b[..., None, :, 2])) / length_theta**2)
+    return k
+
+
+def fit_gp_maps(poses_by_tag: list[np.ndarray], log_rssi_by_tag: list[np.ndarray], kind: str = "pose",
+                max_points: int = 80, length: float = 1.0, length_theta: float = 0.7, noise_sd: float = 0.35,
+                seed: int = 0) -> GPSignalMap:
+    """GP maps from each tag's training detections (antenna poses (n_g, 3) and log-RSSI (n_g,)); at most
+    ``max_points`` random detections per tag. Fixed hyperparameters: prior mean and signal sd are the global
+    mean and sd of the training log-RSSI."""
+    if kind not in ("point", "pose"):
+        raise ValueError(f"kind must be 'point' or 'pose', got {kind!r}")
+    rng = np.random.default_rng(seed)
+    all_y = np.concatenate([np.asarray(y, float) for y in log_rssi_by_tag if len(y)])
+    m0, sf = float(all_y.mean()), float(all_y.std())
+    n_tags = len(poses_by_tag)
+    inputs = np.zeros((n_tags, max_points, 3))
+    y = np.zeros((n_tags, max_points))
+    noise = np.full((n_tags, max_points), 1e6)  # padding: inert points
+    for g, (x, s) in enumerate(zip(poses_by_tag, log_rssi_by_tag)):
+        keep = rng.permutation(len(s))[:max_points]
+        inputs[g, : len(keep)], y[g, : len(keep)] = np.asarray(x)[keep], np.asarray(s)[keep] - m0
+        noise[g, : len(keep)] = noise_sd**2
+        inputs[g, len(keep):, :2] = 1e4  # far away
+    k = _gp_kernel(inputs, inputs, kind, sf, length, length_theta, np) + noise[:, :, None] * np.eye(max_points)
+    k_inv = np.linalg.inv(k)
+    alpha = np.einsum("gij,gj->gi", k_inv, y)
+    return GPSignalMap(kind, inputs, alpha, k_inv, m0, sf, noise_sd, length, length_theta)
+
+
+def gp_log_likelihood(gp: GPSignalMap, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
+    """log N(log s; mu_g(x), var_g(x) + sn^2) at antenna poses (N, 3) for tag index ``tag``."""
+    ks = _gp_kernel(antenna_pose, gp.inputs[tag], gp.kind, gp.signal_sd, gp.length, gp.length_theta, np)
+    mu = gp.mean + ks @ gp.alpha[tag]
+    var = np.maximum(gp.signal_sd**2 - np.einsum("nm,mk,nk->n", ks, gp.k_inv[tag], ks, optimize=True), 1e-9)
+    var = var + gp.noise_sd**2
+    return -0.5 * (log_rssi - mu) ** 2 / var - 0.5 * np.log(2 * np.pi * var)

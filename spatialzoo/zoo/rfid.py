@@ -231,6 +231,253 @@ def plot_inverse_sensor_model(sensor: models.SensorModel, path: Path, rssi_level
     return Path(path)
 
 
+
+
+def plot_bootstrap(table, reference, path: Path) -> Path:
+    """Fig. 3.6: tag error per bootstrapping iteration per model kind (semi-autonomous levels dashed) and the
+    symmetric KL divergences of the detection and RSSI components to the semi-autonomous model."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    colours = {"combined": "k", "detection": "tab:blue", "rssi": "tab:red"}
+    for kind, grp in table.groupby("kind", sort=False):
+        agg = grp.groupby("iteration").mean_error_m.agg(["mean", "std", "count"])
+        err = 2 * agg["std"].fillna(0) / np.sqrt(agg["count"])
+        axes[0].errorbar(agg.index, agg["mean"], yerr=err, color=colours[kind], label=kind, capsize=2)
+        if kind in reference:
+            axes[0].axhline(reference[kind], color=colours[kind], ls="--", lw=0.8)
+        kl = grp.groupby("iteration")[["kl_rssi", "kl_detection"]].mean()
+        axes[1].plot(kl.index, kl.kl_rssi, color=colours[kind], label=kind)
+        axes[2].plot(kl.index, kl.kl_detection, color=colours[kind], label=kind)
+    axes[0].set_title("(a) average tag error [m] (dashed: semi-autonomous)")
+    axes[1].set_title("(b) symmetric KL, RSSI model")
+    axes[2].set_title("(c) symmetric KL, detection model")
+    for ax in axes:
+        ax.set_xlabel("bootstrapping iteration")
+        ax.legend(fontsize=8)
+    axes[1].set_yscale("log")
+    axes[2].set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_localization(table, path: Path) -> Path:
+    """Fig. 3.8: position error, orientation error and runtime per sensor model."""
+    plt = _plt()
+    agg = table.groupby("model", sort=False).agg(["mean", "std"])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, col, title in zip(axes, ("position_error_m_best", "orientation_error_deg_best", "seconds"),
+                              ("(a) position error [m]", "(b) orientation error [deg]", "(c) runtime [s]")):
+        ax.bar(agg.index, agg[(col, "mean")], yerr=2 * agg[(col, "std")].fillna(0), color="0.6", capsize=3)
+        ax.set_title(title)
+        ax.tick_params(axis="x", rotation=30)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_trajectory(result, log: data.RFIDLog, path: Path) -> Path:
+    """Fig. 3.7: estimated (black) versus ground-truth (red) trajectory."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 6))
+    _draw_map(ax, log.world)
+    ax.plot(log.poses.x, log.poses.y, color="tab:red", lw=1.2, label="ground truth")
+    ax.plot(result.best_pose[:, 0], result.best_pose[:, 1], color="k", lw=0.8, label="estimate (best particle)")
+    ax.scatter(log.world.tags.x, log.world.tags.y, s=3, color="tab:green", label="tags")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+# ------------------------------------------------------------------------------------------- chapter verbs
+LOCALIZATION_MODELS = ("combined", "detection", "rssi", "gp_point", "gp_pose")
+
+
+def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False):
+    """Bootstrapping on ``log`` for each kind, plus semi-autonomous reference errors; (table, reference)."""
+    import pandas as pd
+
+    settings = inference.MappingSettings(n_particles=n_particles)
+    reference_model = inference.semi_autonomous_model([log])
+    rows, reference = [], {}
+    for kind in kinds:
+        _, _, records = inference.bootstrap(log, kind, iterations, settings, reference_model, seed=seed,
+                                            progress=progress)
+        rows += [r._asdict() for r in records]
+        tm = inference.map_tags(log, reference_model.with_kind(kind), settings, seed=seed)
+        reference[kind] = float(inference.tag_errors(tm, log).mean())
+    return pd.DataFrame(rows), reference
+
+
+def negative_information_table(log, n_particles=300, seed=0):
+    """Tag error with and without the non-detections (semi-autonomous model) for the detection-bearing kinds."""
+    import pandas as pd
+
+    sensor = inference.semi_autonomous_model([log])
+    rows = []
+    for kind in ("combined", "detection"):
+        for negative in (False, True):
+            start = time.perf_counter()
+            tm = inference.map_tags(log, sensor.with_kind(kind), inference.MappingSettings(n_particles, negative),
+                                    seed=seed)
+            err = inference.tag_errors(tm, log)
+            rows.append({"kind": kind, "negative": negative, "mean_error_m": float(err.mean()),
+                         "median_error_m": float(np.median(err)), "seconds": time.perf_counter() - start})
+    return pd.DataFrame(rows)
+
+
+class SupermarketSetup:
+    """Everything the localization experiments share: the training and test logs, the sensor model learned
+    semi-autonomously on the training logs, the tags mapped from the training logs with it, the motion model."""
+
+    def __init__(self, scale=1.0, seed=0, n_map_particles=300, progress=False):
+        self.train = data.supermarket_logs("train", scale, seed)
+        self.test = data.supermarket_logs("test", scale, seed)
+        self.sensor = inference.semi_autonomous_model(self.train)
+        start = time.perf_counter()
+        tm = inference.map_tags(data.concatenate_logs(self.train), self.sensor,
+                                inference.MappingSettings(n_particles=n_map_particles), seed=seed, progress=progress)
+        self.mapping_seconds = time.perf_counter() - start
+        self.tag_ids, self.tag_xy = tm.tag_ids, tm.mean
+        self.tag_error = inference.tag_errors(tm, self.train[0])
+        self.motion = models.learn_motion_model(
+            [lg.poses[["x", "y", "theta", "motion_state"]].to_numpy(float) for lg in self.train])
+        self._gp = {}
+
+    def observation(self, name):
+        if name in models.KINDS:
+            return inference.GridObservation(self.sensor.with_kind(name), self.tag_xy)
+        if name not in self._gp:
+            self._gp[name] = inference.gp_maps_from_logs(self.train, self.tag_ids, name.split("_")[1])
+        return inference.GPObservation(self._gp[name])
+
+
+def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False):
+    """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat)."""
+    import pandas as pd
+
+    rows, results = [], {}
+    for name in names:
+        obs = setup.observation(name)
+        for k, log in enumerate(setup.test):
+            for rep in range(repeats):
+                res = inference.localize(log, obs, setup.tag_ids, setup.motion, n_particles, seed=rep,
+                                         progress=progress)
+                results[(name, k, rep)] = res
+                rows.append({"model": name, "log": k, "repeat": rep, "duration_s": log.duration,
+                             "seconds": res.seconds, **inference.localization_errors(res, log)})
+    return pd.DataFrame(rows), results
+
+
+def _cmd_bootstrap(args, models_) -> int:
+    log = data.load_log(args.data)
+    kinds = models.KINDS if args.kind == "all" else (args.kind,)
+    table, reference = run_bootstrap(log, args.iterations, args.particles, args.seed, kinds, progress=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out / "bootstrap.csv", index=False)
+    plot_bootstrap(table, reference, args.out / "bootstrap.png")
+    last = table[table.iteration == table.iteration.max()]
+    print(last.to_string(index=False))
+    print("semi-autonomous reference error [m]:", {k: round(v, 3) for k, v in reference.items()})
+    print(f"wrote {args.out / 'bootstrap.csv'} and {args.out / 'bootstrap.png'}")
+    return 0
+
+
+def _cmd_localize(args, models_) -> int:
+    if args.model not in LOCALIZATION_MODELS:
+        raise ValueError(f"model: must be one of {LOCALIZATION_MODELS}, got {args.model!r}")
+    setup = SupermarketSetup(args.scale, args.seed, progress=True)
+    if args.data is not None:
+        setup.test = [data.load_log(args.data)]
+        data.check_tags_known(setup.test[0].readings, setup.tag_ids)
+    table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out / "localization.csv", index=False)
+    plot_trajectory(results[(args.model, 0, 0)], setup.test[0], args.out / "trajectory.png")
+    print(table.to_string(index=False))
+    print(f"wrote {args.out / 'localization.csv'} and {args.out / 'trajectory.png'}")
+    return 0
+
+
+def _cmd_evaluate(args, models_) -> int:
+    from spatialzoo.runner import markdown_table
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    office = data.load_log(None)
+    boot, reference = run_bootstrap(office, args.iterations, args.map_particles, args.seed, progress=True)
+    boot.to_csv(args.out / "bootstrap.csv", index=False)
+    plot_bootstrap(boot, reference, args.out / "bootstrap.png")
+    neg = negative_information_table(office, args.map_particles, args.seed)
+    neg.to_csv(args.out / "negative_information.csv", index=False)
+    setup = SupermarketSetup(args.scale, args.seed, args.map_particles, progress=True)
+    loc, results = run_localization(setup, LOCALIZATION_MODELS, args.particles, args.repeats, progress=True)
+    loc.to_csv(args.out / "localization.csv", index=False)
+    plot_localization(loc, args.out / "localization.png")
+    plot_trajectory(results[("combined", 0, 0)], setup.test[0], args.out / "trajectory.png")
+    summary = loc.groupby("model", sort=False)[["position_error_m_best", "orientation_error_deg_best",
+                                                 "position_error_m_mean", "orientation_error_deg_mean",
+                                                 "seconds", "duration_s"]].sum(numeric_only=True)
+    n = loc.groupby("model", sort=False).size()
+    for col in summary.columns[:4]:
+        summary[col] = summary[col] / n
+    summary["realtime_ratio"] = summary.duration_s / summary.seconds
+    summary = summary.reset_index()
+    summary.to_csv(args.out / "localization_summary.csv", index=False)
+    last = boot[boot.iteration == boot.iteration.max()]
+    text = ["# RFID evaluation (simulated)", "",
+            f"Office log: {office.duration:.0f} s, {len(office.readings)} detections; bootstrapping "
+            f"{args.iterations} iterations, {args.map_particles} particles per tag.", "",
+            markdown_table(last.drop(columns=["iteration"])), "",
+            "Semi-autonomous reference tag error [m]: " + ", ".join(f"{k} {v:.3f}" for k, v in reference.items()),
+            "", "Negative information (semi-autonomous model):", "", markdown_table(neg), "",
+            f"Supermarket (scale {args.scale}): {len(setup.train)} training logs "
+            f"({sum(lg.duration for lg in setup.train) / 60:.1f} min, "
+            f"{sum(len(lg.readings) for lg in setup.train)} detections), {len(setup.test)} test logs "
+            f"({sum(lg.duration for lg in setup.test) / 60:.1f} min, {sum(len(lg.readings) for lg in setup.test)} "
+            f"detections); tags mapped from the training logs: mean error {setup.tag_error.mean():.3f} m in "
+            f"{setup.mapping_seconds:.1f} s. MCL with {args.particles} particles, {args.repeats} repeat(s).", "",
+            markdown_table(summary), ""]
+    (args.out / "evaluation.md").write_text("\n".join(text))
+    print("\n".join(text))
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """``spatialzoo rfid bootstrap|localize|evaluate``."""
+    rfid = subparsers.add_parser("rfid", help="Chapter 3 jobs: bootstrap, localize, evaluate")
+    sub = rfid.add_subparsers(dest="rfid_command", required=True)
+    boot = sub.add_parser("bootstrap", help="bootstrap the sensor model on a log (Fig. 3.6)")
+    boot.add_argument("--data", default=None, help="log file prefix; default: the shipped office log")
+    boot.add_argument("--kind", default="all", choices=("all",) + models.KINDS)
+    boot.add_argument("--iterations", type=int, default=25)
+    boot.add_argument("--particles", type=int, default=300)
+    boot.add_argument("--seed", type=int, default=0)
+    boot.add_argument("--out", type=Path, required=True)
+    boot.set_defaults(func=_cmd_bootstrap)
+    loc = sub.add_parser("localize", help="MCL on the supermarket test logs (or --data) with mapped tags")
+    loc.add_argument("--model", default="combined", help=f"one of {', '.join(LOCALIZATION_MODELS)}")
+    loc.add_argument("--data", default=None, help="log prefix to localize instead of the first test log")
+    loc.add_argument("--scale", type=float, default=0.25, help="length of the simulated supermarket logs")
+    loc.add_argument("--particles", type=int, default=2500)
+    loc.add_argument("--seed", type=int, default=0)
+    loc.add_argument("--out", type=Path, required=True)
+    loc.set_defaults(func=_cmd_localize)
+    ev = sub.add_parser("evaluate", help="Figs. 3.6 and 3.8: bootstrapping and localization, CSV and plots")
+    ev.add_argument("--iterations", type=int, default=25)
+    ev.add_argument("--map-particles", type=int, default=300)
+    ev.add_argument("--particles", type=int, default=2500)
+    ev.add_argument("--scale", type=float, default=1.0, help="length of the simulated supermarket logs")
+    ev.add_argument("--repeats", type=int, default=1)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", type=Path, required=True)
+    ev.set_defaults(func=_cmd_evaluate)
+
+
 MODEL = ZooModel(
     name="rfid",
     summary="RFID tag mapping from known poses (Ch. 3): per-tag particle filters vs NUTS",
@@ -242,5 +489,5 @@ MODEL = ZooModel(
     plot=plot,
     demo_settings=RunSettings(chains=2, draws=200, warmup=200, seed=0, progress=False),
     describe=describe,
-    add_commands=None,
+    add_commands=add_commands,
 )
