@@ -302,7 +302,7 @@ def _gp_kernel(a, b, kind, sf, length, length_theta, xp):
 
 
 def fit_gp_maps(poses_by_tag: list[np.ndarray], log_rssi_by_tag: list[np.ndarray], kind: str = "pose",
-                max_points: int = 80, length: float = 1.0, length_theta: float = 0.7, noise_sd: float = 0.35,
+                max_points: int = 50, length: float = 1.0, length_theta: float = 0.7, noise_sd: float = 0.35,
                 seed: int = 0) -> GPSignalMap:
     """GP maps from each tag's training detections (antenna poses (n_g, 3) and log-RSSI (n_g,)); at most
     ``max_points`` random detections per tag. Fixed hyperparameters: prior mean and signal sd are the global

@@ -1,0 +1,106 @@
+"""Bootstrapping, the 7-state motion model, Monte Carlo localization and the GP signal-strength maps."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from spatialzoo import cli
+from spatialzoo.data import rfid as data
+from spatialzoo.inference import rfid as inf
+from spatialzoo.models import rfid as models
+
+
+@pytest.fixture(scope="module")
+def office():
+    return data.load_log(None)
+
+
+@pytest.fixture(scope="module")
+def market():
+    train = data.supermarket_logs("train", scale=0.15)
+    test = data.supermarket_logs("test", scale=0.3)[:1]
+    return train, test
+
+
+def test_bootstrap_improves_on_the_cone_model(office):
+    _, _, records = inf.bootstrap(office, "combined", iterations=3, settings=inf.MappingSettings(n_particles=200))
+    errors = [r.mean_error_m for r in records]
+    kls = [r.kl_detection for r in records]
+    assert len(records) == 4 and records[0].iteration == 0
+    assert min(errors[1:]) < errors[0] and kls[-1] < kls[0]
+    with pytest.raises(ValueError, match="iterations"):
+        inf.bootstrap(office, iterations=-1)
+
+
+def test_negative_information_changes_the_posterior(office):
+    sensor = inf.semi_autonomous_model([office])
+    sub = data.validate_log(data.RFIDLog(office.readings[office.readings.t < 40], office.poses[office.poses.t < 40],
+                                         office.antennas, office.world))
+    a = inf.map_tags(sub, sensor, inf.MappingSettings(n_particles=200), seed=0)
+    b = inf.map_tags(sub, sensor, inf.MappingSettings(n_particles=200, negative=True), seed=0)
+    assert a.tag_ids == b.tag_ids and np.abs(a.mean - b.mean).max() > 0.05
+
+
+def _straight(n, v=0.8, state=1):
+    t = np.arange(n) * 0.1
+    return np.stack([v * t, np.zeros(n), np.zeros(n), np.full(n, state)], axis=1)
+
+
+def test_motion_model_learns_velocities_and_transitions():
+    moving = _straight(200)
+    standing = _straight(100, v=0.0, state=0)
+    standing[:, 0] = moving[-1, 0]
+    mm = models.learn_motion_model([np.concatenate([moving, standing])])
+    assert mm.velocity_mean[1, 0] == pytest.approx(0.8, abs=0.01) and mm.velocity_mean[0, 0] == pytest.approx(0)
+    assert np.allclose(mm.transition.sum(1), 1.0)
+    assert mm.transition[1, 1] > 0.95 and mm.transition[1, 0] > mm.transition[1, 2]
+
+
+def test_mcl_tracks_the_cart_and_beats_dead_reckoning(market):
+    train, test = market
+    log = test[0]
+    sensor = inf.semi_autonomous_model(train)
+    motion = models.learn_motion_model([lg.poses[["x", "y", "theta", "motion_state"]].to_numpy() for lg in train])
+    ids, xy = log.world.tags.tag.tolist(), log.world.tags[["x", "y"]].to_numpy()
+    res = inf.localize(log, inf.GridObservation(sensor, xy), ids, motion, 500, seed=0)
+    err = inf.localization_errors(res, log)
+    assert res.mean_pose.shape == (len(log.poses), 3)
+    assert err["position_error_m_mean"] < 1.0
+    # without observations (empty readings) the filter drifts away
+    blind = data.validate_log(data.RFIDLog(log.readings.iloc[:0], log.poses, log.antennas, log.world))
+    res0 = inf.localize(blind, inf.GridObservation(sensor, xy), ids, motion, 500, seed=0)
+    assert inf.localization_errors(res0, log)["position_error_m_mean"] > 2 * err["position_error_m_mean"]
+
+
+def test_localization_refuses_unknown_tags(market):
+    train, test = market
+    ids = test[0].world.tags.tag.tolist()
+    present = test[0].readings.tag.iloc[0]
+    motion = models.learn_motion_model([train[0].poses[["x", "y", "theta", "motion_state"]].to_numpy()])
+    with pytest.raises(ValueError, match=r"readings\.tag"):
+        inf.localize(test[0], None, [t for t in ids if t != present], motion, 10)
+
+
+def test_gp_maps_interpolate_training_data_and_respect_angle_wrap():
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(0, 4, 60), rng.uniform(0, 2, 60), rng.uniform(-np.pi, np.pi, 60)])
+    y = 6.0 + np.cos(x[:, 2]) + 0.3 * x[:, 0]
+    gp = models.fit_gp_maps([x], [y], "pose", max_points=60, noise_sd=0.05)
+    ll_true = models.gp_log_likelihood(gp, x[:5], 0, y[0])
+    assert np.argmax(ll_true) == 0
+    # angle wrap-around: theta = pi - eps and -pi + eps are neighbours
+    q = np.array([[2.0, 1.0, np.pi - 0.01], [2.0, 1.0, -np.pi + 0.01]])
+    k = models._gp_kernel(q[:1], q[1:], "pose", 1.0, 1.0, 0.7, np)
+    assert k[0, 0] > 0.99
+    point = models.fit_gp_maps([x], [y], "point", max_points=60, noise_sd=0.05)
+    assert np.ptp(models.gp_log_likelihood(point, np.array([[2, 1, 0.0], [2, 1, 3.0]]), 0, 7.0)) < 1e-9
+    with pytest.raises(ValueError, match="kind"):
+        models.fit_gp_maps([x], [y], "circle")
+
+
+def test_cli_bootstrap_writes_csv_and_figure(tmp_path):
+    rc = cli.main(["rfid", "bootstrap", "--kind", "detection", "--iterations", "1", "--particles", "100",
+                   "--out", str(tmp_path)])
+    assert rc == 0
+    table = pd.read_csv(tmp_path / "bootstrap.csv")
+    assert list(table.iteration) == [0, 1] and (tmp_path / "bootstrap.png").exists()
