@@ -310,14 +310,25 @@ class LocalizationResult(NamedTuple):
     mean_pose: np.ndarray  # (T, 3) weighted mean (circular mean of theta)
     best_pose: np.ndarray  # (T, 3) highest-weight particle at each step
     seconds: float
+    n_ignored: int  # readings of tags outside the map that were left out (only with unknown_tags="ignore")
 
 
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
-             seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15)) -> LocalizationResult:
+             seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
+             unknown_tags: str = "error") -> LocalizationResult:
     """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
-    filter starts around the log's first true pose. ValueError when a reading names a tag not in the map."""
+    filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
+    ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``."""
     import time
 
+    if unknown_tags not in ("error", "ignore"):
+        raise ValueError(f"unknown_tags must be 'error' or 'ignore', got {unknown_tags!r}")
+    n_ignored = 0
+    if unknown_tags == "ignore":
+        known = log.readings.tag.isin(set(map(str, tag_ids))).to_numpy()
+        n_ignored = int((~known).sum())
+        log = RFIDLog(log.readings[known].reset_index(drop=True), log.poses, log.antennas, log.world,
+                      np.asarray(log.cycle)[known])
     det = detections(log, tag_ids)
     start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
     model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd)
@@ -331,7 +342,7 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
     out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
     seconds = time.perf_counter() - t0
     s = np.array(out.summaries)
-    return LocalizationResult(s[:, :3], s[:, 3:], seconds)
+    return LocalizationResult(s[:, :3], s[:, 3:], seconds, n_ignored)
 
 
 def localization_errors(result: LocalizationResult, log: RFIDLog) -> dict[str, float]:

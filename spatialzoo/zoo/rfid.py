@@ -357,8 +357,11 @@ class SupermarketSetup:
         return inference.GPObservation(self._gp[name])
 
 
-def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False):
-    """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat)."""
+def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False,
+                     unknown_tags="ignore"):
+    """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat).
+    Readings of tags that the training logs never detected (so the map lacks them) are left out and counted
+    (column ignored_readings) unless ``unknown_tags="error"``."""
     import pandas as pd
 
     rows, results = [], {}
@@ -367,10 +370,11 @@ def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats
         for k, log in enumerate(setup.test):
             for rep in range(repeats):
                 res = inference.localize(log, obs, setup.tag_ids, setup.motion, n_particles, seed=rep,
-                                         progress=progress)
+                                         progress=progress, unknown_tags=unknown_tags)
                 results[(name, k, rep)] = res
                 rows.append({"model": name, "log": k, "repeat": rep, "duration_s": log.duration,
-                             "seconds": res.seconds, **inference.localization_errors(res, log)})
+                             "seconds": res.seconds, "ignored_readings": res.n_ignored,
+                             **inference.localization_errors(res, log)})
     return pd.DataFrame(rows), results
 
 
@@ -395,7 +399,8 @@ def _cmd_localize(args, models_) -> int:
     if args.data is not None:
         setup.test = [data.load_log(args.data)]
         data.check_tags_known(setup.test[0].readings, setup.tag_ids)
-    table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True)
+    table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True,
+                                      unknown_tags="error" if args.data is not None else "ignore")
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "localization.csv", index=False)
     plot_trajectory(results[(args.model, 0, 0)], setup.test[0], args.out / "trajectory.png")
@@ -421,7 +426,7 @@ def _cmd_evaluate(args, models_) -> int:
     plot_trajectory(results[("combined", 0, 0)], setup.test[0], args.out / "trajectory.png")
     summary = loc.groupby("model", sort=False)[["position_error_m_best", "orientation_error_deg_best",
                                                  "position_error_m_mean", "orientation_error_deg_mean",
-                                                 "seconds", "duration_s"]].sum(numeric_only=True)
+                                                 "seconds", "duration_s", "ignored_readings"]].sum(numeric_only=True)
     n = loc.groupby("model", sort=False).size()
     for col in summary.columns[:4]:
         summary[col] = summary[col] / n

@@ -1,0 +1,57 @@
+"""Benchmark of Chapter 3 (not a test): MCL with 2,500 particles over the simulated supermarket test logs as a
+ratio to real time (the thesis: 24 min of logs in 2.6 min, about 9x), the mapping of all tags from the training
+logs, and GP-map localization over the same test logs.
+
+    .venv/bin/python scripts/bench_rfid.py [--scale 1.0] [--gp-logs 7] [--out bench_rfid.json]
+
+One core is enough (the filters are vectorized numpy); run with OMP_NUM_THREADS=1 for a single-core figure.
+"""
+
+import argparse
+import json
+import time
+
+from spatialzoo.inference import rfid as inference
+from spatialzoo.zoo import rfid as zoo_rfid
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scale", type=float, default=1.0, help="length of the simulated logs (1 = thesis size)")
+    parser.add_argument("--particles", type=int, default=2500)
+    parser.add_argument("--gp-logs", type=int, default=7, help="how many test logs the GP maps localize")
+    parser.add_argument("--out", default="bench_rfid.json")
+    args = parser.parse_args(argv)
+
+    start = time.perf_counter()
+    setup = zoo_rfid.SupermarketSetup(args.scale, seed=0, n_map_particles=300, progress=True)
+    setup_seconds = time.perf_counter() - start
+    train_min = sum(lg.duration for lg in setup.train) / 60
+    rows = {"scale": args.scale, "particles": args.particles,
+            "train_minutes": train_min, "train_detections": int(sum(len(lg.readings) for lg in setup.train)),
+            "mapping_seconds": setup.mapping_seconds, "mapping_realtime_ratio": train_min * 60 / setup.mapping_seconds,
+            "mapping_tags": len(setup.tag_ids), "mapping_mean_error_m": float(setup.tag_error.mean()),
+            "setup_seconds": setup_seconds}
+    for name in ("combined", "gp_point", "gp_pose"):
+        logs = setup.test if name == "combined" else setup.test[: args.gp_logs]
+        obs = setup.observation(name)
+        seconds = duration = 0.0
+        for log in logs:
+            res = inference.localize(log, obs, setup.tag_ids, setup.motion, args.particles, seed=0, progress=True)
+            seconds += res.seconds
+            duration += log.duration
+        rows[f"{name}_log_minutes"] = duration / 60
+        rows[f"{name}_seconds"] = seconds
+        rows[f"{name}_realtime_ratio"] = duration / seconds
+    rows["gp_pose_over_combined_time_per_log_second"] = ((rows["gp_pose_seconds"] / rows["gp_pose_log_minutes"])
+                                                         / (rows["combined_seconds"] / rows["combined_log_minutes"]))
+    for key, value in rows.items():
+        print(f"{key:45s} {value:.4g}" if isinstance(value, float) else f"{key:45s} {value}")
+    with open(args.out, "w") as f:
+        json.dump(rows, f, indent=2)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
