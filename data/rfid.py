@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 from spatialzoo.data import default_path
 
 DT = 0.1  # reading cycle (10 Hz)
@@ -107,7 +106,7 @@ def _wrap(a):
 
 # ----------------------------------------------------------------------------------------------------- worlds
 def _grid(width, height, resolution=0.05):
-    rows, cols = int(round(height / resolution)), int(round(width / resolution))
+    rows, cols = round(height / resolution), round(width / resolution)
     ys = (np.arange(rows) + 0.5) * resolution
     xs = (np.arange(cols) + 0.5) * resolution
     return np.meshgrid(xs, ys)
@@ -249,7 +248,7 @@ def drive(rng: np.random.Generator, waypoints, start_theta=0.0, spins=(), pause_
             step(state, 300, until=lambda: abs(heading_error()) < 0.1)
         step(1, 20 * np.hypot(goal[0] - x, goal[1] - y) / DT + 100,
              steer=lambda: float(np.clip(1.5 * heading_error(), -0.5, 0.5)),
-             until=lambda: np.hypot(goal[0] - x, goal[1] - y) < 0.3)
+             until=lambda: np.hypot(goal[0] - x, goal[1] - y) < 0.3)  # noqa: B023 (used within the iteration)
     arr = np.array(out)
     return pd.DataFrame({"t": np.round(np.arange(len(arr)) * DT, 3), "x": arr[:, 0], "y": arr[:, 1],
                          "theta": arr[:, 2], "motion_state": arr[:, 3].astype(int)})
@@ -291,7 +290,7 @@ def supermarket_logs(split: str = "train", scale: float = 1.0, seed: int = 0) ->
     logs = []
     for k in range(n_logs):
         rng = np.random.default_rng([seed, 0 if split == "train" else 1, k])
-        wps = _supermarket_tour(rng, max(1, int(round(aisles * scale))))
+        wps = _supermarket_tour(rng, max(1, round(aisles * scale)))
         theta0 = 0.0 if wps[1][0] > wps[0][0] else np.pi
         poses = drive(rng, wps, start_theta=theta0, pause_prob=0.3, backward_prob=0.15)
         readings = simulate_readings(rng, world, poses)
@@ -356,8 +355,7 @@ def load_log(prefix: str | Path | None = None) -> RFIDLog:
         prefix = str(default_path("rfid_office_readings.csv"))[: -len("_readings.csv")]
     prefix = str(prefix)
     for suffix in ("_readings.csv", "_poses.csv", "_tags.csv", "_antennas.csv", "_map.npz"):
-        if prefix.endswith(suffix):
-            prefix = prefix[: -len(suffix)]
+        prefix = prefix.removesuffix(suffix)
     readings = _read_csv(f"{prefix}_readings.csv", ("t", "antenna", "tag", "rssi"), "readings")
     readings = readings.astype({"tag": str})
     poses = _read_csv(f"{prefix}_poses.csv", ("t", "x", "y", "theta", "motion_state"), "poses")

@@ -14,7 +14,8 @@ of shape (B, N, d): B independent filters (e.g. one per RFID tag) of N particles
 """
 
 from abc import ABC, abstractmethod
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 from tqdm.auto import tqdm

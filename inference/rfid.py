@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-
 from spatialzoo.data.rfid import RFIDLog, relative_position
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.models import rfid as sensor_models
@@ -32,7 +31,7 @@ def detections(log: RFIDLog, tag_ids) -> Detections:
                       np.array([index[t] for t in r.tag.astype(str)], dtype=int), np.log(r.rssi.to_numpy(float)))
 
 
-def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.Grid(),
+def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.DEFAULT_GRID,
                           tag_xy: list[np.ndarray] | None = None, **learn_kwargs) -> sensor_models.SensorModel:
     """Sec. 3.2.1: learn the model of Eq. (3.3) from logs with known poses and the given tag locations (default:
     the true tags of each log's world)."""
@@ -212,7 +211,7 @@ class BootstrapRecord(NamedTuple):
 
 def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
               settings: MappingSettings = MappingSettings(), reference: sensor_models.SensorModel | None = None,
-              grid: sensor_models.Grid = sensor_models.Grid(), seed: int = 0, progress: bool = False):
+              grid: sensor_models.Grid = sensor_models.DEFAULT_GRID, seed: int = 0, progress: bool = False):
     """Sec. 3.2.2: start from the plain cone model, then alternate (a) mapping the tags with the current model
     (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the final
     model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the

@@ -38,7 +38,7 @@ class Grid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return (int(round((self.u_max - self.u_min) / self.cell)), int(round((self.v_max - self.v_min) / self.cell)))
+        return (round((self.u_max - self.u_min) / self.cell), round((self.v_max - self.v_min) / self.cell))
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         nu, nv = self.shape
@@ -56,6 +56,9 @@ class Grid:
     def reach(self) -> float:
         """The largest distance from the antenna that the grid covers (the maximum reading range)."""
         return float(max(abs(self.u_min), abs(self.u_max), abs(self.v_min), abs(self.v_max)))
+
+
+DEFAULT_GRID = Grid()
 
 
 def bilinear(grid: Grid, values, rel, xp=np):

@@ -8,8 +8,8 @@ model. Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rf
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -47,7 +47,7 @@ def load_config(raw: Mapping | None) -> RFIDConfig:
     if cfg.sensor not in ("semi_autonomous", "cone"):
         raise ValueError(f"config.sensor: must be 'semi_autonomous' or 'cone', got {cfg.sensor!r}")
     if not isinstance(cfg.negative, bool):
-        raise ValueError(f"config.negative: must be true or false, got {cfg.negative!r}")
+        raise ValueError(f"config.negative: must be true or false, got {cfg.negative!r}")  # noqa: TRY004
     if not (isinstance(cfg.max_range, (int, float)) and 0.5 <= cfg.max_range <= 20):
         raise ValueError(f"config.max_range: must be a number of metres in [0.5, 20], got {cfg.max_range!r}")
     if not (isinstance(cfg.liu_west_gamma, (int, float)) and 1 / 3 < cfg.liu_west_gamma <= 1):
@@ -119,7 +119,7 @@ def tag_error_table(idatas: Mapping, log: data.RFIDLog):
         my = post.tag_y.mean(("chain", "draw")).values[known]
         t = truth.loc[[i for i, k in zip(ids, known) if k]]
         err = np.hypot(mx - t.x.to_numpy(), my - t.y.to_numpy())
-        rows.append({"sampler": name, "tags": int(len(err)), "mean_error_m": float(err.mean()),
+        rows.append({"sampler": name, "tags": len(err), "mean_error_m": float(err.mean()),
                      "median_error_m": float(np.median(err)),
                      "wall_seconds": float(post.attrs.get("sampling_seconds", np.nan))})
     return pd.DataFrame(rows)
@@ -435,18 +435,18 @@ def _cmd_evaluate(args, models_) -> int:
     summary.to_csv(args.out / "localization_summary.csv", index=False)
     last = boot[boot.iteration == boot.iteration.max()]
     text = ["# RFID evaluation (simulated)", "",
-            f"Office log: {office.duration:.0f} s, {len(office.readings)} detections; bootstrapping "
-            f"{args.iterations} iterations, {args.map_particles} particles per tag.", "",
+            (f"Office log: {office.duration:.0f} s, {len(office.readings)} detections; bootstrapping "
+             f"{args.iterations} iterations, {args.map_particles} particles per tag."), "",
             markdown_table(last.drop(columns=["iteration"])), "",
             "Semi-autonomous reference tag error [m]: " + ", ".join(f"{k} {v:.3f}" for k, v in reference.items()),
             "", "Negative information (semi-autonomous model):", "", markdown_table(neg), "",
-            f"Supermarket (scale {args.scale}): {len(setup.train)} training logs "
-            f"({sum(lg.duration for lg in setup.train) / 60:.1f} min, "
-            f"{sum(len(lg.readings) for lg in setup.train)} detections), {len(setup.test)} test logs "
-            f"({sum(lg.duration for lg in setup.test) / 60:.1f} min, {sum(len(lg.readings) for lg in setup.test)} "
-            f"detections); tags mapped from the training logs: mean error {setup.tag_error.mean():.3f} m in "
-            f"{setup.mapping_seconds:.1f} s. MCL with {args.particles} particles, {args.repeats} repeat(s).", "",
-            markdown_table(summary), ""]
+            (f"Supermarket (scale {args.scale}): {len(setup.train)} training logs "
+             f"({sum(lg.duration for lg in setup.train) / 60:.1f} min, "
+             f"{sum(len(lg.readings) for lg in setup.train)} detections), {len(setup.test)} test logs "
+             f"({sum(lg.duration for lg in setup.test) / 60:.1f} min, {sum(len(lg.readings) for lg in setup.test)} "
+             f"detections); tags mapped from the training logs: mean error {setup.tag_error.mean():.3f} m in "
+             f"{setup.mapping_seconds:.1f} s. MCL with {args.particles} particles, {args.repeats} repeat(s)."),
+            "", markdown_table(summary), ""]
     (args.out / "evaluation.md").write_text("\n".join(text))
     print("\n".join(text))
     return 0
