@@ -245,16 +245,20 @@ class GridObservation:
     def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray):
         self.sensor, self.tag_xy = sensor, np.asarray(tag_xy, float)
 
-    def __call__(self, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
-        return self.sensor.log_likelihood(relative_position(antenna_pose, self.tag_xy[tag]), log_rssi, True)
+    def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
+        """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
+        poses (N, K, 3) of N particles."""
+        rel = relative_position(antenna_pose, self.tag_xy[tags][None])
+        return self.sensor.log_likelihood(rel, log_rssi[None], True).sum(-1)
 
 
 class Localization(pf.StateSpaceModel):
     """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
 
     Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
-    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation: the sum
-    over the cycle's detections of ``observation(antenna_pose, tag, log_rssi)``; particles in occupied cells
+    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation:
+    ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the summed log-likelihood of the cycle's
+    K detections (``GridObservation``, ``GPObservation``); particles in occupied cells
     get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
     """
 
@@ -300,8 +304,7 @@ class Localization(pf.StateSpaceModel):
         rows = self._rows[t]
         if len(rows):
             ant = antenna_poses(x[0, :, :3], self.antennas)  # (N, A, 3)
-            for k in rows:
-                out = out + self.obs(ant[:, self.det.antenna[k]], self.det.tag[k], self.det.log_rssi[k])
+            out = out + self.obs(ant[:, self.det.antenna[rows]], self.det.tag[rows], self.det.log_rssi[rows])
         return out[None]
 
 
@@ -361,8 +364,10 @@ class GPObservation:
     def __init__(self, gp: sensor_models.GPSignalMap):
         self.gp = gp
 
-    def __call__(self, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
-        return sensor_models.gp_log_likelihood(self.gp, antenna_pose, tag, log_rssi)
+    def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
+        """As ``GridObservation.__call__``: summed over the K detections (N, K, 3) -> (N,)."""
+        return sum(sensor_models.gp_log_likelihood(self.gp, antenna_pose[:, k], g, s)
+                   for k, (g, s) in enumerate(zip(tags, log_rssi)))
 
 
 def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:

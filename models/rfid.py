@@ -72,8 +72,14 @@ def bilinear(grid: Grid, values, rel, xp=np):
     wu, wv = fu - iu, fv - iv
     if values.ndim == 3:  # stacked grids (nu, nv, k): interpolate all k at once
         wu, wv = wu[..., None], wv[..., None]
-    v00, v10 = values[iu, iv], values[iu + 1, iv]
-    v01, v11 = values[iu, iv + 1], values[iu + 1, iv + 1]
+    if xp is np:  # flat takes are much faster than 2-D fancy indexing in numpy
+        flat = values.reshape((nu * nv,) + values.shape[2:])
+        i00 = iu * nv + iv
+        v00, v10 = np.take(flat, i00, axis=0), np.take(flat, i00 + nv, axis=0)
+        v01, v11 = np.take(flat, i00 + 1, axis=0), np.take(flat, i00 + nv + 1, axis=0)
+    else:
+        v00, v10 = values[iu, iv], values[iu + 1, iv]
+        v01, v11 = values[iu, iv + 1], values[iu + 1, iv + 1]
     return (1 - wu) * (1 - wv) * v00 + wu * (1 - wv) * v10 + (1 - wu) * wv * v01 + wu * wv * v11
 
 
