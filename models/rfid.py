@@ -340,6 +340,6 @@ def gp_log_likelihood(gp: GPSignalMap, antenna_pose: np.ndarray, tag: int, log_r
     """log N(log s; mu_g(x), var_g(x) + sn^2) at antenna poses (N, 3) for tag index ``tag``."""
     ks = _gp_kernel(antenna_pose, gp.inputs[tag], gp.kind, gp.signal_sd, gp.length, gp.length_theta, np)
     mu = gp.mean + ks @ gp.alpha[tag]
-    var = np.maximum(gp.signal_sd**2 - np.einsum("nm,mk,nk->n", ks, gp.k_inv[tag], ks, optimize=True), 1e-9)
+    var = np.maximum(gp.signal_sd**2 - np.sum((ks @ gp.k_inv[tag]) * ks, axis=-1), 1e-9)
     var = var + gp.noise_sd**2
     return -0.5 * (log_rssi - mu) ** 2 / var - 0.5 * np.log(2 * np.pi * var)

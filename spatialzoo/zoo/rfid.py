@@ -298,20 +298,23 @@ def plot_trajectory(result, log: data.RFIDLog, path: Path) -> Path:
 LOCALIZATION_MODELS = ("combined", "detection", "rssi", "gp_point", "gp_pose")
 
 
-def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False):
-    """Bootstrapping on ``log`` for each kind, plus semi-autonomous reference errors; (table, reference)."""
+def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False,
+                  table=None):
+    """Bootstrapping on ``log`` for each kind (skipped when ``table`` holds earlier results), plus the
+    semi-autonomous reference errors; returns (table, reference)."""
     import pandas as pd
 
     settings = inference.MappingSettings(n_particles=n_particles)
     reference_model = inference.semi_autonomous_model([log])
     rows, reference = [], {}
     for kind in kinds:
-        _, _, records = inference.bootstrap(log, kind, iterations, settings, reference_model, seed=seed,
-                                            progress=progress)
-        rows += [r._asdict() for r in records]
+        if table is None:
+            _, _, records = inference.bootstrap(log, kind, iterations, settings, reference_model, seed=seed,
+                                                progress=progress)
+            rows += [r._asdict() for r in records]
         tm = inference.map_tags(log, reference_model.with_kind(kind), settings, seed=seed)
         reference[kind] = float(inference.tag_errors(tm, log).mean())
-    return pd.DataFrame(rows), reference
+    return (pd.DataFrame(rows) if table is None else table), reference
 
 
 def negative_information_table(log, n_particles=300, seed=0):
@@ -410,16 +413,28 @@ def _cmd_localize(args, models_) -> int:
 
 
 def _cmd_evaluate(args, models_) -> int:
+    import pandas as pd
+
     from spatialzoo.runner import markdown_table
 
     args.out.mkdir(parents=True, exist_ok=True)
     office = data.load_log(None)
-    boot, reference = run_bootstrap(office, args.iterations, args.map_particles, args.seed, progress=True)
+    earlier = None
+    if args.reuse_bootstrap:
+        try:
+            earlier = pd.read_csv(args.out / "bootstrap.csv")
+            neg = pd.read_csv(args.out / "negative_information.csv")
+        except FileNotFoundError:
+            raise ValueError(f"--reuse-bootstrap: no bootstrap.csv and negative_information.csv in {args.out}") from None
+    boot, reference = run_bootstrap(office, args.iterations, args.map_particles, args.seed, progress=True,
+                                    table=earlier)
     boot.to_csv(args.out / "bootstrap.csv", index=False)
     plot_bootstrap(boot, reference, args.out / "bootstrap.png")
-    neg = negative_information_table(office, args.map_particles, args.seed)
-    neg.to_csv(args.out / "negative_information.csv", index=False)
+    if earlier is None:
+        neg = negative_information_table(office, args.map_particles, args.seed)
+        neg.to_csv(args.out / "negative_information.csv", index=False)
     setup = SupermarketSetup(args.scale, args.seed, args.map_particles, progress=True)
+    setup.test = setup.test[: args.test_logs]
     loc, results = run_localization(setup, LOCALIZATION_MODELS, args.particles, args.repeats, progress=True)
     loc.to_csv(args.out / "localization.csv", index=False)
     plot_localization(loc, args.out / "localization.png")
@@ -478,6 +493,9 @@ def add_commands(subparsers) -> None:
     ev.add_argument("--particles", type=int, default=2500)
     ev.add_argument("--scale", type=float, default=1.0, help="length of the simulated supermarket logs")
     ev.add_argument("--repeats", type=int, default=1)
+    ev.add_argument("--test-logs", type=int, default=7, help="localize only the first N of the 7 test logs")
+    ev.add_argument("--reuse-bootstrap", action="store_true",
+                    help="take bootstrap.csv and negative_information.csv from --out instead of recomputing")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", type=Path, required=True)
     ev.set_defaults(func=_cmd_evaluate)
