@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
 from spatialzoo.data import default_path
 
 DT = 0.1  # reading cycle (10 Hz)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+
 from spatialzoo.data.rfid import RFIDLog, relative_position
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.models import rfid as sensor_models

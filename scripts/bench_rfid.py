@@ -12,7 +12,6 @@ import json
 import time
 
 from spatialzoo.inference import rfid as inference
-
 from spatialzoo.zoo import rfid as zoo_rfid
 
 

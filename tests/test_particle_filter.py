@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from scipy.stats import norm
+
 from spatialzoo.inference import particle_filter as pf
 
 A = np.array([[1.0, 0.1], [0.0, 0.95]])  # position, velocity

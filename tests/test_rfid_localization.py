@@ -3,11 +3,11 @@
 import numpy as np
 import pandas as pd
 import pytest
+
+from spatialzoo import cli
 from spatialzoo.data import rfid as data
 from spatialzoo.inference import rfid as inf
 from spatialzoo.models import rfid as models
-
-from spatialzoo import cli
 
 
 @pytest.fixture(scope="module")

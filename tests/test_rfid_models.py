@@ -4,6 +4,7 @@ import arviz as az
 import numpy as np
 import pandas as pd
 import pytest
+
 from spatialzoo.data import rfid as data
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.inference import rfid as inf

@@ -47,7 +47,7 @@ def load_config(raw: Mapping | None) -> RFIDConfig:
     if cfg.sensor not in ("semi_autonomous", "cone"):
         raise ValueError(f"config.sensor: must be 'semi_autonomous' or 'cone', got {cfg.sensor!r}")
     if not isinstance(cfg.negative, bool):
-        raise ValueError(f"config.negative: must be true or false, got {cfg.negative!r}")  # noqa: TRY004
+        raise ValueError(f"config.negative: must be true or false, got {cfg.negative!r}")
     if not (isinstance(cfg.max_range, (int, float)) and 0.5 <= cfg.max_range <= 20):
         raise ValueError(f"config.max_range: must be a number of metres in [0.5, 20], got {cfg.max_range!r}")
     if not (isinstance(cfg.liu_west_gamma, (int, float)) and 1 / 3 < cfg.liu_west_gamma <= 1):
