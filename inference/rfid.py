@@ -1,0 +1,386 @@
+"""Tag mapping with one particle filter per tag (Sec. 3.3), semi-autonomous learning and bootstrapping of the
+sensor model (Sec. 3.2), as state-space models for the generic filter in ``particle_filter``.
+"""
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from spatialzoo.data.rfid import RFIDLog, relative_position
+from spatialzoo.inference import particle_filter as pf
+from spatialzoo.models import rfid as sensor_models
+
+
+class Detections(NamedTuple):
+    """The detections of a log as parallel arrays: cycle (pose row), antenna, tag index, log-RSSI."""
+
+    cycle: np.ndarray
+    antenna: np.ndarray
+    tag: np.ndarray
+    log_rssi: np.ndarray
+
+
+def detections(log: RFIDLog, tag_ids) -> Detections:
+    """Detections of ``log`` indexed by position in ``tag_ids``; ValueError for tags that are not listed."""
+    from spatialzoo.data.rfid import check_tags_known
+
+    check_tags_known(log.readings, tag_ids)
+    index = {str(t): i for i, t in enumerate(tag_ids)}
+    r = log.readings
+    return Detections(np.asarray(log.cycle, int), r.antenna.to_numpy(int),
+                      np.array([index[t] for t in r.tag.astype(str)], dtype=int), np.log(r.rssi.to_numpy(float)))
+
+
+def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.DEFAULT_GRID,
+                          tag_xy: list[np.ndarray] | None = None, **learn_kwargs) -> sensor_models.SensorModel:
+    """Sec. 3.2.1: learn the model of Eq. (3.3) from logs with known poses and the given tag locations (default:
+    the true tags of each log's world)."""
+    counts = None
+    for k, log in enumerate(logs):
+        ids = log.world.tags.tag.tolist()
+        xy = log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else np.asarray(tag_xy[k], float)
+        d = detections(log, ids)
+        c = sensor_models.count_events(grid, log.antenna_poses(), xy, d.cycle, d.antenna, d.tag, d.log_rssi)
+        counts = c if counts is None else counts + c
+    return sensor_models.learn(grid, counts, **learn_kwargs)
+
+
+# ------------------------------------------------------------------------------------------------ tag mapping
+class TagMapping(pf.StateSpaceModel):
+    """Static 2-D states, one filter per (replica, tag): rows b = replica * G + tag (Sec. 3.3, Eq. 3.4).
+
+    Initial law: uniform over the box of half-width ``max_range`` around the antenna position at the tag's first
+    detection. Steps: the cycles with detections (with ``negative``: every cycle, and every tag not detected by
+    an antenna in a cycle contributes log(1 - p(d | Delta))).
+    """
+
+    static = True
+
+    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0):
+        self.sensor, self.ant, self.det = sensor, antenna_poses, det
+        self.n_tags, self.replicas, self.negative = n_tags, replicas, negative
+        first = np.full(n_tags, -1)
+        order = np.argsort(det.cycle, kind="stable")
+        for k in order[::-1]:
+            first[det.tag[k]] = k
+        if np.any(first < 0):
+            raise ValueError("detections: every mapped tag needs at least one detection")
+        centre = antenna_poses[det.cycle[first], det.antenna[first], :2]
+        self.box_low, self.box_high = centre - max_range, centre + max_range
+        self.steps = np.arange(antenna_poses.shape[0]) if negative else np.unique(det.cycle)
+        self.n_steps = len(self.steps)
+        bounds = np.searchsorted(det.cycle[order], self.steps, side="left")
+        ends = np.searchsorted(det.cycle[order], self.steps, side="right")
+        self._rows = [order[a:b] for a, b in zip(bounds, ends)]
+
+    def initial(self, rng, n):
+        u = rng.random((self.replicas, self.n_tags, n, 2))
+        x = self.box_low[None, :, None] + u * (self.box_high - self.box_low)[None, :, None]
+        return x.reshape(self.replicas * self.n_tags, n, 2)
+
+    def log_observation(self, t, x):
+        g = x.reshape(self.replicas, self.n_tags, x.shape[1], 2)
+        out = np.zeros(g.shape[:3])
+        c = self.steps[t]
+        rows = self._rows[t]
+        if self.negative:
+            for a in range(self.ant.shape[1]):
+                rel = relative_position(self.ant[c, a], g)
+                out += self.sensor.log_likelihood(rel, 0.0, False, negative=True)
+        if len(rows):
+            tags, ants = self.det.tag[rows], self.det.antenna[rows]
+            rel = relative_position(self.ant[c, ants][None, :, None, :], g[:, tags])
+            ll = self.sensor.log_likelihood(rel, self.det.log_rssi[rows][None, :, None], True)
+            if self.negative:  # replace the non-detection term of the detected (tag, antenna) pairs
+                ll = ll - self.sensor.log_likelihood(rel, 0.0, False, negative=True)
+            np.add.at(out, (slice(None), tags), ll)
+        return out.reshape(x.shape[:2])
+
+
+class TagMap(NamedTuple):
+    tag_ids: list  # the mapped (detected) tags
+    mean: np.ndarray  # (G, 2) posterior mean of the first replica
+    particles: np.ndarray  # (R, G, N, 2)
+    log_weights: np.ndarray  # (R, G, N)
+    undetected: list  # tags of the world never detected (not mapped)
+
+
+@dataclass(frozen=True)
+class MappingSettings:
+    n_particles: int = 500
+    negative: bool = False
+    max_range: float = 4.0
+    liu_west_gamma: float = 0.95
+
+
+def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingSettings = MappingSettings(),
+             seed: int = 0, replicas: int = 1, progress: bool = False) -> TagMap:
+    """Map every detected tag of ``log`` from its known poses with one particle filter per tag (Sec. 3.3)."""
+    seen = set(log.readings.tag)
+    ids = [t for t in log.world.tags.tag if t in seen] + sorted(seen - set(log.world.tags.tag))
+    undetected = [t for t in log.world.tags.tag if t not in seen]
+    d = detections(log, ids)
+    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range)
+    out = pf.run(model, settings.n_particles, seed, liu_west_gamma=settings.liu_west_gamma, progress=progress)
+    parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
+    lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)
+    mean, _ = pf.weighted_mean_cov(parts[0], lw[0])
+    return TagMap(ids, mean, parts, lw, undetected)
+
+
+def tag_errors(tag_map: TagMap, log: RFIDLog) -> np.ndarray:
+    """Euclidean error (m) of each mapped tag's posterior mean against the log's true tags."""
+    truth = log.world.tags.set_index("tag").loc[tag_map.tag_ids, ["x", "y"]].to_numpy(float)
+    return np.linalg.norm(tag_map.mean - truth, axis=1)
+
+
+def nuts_inputs(log: RFIDLog, tag_ids, box_low, box_high, negative: bool = False) -> dict:
+    """The arguments of ``models.rfid.tag_locations_model`` for ``log``: one row per detection of a tag in
+    ``tag_ids`` (and, with ``negative``, one row per cycle, antenna and tag not detected)."""
+    import jax.numpy as jnp
+
+    d = detections(log, tag_ids)
+    ant = log.antenna_poses()
+    cyc, a, g, s, det = d.cycle, d.antenna, d.tag, d.log_rssi, np.ones(len(d.cycle), bool)
+    if negative:
+        n_cycles, n_ant = ant.shape[:2]
+        hit = np.zeros((n_cycles, n_ant, len(tag_ids)), bool)
+        hit[d.cycle, d.antenna, d.tag] = True
+        nc, na, ng = np.nonzero(~hit)
+        cyc, a, g = np.r_[cyc, nc], np.r_[a, na], np.r_[g, ng]
+        s, det = np.r_[s, np.zeros(len(nc))], np.r_[det, np.zeros(len(nc), bool)]
+    return {"antenna": jnp.asarray(ant[cyc, a]), "tag_index": jnp.asarray(g), "log_rssi": jnp.asarray(s),
+            "detected": jnp.asarray(det), "box_low": jnp.asarray(box_low), "box_high": jnp.asarray(box_high)}
+
+
+def nuts_tag_locations(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids, box_low, box_high, *,
+                       negative=False, chains=4, draws=1000, warmup=500, seed=0, progress=False,
+                       chain_method="sequential"):
+    """NUTS over all tag locations at once (the numpyro twin); returns (samples dict of (chain, draw, G) arrays,
+    sample-stats dict, seconds of compilation, warm-up and sampling)."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+    from numpyro.infer import MCMC, NUTS
+
+    kwargs = nuts_inputs(log, tag_ids, box_low, box_high, negative)
+    kernel = NUTS(sensor_models.tag_locations_model, target_accept_prob=0.85)
+    mcmc = MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains, chain_method=chain_method,
+                progress_bar=progress)
+    # start every chain near the centroid of the tag's detection cones, jittered by 0.3 m per chain
+    centre = cone_centroids(log, tag_ids)
+    rng = np.random.default_rng(seed)
+    init = centre[None] + 0.3 * rng.standard_normal((chains,) + centre.shape)
+    lo, hi = np.asarray(box_low), np.asarray(box_high)
+    frac = np.clip((init - lo) / (hi - lo), 0.02, 0.98)
+    z = np.log(frac) - np.log1p(-frac)  # the unconstrained (logit) coordinates of the uniform priors
+    init_params = {"tag_x": jnp.asarray(z[..., 0]), "tag_y": jnp.asarray(z[..., 1])}
+    if chains == 1:
+        init_params = {k: v[0] for k, v in init_params.items()}
+    start = time.perf_counter()
+    mcmc.run(jax.random.PRNGKey(seed), sensor=sensor, init_params=init_params,
+             extra_fields=("diverging", "num_steps"), **kwargs)
+    seconds = time.perf_counter() - start
+    samples = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
+    extra = mcmc.get_extra_fields(group_by_chain=True)
+    stats = {"diverging": np.asarray(extra["diverging"]), "n_steps": np.asarray(extra["num_steps"])}
+    return samples, stats, seconds
+
+
+def cone_centroids(log: RFIDLog, tag_ids, ahead: float = 1.0) -> np.ndarray:
+    """A crude location per tag: the mean over its detections of the point ``ahead`` metres in front of the
+    detecting antenna (G, 2)."""
+    d = detections(log, tag_ids)
+    ant = log.antenna_poses()[d.cycle, d.antenna]
+    pts = ant[:, :2] + ahead * np.stack([np.cos(ant[:, 2]), np.sin(ant[:, 2])], axis=1)
+    counts = np.bincount(d.tag, minlength=len(tag_ids))
+    sums = np.stack([np.bincount(d.tag, pts[:, j], minlength=len(tag_ids)) for j in range(2)], axis=1)
+    return sums / np.maximum(counts, 1)[:, None]
+
+
+# -------------------------------------------------------------------------------------------- bootstrapping
+class BootstrapRecord(NamedTuple):
+    iteration: int
+    kind: str
+    mean_error_m: float
+    median_error_m: float
+    kl_detection: float
+    kl_rssi: float
+
+
+def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
+              settings: MappingSettings = MappingSettings(), reference: sensor_models.SensorModel | None = None,
+              grid: sensor_models.Grid = sensor_models.DEFAULT_GRID, seed: int = 0, progress: bool = False):
+    """Sec. 3.2.2: start from the plain cone model, then alternate (a) mapping the tags with the current model
+    (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the final
+    model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the
+    tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model)."""
+    from tqdm.auto import tqdm
+
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+    reference = reference or semi_autonomous_model([log], grid)
+    sensor = sensor_models.cone_model(grid, np.log(log.readings.rssi.to_numpy()), kind=kind)
+    records = []
+    for it in tqdm(range(iterations + 1), disable=not progress, desc=f"bootstrap {kind}", leave=False):
+        tm = map_tags(log, sensor.with_kind(kind), settings, seed=seed + it)
+        err = tag_errors(tm, log)
+        kl = sensor_models.symmetric_kl(sensor, reference)
+        records.append(BootstrapRecord(it, kind, float(err.mean()), float(np.median(err)), kl["detection"],
+                                       kl["rssi"]))
+        if it == iterations:
+            break
+        d = detections(log, tm.tag_ids)
+        counts = sensor_models.count_events(grid, log.antenna_poses(), tm.mean, d.cycle, d.antenna, d.tag,
+                                            d.log_rssi)
+        sensor = sensor_models.learn(grid, counts, kind=kind)
+    return sensor, tm, records
+
+
+# ------------------------------------------------------------------------------------ Monte Carlo localization
+class GridObservation:
+    """The grid sensor model as the observation of MCL: log p(z | Delta(antenna pose, l_g)) per particle."""
+
+    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray):
+        self.sensor, self.tag_xy = sensor, np.asarray(tag_xy, float)
+
+    def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
+        """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
+        poses (N, K, 3) of N particles."""
+        rel = relative_position(antenna_pose, self.tag_xy[tags][None])
+        return self.sensor.log_likelihood(rel, log_rssi[None], True).sum(-1)
+
+
+class Localization(pf.StateSpaceModel):
+    """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
+
+    Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
+    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation:
+    ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the summed log-likelihood of the cycle's
+    K detections (``GridObservation``, ``GPObservation``); particles in occupied cells
+    get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
+    """
+
+    def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
+                 n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0):
+        self.obs, self.motion, self.antennas, self.world = observation, motion, antennas, world
+        self.det, self.n_steps, self.start = det, n_cycles, np.asarray(start, float)
+        self.start_sd, self.log_occupied = np.asarray(start_sd, float), log_occupied
+        order = np.argsort(det.cycle, kind="stable")
+        cyc = det.cycle[order]
+        self._rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
+                                                 np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
+        self._cum = np.cumsum(motion.transition, axis=1)
+
+    def initial(self, rng, n):
+        x = np.empty((1, n, 7))
+        x[0, :, :3] = self.start + self.start_sd * rng.standard_normal((n, 3))
+        m = rng.integers(0, 7, n)
+        x[0, :, 3:6] = self.motion.velocity_mean[m] + self.motion.velocity_sd[m] * rng.standard_normal((n, 3))
+        x[0, :, 6] = m
+        return x
+
+    def transition(self, rng, t, x):
+        x = x.copy()
+        m = x[0, :, 6].astype(int)
+        new = np.minimum((self._cum[m] < rng.random((len(m), 1))).sum(1), 6)
+        changed = new != m
+        k = new[changed]
+        x[0, changed, 3:6] = (self.motion.velocity_mean[k]
+                              + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3)))
+        x[0, :, 6] = new
+        dt, th = self.motion.dt, x[0, :, 2]
+        c, s = np.cos(th), np.sin(th)
+        x[0, :, 0] += dt * (c * x[0, :, 3] - s * x[0, :, 4])
+        x[0, :, 1] += dt * (s * x[0, :, 3] + c * x[0, :, 4])
+        x[0, :, 2] = (th + dt * x[0, :, 5] + np.pi) % (2 * np.pi) - np.pi
+        return x
+
+    def log_observation(self, t, x):
+        from spatialzoo.data.rfid import antenna_poses
+
+        out = np.where(self.world.occupied(x[0, :, 0], x[0, :, 1]), self.log_occupied, 0.0)
+        rows = self._rows[t]
+        if len(rows):
+            ant = antenna_poses(x[0, :, :3], self.antennas)  # (N, A, 3)
+            out = out + self.obs(ant[:, self.det.antenna[rows]], self.det.tag[rows], self.det.log_rssi[rows])
+        return out[None]
+
+
+class LocalizationResult(NamedTuple):
+    mean_pose: np.ndarray  # (T, 3) weighted mean (circular mean of theta)
+    best_pose: np.ndarray  # (T, 3) highest-weight particle at each step
+    seconds: float
+    n_ignored: int  # readings of tags outside the map that were left out (only with unknown_tags="ignore")
+
+
+def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
+             seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
+             unknown_tags: str = "error") -> LocalizationResult:
+    """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
+    filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
+    ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``."""
+    import time
+
+    if unknown_tags not in ("error", "ignore"):
+        raise ValueError(f"unknown_tags must be 'error' or 'ignore', got {unknown_tags!r}")
+    n_ignored = 0
+    if unknown_tags == "ignore":
+        known = log.readings.tag.isin(set(map(str, tag_ids))).to_numpy()
+        n_ignored = int((~known).sum())
+        log = RFIDLog(log.readings[known].reset_index(drop=True), log.poses, log.antennas, log.world,
+                      np.asarray(log.cycle)[known])
+    det = detections(log, tag_ids)
+    start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
+    model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd)
+
+    def summarize(t, x, lw):
+        w = np.exp(lw[0])
+        mean = [w @ x[0, :, 0], w @ x[0, :, 1], np.arctan2(w @ np.sin(x[0, :, 2]), w @ np.cos(x[0, :, 2]))]
+        return np.concatenate([mean, x[0, int(np.argmax(lw[0])), :3]])
+
+    t0 = time.perf_counter()
+    out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
+    seconds = time.perf_counter() - t0
+    s = np.array(out.summaries)
+    return LocalizationResult(s[:, :3], s[:, 3:], seconds, n_ignored)
+
+
+def localization_errors(result: LocalizationResult, log: RFIDLog) -> dict[str, float]:
+    """Average position (m) and orientation (deg) errors of the mean and best-particle estimates."""
+    truth = log.poses[["x", "y", "theta"]].to_numpy(float)[: len(result.mean_pose)]
+    out = {}
+    for name, est in (("mean", result.mean_pose), ("best", result.best_pose)):
+        out[f"position_error_m_{name}"] = float(np.mean(np.hypot(*(est[:, :2] - truth[:, :2]).T)))
+        dth = (est[:, 2] - truth[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out[f"orientation_error_deg_{name}"] = float(np.degrees(np.mean(np.abs(dth))))
+    return out
+
+
+class GPObservation:
+    """A GP signal-strength map (``models.rfid.GPSignalMap``) as the observation of MCL."""
+
+    def __init__(self, gp: sensor_models.GPSignalMap):
+        self.gp = gp
+
+    def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
+        """As ``GridObservation.__call__``: summed over the K detections (N, K, 3) -> (N,)."""
+        return sum(sensor_models.gp_log_likelihood(self.gp, antenna_pose[:, k], g, s)
+                   for k, (g, s) in enumerate(zip(tags, log_rssi)))
+
+
+def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:
+    """Train one GP map per tag in ``tag_ids`` on the detections of ``logs`` at their (known) antenna poses."""
+    poses = [[] for _ in tag_ids]
+    values = [[] for _ in tag_ids]
+    for log in logs:
+        d = detections(log, tag_ids)
+        ant = log.antenna_poses()[d.cycle, d.antenna]
+        for g in range(len(tag_ids)):
+            sel = d.tag == g
+            poses[g].append(ant[sel])
+            values[g].append(d.log_rssi[sel])
+    return sensor_models.fit_gp_maps([np.concatenate(p) for p in poses], [np.concatenate(v) for v in values],
+                                     kind, **kwargs)
