@@ -1,0 +1,224 @@
+r"""Truncated stick-breaking twin of the Chapter 5 scene model (thesis Sec. 5.1, Eqs. 5.1-5.7), in numpyro.
+
+``models.scene`` holds the exact model (restaurant representation: a type CRP, per-type two-parameter IBPs,
+parts integrated out) with its resolved joint and its forward simulator ``sample_prior``. This module writes the
+same generative story declaratively, with every process replaced by a finite, fixed-shape approximation, so that
+numpyro's machinery (``Predictive`` here; NUTS/HMCGibbs later) can run it. Hyperparameters come from
+``SceneConfig`` unchanged (alpha_t, alpha_c, alpha_p, c_p, alpha_eps, nw_kappa0, nw_nu0, nw_t0, label_beta).
+
+The generative model, site by site
+----------------------------------
+* Types (5.1, 5.12): ``type_stick[k] ~ Beta(1, alpha_t)`` for k < K - 1, the K-th weight takes the remaining
+  stick, ``type_weights`` = stick-breaking weights (Eq. 2.88) -- a truncated DP(alpha_t) shared by all scenes.
+* Parts of each type (5.3, 5.13-5.16): ``part_prob[k, p] ~ Beta(c_p alpha_p / P, c_p (1 - 1/P))``, the finite
+  approximation of the two-parameter beta process BP(c_p, alpha_p); each part has
+  ``part_precision ~ Wishart(nw_nu0, rate T0 = nw_t0 I)`` (so Sigma = precision^-1 ~ IW(nu0, T0), exactly the
+  covariance prior of ``sample_prior``), ``part_mean ~ N(0, Sigma / nw_kappa0)`` (5.15) and
+  ``part_label_probs ~ Dir(label_beta)`` (5.16).
+* Scenes (5.2, 5.4, 5.5): ``n_covers[s]`` ~ Pois(alpha_c |A_s|) conditioned on n <= M (a categorical over 0..M);
+  slots m < n_covers exist. Each slot has ``cover_x``, ``cover_y`` uniform on the table and ``cover_theta``
+  uniform on [-pi, pi], ``cover_type ~ Cat(type_weights)``, ``part_active[s, m, p] ~ Bernoulli(part_prob[type, p])``.
+* Objects (5.5): every active part of an existing slot emits one object, ``part_xy ~ N(c + R(theta) mu,
+  R(theta) Sigma R(theta)^T)`` (u = R^T (x - c) ~ N(mu, Sigma)) and ``part_label ~ Cat(part_label_probs)``.
+* Noise (5.6, 5.10): ``n_noise[s]`` ~ Pois(alpha_eps) conditioned on n <= E; ``noise_xy`` uniform on the table,
+  ``noise_label`` uniform over the L labels.
+
+Sites of slots that do not exist (m >= n_covers, e >= n_noise) or parts that are not active are still drawn
+(fixed shapes) but masked out of the log density, so they are draws from their priors and carry no weight.
+
+How it differs from the exact model
+-----------------------------------
+1. Types: at most K distinct types across all scenes (the exact CRP has unboundedly many). The truncation error
+   of the DP is the leftover stick, E[prod_{k<K}(1 - v_k)] = (alpha_t / (1 + alpha_t))^(K-1).
+2. Parts: at most P parts per type, and the finite beta approximation is biased at finite P: a cover activates
+   on average P alpha_p / (alpha_p + P - 1) parts instead of alpha_p (Poisson(alpha_p) in the exact IBP), a
+   relative shortfall of (alpha_p - 1) / (alpha_p + P - 1). It converges to the two-parameter IBP as P grows.
+3. Covers and noise: Pois(alpha_c |A_s|) and Pois(alpha_eps) are conditioned on at most M covers and E noise
+   objects per scene.
+4. Representation: the twin keeps explicit, *labelled* slots, types and parts (stick order) and explicit part
+   parameters, where the exact joint is over canonical (label-free) structures with the parameters integrated out;
+   the exact joint's combinatorial factors (n_m!, n_eps!, 1 / N_s!, the n_+! of new parts) are the sums over
+   these labellings. Objects here are listed by slot and part rather than in random order, which does not change
+   any count.
+As K, P, M, E -> infinity the twin's prior predictive over the canonical scene statistics tends to the exact
+model's; ``tests/test_scene_twin.py`` checks that in distribution.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+from numpyro.infer import Predictive
+
+from spatialzoo.models.scene import SceneConfig, sample_prior
+
+SUMMARY_STATS = ("covers", "objects", "noise", "types", "parts")
+
+
+def _check_truncation(K: int, P: int, M: int, E: int):
+    for name, value, low in (("K", K, 1), ("P", P, 1), ("M", M, 1), ("E", E, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+
+
+def _tables_array(tables) -> np.ndarray:
+    arr = np.asarray(tables, dtype=float).reshape(-1, 2)
+    if arr.shape[0] == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"tables: need one or more (width, depth) pairs of positive numbers, got {tables!r}")
+    return arr
+
+
+def truncated_poisson(rate, n_max: int) -> dist.Categorical:
+    """Pois(rate) conditioned on n <= n_max, as a categorical over 0..n_max (broadcasts over ``rate``)."""
+    n = jnp.arange(n_max + 1)
+    logits = dist.Poisson(jnp.asarray(rate)[..., None]).log_prob(n)
+    return dist.Categorical(logits=logits)
+
+
+def _rotation(theta):
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def scene_twin(tables, n_labels: int, config: SceneConfig = SceneConfig(), K: int = 20, P: int = 20, M: int = 8,
+               E: int = 6):
+    """The declarative twin: ``tables`` is a sequence of (width, depth), one per scene; K types, P parts per type,
+    M cover slots and E noise slots per scene. Sites are described in the module docstring."""
+    _check_truncation(K, P, M, E)
+    tables = _tables_array(tables)
+    if n_labels < 1:
+        raise ValueError(f"n_labels: must be >= 1, got {n_labels!r}")
+    S = tables.shape[0]
+    width, depth = jnp.asarray(tables[:, 0]), jnp.asarray(tables[:, 1])
+    area = width * depth
+
+    # types: truncated stick-breaking DP(alpha_t) (5.1)
+    if K > 1:
+        with numpyro.plate("type_sticks", K - 1):
+            v = numpyro.sample("type_stick", dist.Beta(1.0, config.alpha_t))
+        v = jnp.concatenate([v, jnp.ones(1)])
+    else:
+        v = jnp.ones(1)
+    remaining = jnp.concatenate([jnp.ones(1), jnp.cumprod(1.0 - v)[:-1]])
+    type_weights = numpyro.deterministic("type_weights", v * remaining)
+
+    # parts: finite beta-process approximation, normal-Wishart positions, Dirichlet labels (5.3, 5.13-5.16)
+    with numpyro.plate("types", K, dim=-2), numpyro.plate("parts", P, dim=-1):
+        part_prob = numpyro.sample("part_prob", dist.Beta(config.c_p * config.alpha_p / P,
+                                                          config.c_p * (1.0 - 1.0 / P)))
+        precision = numpyro.sample("part_precision", dist.Wishart(config.nw_nu0,
+                                                                  rate_matrix=config.nw_t0 * jnp.eye(2)))
+        cov = jnp.linalg.inv(precision)
+        mean = numpyro.sample("part_mean", dist.MultivariateNormal(jnp.zeros(2), cov / config.nw_kappa0))
+        label_probs = numpyro.sample("part_label_probs", dist.Dirichlet(jnp.full(n_labels, config.label_beta)))
+
+    # scenes: covers (5.2), poses (5.4), types, part activations
+    with numpyro.plate("scenes", S, dim=-1):
+        n_covers = numpyro.sample("n_covers", truncated_poisson(config.alpha_c * area, M))
+        n_noise = numpyro.sample("n_noise", truncated_poisson(jnp.full(S, config.alpha_eps), E))
+    exists = jnp.arange(M)[None, :] < n_covers[:, None]  # (S, M)
+    w2, d2 = width[:, None] / 2, depth[:, None] / 2
+    with numpyro.plate("scenes_m", S, dim=-2), numpyro.plate("slots", M, dim=-1), numpyro.handlers.mask(mask=exists):
+        cx = numpyro.sample("cover_x", dist.Uniform(-w2, w2))
+        cy = numpyro.sample("cover_y", dist.Uniform(-d2, d2))
+        theta = numpyro.sample("cover_theta", dist.Uniform(-math.pi, math.pi))
+        t = numpyro.sample("cover_type", dist.Categorical(probs=type_weights))
+    with numpyro.plate("scenes_mp", S, dim=-3), numpyro.plate("slots_p", M, dim=-2), \
+            numpyro.plate("parts_p", P, dim=-1):
+        with numpyro.handlers.mask(mask=exists[..., None]):
+            active = numpyro.sample("part_active", dist.Bernoulli(part_prob[t]))
+        # objects: transformed part Gaussians (5.5)
+        rot = _rotation(theta)[:, :, None]  # (S, M, 1, 2, 2)
+        loc = jnp.stack([cx, cy], -1)[:, :, None, :] + (rot @ mean[t][..., None])[..., 0]
+        tril = rot @ jnp.linalg.cholesky(cov[t])
+        emits = exists[..., None] & (active > 0)
+        with numpyro.handlers.mask(mask=emits):
+            numpyro.sample("part_xy", dist.MultivariateNormal(loc, scale_tril=tril))
+            numpyro.sample("part_label", dist.Categorical(probs=label_probs[t]))
+
+    # noise objects (5.6)
+    noisy = jnp.arange(E)[None, :] < n_noise[:, None]
+    if E > 0:
+        with numpyro.plate("scenes_e", S, dim=-2), numpyro.plate("noise_slots", E, dim=-1), \
+                numpyro.handlers.mask(mask=noisy):
+            nx = numpyro.sample("noise_x", dist.Uniform(-w2, w2))
+            ny = numpyro.sample("noise_y", dist.Uniform(-d2, d2))
+            numpyro.deterministic("noise_xy", jnp.stack([nx, ny], -1))
+            numpyro.sample("noise_label", dist.Categorical(logits=jnp.zeros(n_labels)))
+
+
+# --- prior-predictive summaries ------------------------------------------------------------------------------
+
+def _count_distinct(keys: np.ndarray) -> np.ndarray:
+    """Distinct non-negative values along the last axis (negative = unused)."""
+    s = np.sort(keys, axis=-1)
+    first = np.concatenate([np.ones_like(s[..., :1], dtype=bool), s[..., 1:] != s[..., :-1]], axis=-1)
+    return np.sum(first & (s >= 0), axis=-1)
+
+
+def twin_summary(draws: dict, P: int) -> dict:
+    """Per-draw, per-scene covers, objects, noise objects, types in use and parts in use from Predictive draws
+    of ``n_covers``, ``n_noise``, ``cover_type`` and ``part_active``; arrays of shape (draws, scenes), plus
+    ``types_total`` and ``parts_total`` (distinct over all scenes of a draw, shape (draws,))."""
+    n_covers = np.asarray(draws["n_covers"])
+    n_noise = np.asarray(draws["n_noise"])
+    t = np.asarray(draws["cover_type"])
+    active = np.asarray(draws["part_active"]) > 0
+    M = t.shape[-1]
+    exists = np.arange(M) < n_covers[..., None]
+    emits = exists[..., None] & active
+    type_key = np.where(exists, t, -1)
+    part_key = np.where(emits, t[..., None] * P + np.arange(P), -1)
+    n_draws, S = n_covers.shape
+    return {
+        "covers": n_covers,
+        "objects": emits.sum((-1, -2)) + n_noise,
+        "noise": n_noise,
+        "types": _count_distinct(type_key),
+        "parts": _count_distinct(part_key.reshape(n_draws, S, -1)),
+        "types_total": _count_distinct(type_key.reshape(n_draws, -1)),
+        "parts_total": _count_distinct(part_key.reshape(n_draws, -1)),
+    }
+
+
+def prior_predictive(rng_key, tables, n_labels: int, config: SceneConfig = SceneConfig(), n_draws: int = 1000,
+                     K: int = 20, P: int = 20, M: int = 8, E: int = 6, return_sites=None) -> dict:
+    """``n_draws`` prior-predictive draws of the twin with numpyro's ``Predictive`` (drawn one at a time under
+    ``lax.map``, so memory does not grow with K P n_draws); ``return_sites`` as in ``Predictive``."""
+    if isinstance(n_draws, bool) or not isinstance(n_draws, (int, np.integer)) or n_draws < 1:
+        raise ValueError(f"n_draws: must be an integer >= 1, got {n_draws!r}")
+    sites = return_sites if return_sites is not None else ["n_covers", "n_noise", "cover_type", "part_active"]
+    pred = Predictive(scene_twin, num_samples=n_draws, return_sites=sites, parallel=False)
+    return pred(rng_key, tables, n_labels, config, K=K, P=P, M=M, E=E)
+
+
+def twin_prior_summary(seed: int, tables, n_labels: int, config: SceneConfig = SceneConfig(), n_draws: int = 1000,
+                       K: int = 20, P: int = 20, M: int = 8, E: int = 6) -> dict:
+    """``twin_summary`` of ``prior_predictive`` draws (see there for the keys)."""
+    draws = prior_predictive(jax.random.PRNGKey(seed), tables, n_labels, config, n_draws, K, P, M, E)
+    return twin_summary(draws, P)
+
+
+def exact_prior_summary(seed: int, tables, labels, config: SceneConfig = SceneConfig(), n_draws: int = 1000) -> dict:
+    """The same statistics from ``n_draws`` independent runs of the exact ``models.scene.sample_prior``."""
+    rng = np.random.default_rng(seed)
+    tables = [tuple(map(float, t)) for t in _tables_array(tables)]
+    out = {k: [] for k in SUMMARY_STATS + ("types_total", "parts_total")}
+    for _ in range(n_draws):
+        data, structure = sample_prior(rng, tables, labels, config)
+        row = {k: [] for k in SUMMARY_STATS}
+        for scene, insts in zip(data.scenes, structure):
+            n_assoc = sum(len(inst["parts"]) for inst in insts)
+            row["covers"].append(len(insts))
+            row["objects"].append(scene.n_objects)
+            row["noise"].append(scene.n_objects - n_assoc)
+            row["types"].append(len({inst["type"] for inst in insts}))
+            row["parts"].append(len({(inst["type"], k) for inst in insts for k in inst["parts"]}))
+        for k in SUMMARY_STATS:
+            out[k].append(row[k])
+        out["types_total"].append(len({inst["type"] for sc in structure for inst in sc}))
+        out["parts_total"].append(len({(inst["type"], k) for sc in structure for inst in sc for k in inst["parts"]}))
+    return {k: np.asarray(v) for k, v in out.items()}
