@@ -55,6 +55,7 @@ from numpyro.infer import Predictive
 
 from spatialzoo.models.scene import SceneConfig, sample_prior
 
+DEFAULT_CONFIG = SceneConfig()
 SUMMARY_STATS = ("covers", "objects", "noise", "types", "parts")
 
 
@@ -83,7 +84,7 @@ def _rotation(theta):
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
-def scene_twin(tables, n_labels: int, config: SceneConfig = SceneConfig(), K: int = 20, P: int = 20, M: int = 8,
+def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: int = 20, P: int = 20, M: int = 8,
                E: int = 6):
     """The declarative twin: ``tables`` is a sequence of (width, depth), one per scene; K types, P parts per type,
     M cover slots and E noise slots per scene. Sites are described in the module docstring."""
@@ -184,7 +185,7 @@ def twin_summary(draws: dict, P: int) -> dict:
     }
 
 
-def prior_predictive(rng_key, tables, n_labels: int, config: SceneConfig = SceneConfig(), n_draws: int = 1000,
+def prior_predictive(rng_key, tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, n_draws: int = 1000,
                      K: int = 20, P: int = 20, M: int = 8, E: int = 6, return_sites=None) -> dict:
     """``n_draws`` prior-predictive draws of the twin with numpyro's ``Predictive`` (drawn one at a time under
     ``lax.map``, so memory does not grow with K P n_draws); ``return_sites`` as in ``Predictive``."""
@@ -195,14 +196,14 @@ def prior_predictive(rng_key, tables, n_labels: int, config: SceneConfig = Scene
     return pred(rng_key, tables, n_labels, config, K=K, P=P, M=M, E=E)
 
 
-def twin_prior_summary(seed: int, tables, n_labels: int, config: SceneConfig = SceneConfig(), n_draws: int = 1000,
+def twin_prior_summary(seed: int, tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, n_draws: int = 1000,
                        K: int = 20, P: int = 20, M: int = 8, E: int = 6) -> dict:
     """``twin_summary`` of ``prior_predictive`` draws (see there for the keys)."""
     draws = prior_predictive(jax.random.PRNGKey(seed), tables, n_labels, config, n_draws, K, P, M, E)
     return twin_summary(draws, P)
 
 
-def exact_prior_summary(seed: int, tables, labels, config: SceneConfig = SceneConfig(), n_draws: int = 1000) -> dict:
+def exact_prior_summary(seed: int, tables, labels, config: SceneConfig = DEFAULT_CONFIG, n_draws: int = 1000) -> dict:
     """The same statistics from ``n_draws`` independent runs of the exact ``models.scene.sample_prior``."""
     rng = np.random.default_rng(seed)
     tables = [tuple(map(float, t)) for t in _tables_array(tables)]
