@@ -41,7 +41,21 @@ How it differs from the exact model
    these labellings. Objects here are listed by slot and part rather than in random order, which does not change
    any count.
 As K, P, M, E -> infinity the twin's prior predictive over the canonical scene statistics tends to the exact
-model's; ``tests/test_scene_twin.py`` checks that in distribution.
+model's; ``tests/test_scene_twin.py`` checks that in distribution (``prior_predictive``, ``twin_prior_summary``,
+``exact_prior_summary``).
+
+A tractable likelihood for inference: the Poisson-process relaxation
+---------------------------------------------------------------------
+Given the objects as an unordered set, "each active part emits exactly one object" makes the likelihood a sum over
+matchings (a permanent). ``scene_twin_relaxed`` replaces it: part k of an existing cover j emits a
+Poisson(pi_{t_j k}) number of objects (instead of Bernoulli(pi) activation and one object), noise is a Poisson
+process of mass alpha_eps, so a scene's objects are one Poisson process whose set density exp(-Lambda)
+prod_i lambda(z_i) (``relaxed_log_likelihood``) sums every object-to-source correspondence out exactly. The
+activations and the noise count disappear; the other sites are those of ``scene_twin``. It differs from the exact
+model in allowing a part to emit zero, one or several objects per cover (the exact model keeps at most one, which
+stays the hand-written sampler's model). ``tests/test_scene_twin_relaxed.py`` checks the factor against a
+brute-force sum over assignments. The discrete sites ``n_covers`` and ``cover_type`` remain; an inference scheme
+(enumeration or HMCGibbs) is not part of this module.
 """
 
 import math
@@ -84,19 +98,8 @@ def _rotation(theta):
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
 
-def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: int = 20, P: int = 20, M: int = 8,
-               E: int = 6):
-    """The declarative twin: ``tables`` is a sequence of (width, depth), one per scene; K types, P parts per type,
-    M cover slots and E noise slots per scene. Sites are described in the module docstring."""
-    _check_truncation(K, P, M, E)
-    tables = _tables_array(tables)
-    if n_labels < 1:
-        raise ValueError(f"n_labels: must be >= 1, got {n_labels!r}")
-    S = tables.shape[0]
-    width, depth = jnp.asarray(tables[:, 0]), jnp.asarray(tables[:, 1])
-    area = width * depth
-
-    # types: truncated stick-breaking DP(alpha_t) (5.1)
+def _global_sites(n_labels: int, config: SceneConfig, K: int, P: int):
+    """Type weights (5.1) and the part parameters of every type (5.3, 5.13-5.16), shared by all scenes."""
     if K > 1:
         with numpyro.plate("type_sticks", K - 1):
             v = numpyro.sample("type_stick", dist.Beta(1.0, config.alpha_t))
@@ -105,8 +108,7 @@ def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: i
         v = jnp.ones(1)
     remaining = jnp.concatenate([jnp.ones(1), jnp.cumprod(1.0 - v)[:-1]])
     type_weights = numpyro.deterministic("type_weights", v * remaining)
-
-    # parts: finite beta-process approximation, normal-Wishart positions, Dirichlet labels (5.3, 5.13-5.16)
+    # finite beta-process approximation, normal-Wishart positions, Dirichlet labels
     with numpyro.plate("types", K, dim=-2), numpyro.plate("parts", P, dim=-1):
         part_prob = numpyro.sample("part_prob", dist.Beta(config.c_p * config.alpha_p / P,
                                                           config.c_p * (1.0 - 1.0 / P)))
@@ -115,11 +117,14 @@ def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: i
         cov = jnp.linalg.inv(precision)
         mean = numpyro.sample("part_mean", dist.MultivariateNormal(jnp.zeros(2), cov / config.nw_kappa0))
         label_probs = numpyro.sample("part_label_probs", dist.Dirichlet(jnp.full(n_labels, config.label_beta)))
+    return type_weights, part_prob, mean, cov, label_probs
 
-    # scenes: covers (5.2), poses (5.4), types, part activations
+
+def _cover_sites(width, depth, type_weights, config: SceneConfig, M: int):
+    """Per scene the truncated Poisson number of covers (5.2) and per slot a uniform pose (5.4) and a type."""
+    S = width.shape[0]
     with numpyro.plate("scenes", S, dim=-1):
-        n_covers = numpyro.sample("n_covers", truncated_poisson(config.alpha_c * area, M))
-        n_noise = numpyro.sample("n_noise", truncated_poisson(jnp.full(S, config.alpha_eps), E))
+        n_covers = numpyro.sample("n_covers", truncated_poisson(config.alpha_c * width * depth, M))
     exists = jnp.arange(M)[None, :] < n_covers[:, None]  # (S, M)
     w2, d2 = width[:, None] / 2, depth[:, None] / 2
     with numpyro.plate("scenes_m", S, dim=-2), numpyro.plate("slots", M, dim=-1), numpyro.handlers.mask(mask=exists):
@@ -127,6 +132,28 @@ def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: i
         cy = numpyro.sample("cover_y", dist.Uniform(-d2, d2))
         theta = numpyro.sample("cover_theta", dist.Uniform(-math.pi, math.pi))
         t = numpyro.sample("cover_type", dist.Categorical(probs=type_weights))
+    return exists, cx, cy, theta, t
+
+
+def _check_args(tables, n_labels, K, P, M, E):
+    _check_truncation(K, P, M, E)
+    tables = _tables_array(tables)
+    if isinstance(n_labels, bool) or not isinstance(n_labels, (int, np.integer)) or n_labels < 1:
+        raise ValueError(f"n_labels: must be an integer >= 1, got {n_labels!r}")
+    return jnp.asarray(tables[:, 0]), jnp.asarray(tables[:, 1])
+
+
+def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: int = 20, P: int = 20, M: int = 8,
+               E: int = 6):
+    """The declarative twin: ``tables`` is a sequence of (width, depth), one per scene; K types, P parts per type,
+    M cover slots and E noise slots per scene. Sites are described in the module docstring."""
+    width, depth = _check_args(tables, n_labels, K, P, M, E)
+    S = width.shape[0]
+    w2, d2 = width[:, None] / 2, depth[:, None] / 2
+    type_weights, part_prob, mean, cov, label_probs = _global_sites(n_labels, config, K, P)
+    exists, cx, cy, theta, t = _cover_sites(width, depth, type_weights, config, M)
+    with numpyro.plate("scenes_noise", S, dim=-1):
+        n_noise = numpyro.sample("n_noise", truncated_poisson(jnp.full(S, config.alpha_eps), E))
     with numpyro.plate("scenes_mp", S, dim=-3), numpyro.plate("slots_p", M, dim=-2), \
             numpyro.plate("parts_p", P, dim=-1):
         with numpyro.handlers.mask(mask=exists[..., None]):
@@ -149,6 +176,75 @@ def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: i
             ny = numpyro.sample("noise_y", dist.Uniform(-d2, d2))
             numpyro.deterministic("noise_xy", jnp.stack([nx, ny], -1))
             numpyro.sample("noise_label", dist.Categorical(logits=jnp.zeros(n_labels)))
+
+
+# --- the Poisson-process relaxation: a tractable set likelihood --------------------------------------------
+
+def pad_objects(data) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``SceneData``'s objects as fixed-shape arrays: xy (S, N, 2), labels (S, N), mask (S, N), N = max N_s."""
+    n_max = max(1, max(sc.n_objects for sc in data.scenes))
+    S = len(data.scenes)
+    xy, labels, mask = np.zeros((S, n_max, 2)), np.zeros((S, n_max), dtype=np.int64), np.zeros((S, n_max), bool)
+    for s, sc in enumerate(data.scenes):
+        xy[s, :sc.n_objects], labels[s, :sc.n_objects], mask[s, :sc.n_objects] = sc.xy, sc.labels, True
+    return xy, labels, mask
+
+
+def relaxed_log_likelihood(xy, labels, mask, width, depth, exists, cx, cy, theta, cover_type, part_prob, part_mean,
+                           part_cov, part_label_probs, alpha_eps: float):
+    r"""Per-scene log set-likelihood of the Poisson-process relaxation, shape (S,).
+
+    Relaxation: instead of "each part of a cover is active with probability pi and then emits exactly one object",
+    part k of cover j emits a Poisson(pi_{t_j k}) number of objects from its transformed Gaussian and label
+    distribution, and the noise is a Poisson process of mass alpha_eps, uniform on the table x labels (as 5.6). The
+    objects of a scene are then one Poisson process with intensity
+
+        lambda(x, omega) = alpha_eps / (L |A_s|) 1[x in A_s]
+                           + sum_{j < n_covers} sum_k pi_{t_j k} N(R_j^T (x - c_j); mu_{t_j k}, Sigma_{t_j k})
+                                                                 gamma_{t_j k}(omega)
+
+    and total mass Lambda = alpha_eps + sum_j sum_k pi_{t_j k}; the density of the unordered set is
+    exp(-Lambda) prod_i lambda(z_i), with every object-to-source correspondence summed out exactly (the
+    correspondence posterior is p(source | z_i) proportional to the terms of lambda(z_i)). The density of the
+    objects *listed in random order*, the convention of ``models.scene.log_joint``, is this minus log N_s!.
+
+    Shapes: xy (S, N, 2), labels and mask (S, N); width, depth (S,); exists, cx, cy, theta, cover_type (S, M);
+    part_prob (K, P), part_mean (K, P, 2), part_cov (K, P, 2, 2), part_label_probs (K, P, L)."""
+    xy, labels, mask = jnp.asarray(xy), jnp.asarray(labels), jnp.asarray(mask)
+    width, depth = jnp.asarray(width), jnp.asarray(depth)
+    n_labels = part_label_probs.shape[-1]
+    rot = _rotation(theta)  # (S, M, 2, 2)
+    rel = xy[:, :, None, :] - jnp.stack([cx, cy], -1)[:, None, :, :]  # (S, N, M, 2)
+    u = jnp.einsum("smji,snmj->snmi", rot, rel)  # R^T (x - c)
+    gauss = dist.MultivariateNormal(part_mean[cover_type][:, None], part_cov[cover_type][:, None])
+    log_gauss = gauss.log_prob(u[..., None, :])  # (S, N, M, P)
+    log_lab = jnp.log(part_label_probs[cover_type])  # (S, M, P, L)
+    log_lab = jnp.take_along_axis(log_lab[:, None], labels[:, :, None, None, None], axis=-1)[..., 0]
+    pi = part_prob[cover_type]  # (S, M, P)
+    log_parts = jnp.log(pi)[:, None] + log_gauss + log_lab
+    log_parts = jnp.where(exists[:, None, :, None], log_parts, -jnp.inf)
+    on_table = (jnp.abs(xy[..., 0]) <= width[:, None] / 2) & (jnp.abs(xy[..., 1]) <= depth[:, None] / 2)
+    log_noise = jnp.where(on_table, jnp.log(alpha_eps / (n_labels * width * depth))[:, None], -jnp.inf)
+    S, N = mask.shape
+    terms = jnp.concatenate([log_noise[..., None], log_parts.reshape(S, N, -1)], axis=-1)
+    log_lambda = jax.scipy.special.logsumexp(terms, axis=-1)
+    mass = alpha_eps + jnp.sum(jnp.where(exists[..., None], pi, 0.0), axis=(-1, -2))
+    return -mass + jnp.sum(jnp.where(mask, log_lambda, 0.0), axis=-1)
+
+
+def scene_twin_relaxed(tables, n_labels: int, xy, labels, mask, config: SceneConfig = DEFAULT_CONFIG, K: int = 20,
+                       P: int = 20, M: int = 8):
+    """The twin's priors on types, parts, covers and poses (sites as in ``scene_twin``) with the objects observed
+    through ``relaxed_log_likelihood`` (numpyro factor ``objects``); part activations and noise counts are
+    marginalised by the relaxation. ``xy, labels, mask`` as from ``pad_objects``."""
+    width, depth = _check_args(tables, n_labels, K, P, M, 0)
+    if np.shape(xy)[:2] != np.shape(mask) or np.shape(labels) != np.shape(mask) or np.shape(mask)[0] != width.shape[0]:
+        raise ValueError(f"xy: shapes {np.shape(xy)}, {np.shape(labels)}, {np.shape(mask)} do not match "
+                         f"{width.shape[0]} scenes (use pad_objects)")
+    type_weights, part_prob, mean, cov, label_probs = _global_sites(n_labels, config, K, P)
+    exists, cx, cy, theta, t = _cover_sites(width, depth, type_weights, config, M)
+    numpyro.factor("objects", relaxed_log_likelihood(xy, labels, mask, width, depth, exists, cx, cy, theta, t,
+                                                     part_prob, mean, cov, label_probs, config.alpha_eps))
 
 
 # --- prior-predictive summaries ------------------------------------------------------------------------------
