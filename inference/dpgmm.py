@@ -43,7 +43,7 @@ class GibbsState(NamedTuple):
 
 
 class GibbsInfo(NamedTuple):
-    n_changed: jnp.ndarray  # points that moved to another cluster during the sweep
+    n_changed: jnp.ndarray  # points that moved to another cluster during the sweep (partition changes)
     n_births: jnp.ndarray  # new clusters opened
     n_deaths: jnp.ndarray  # clusters emptied
 
@@ -109,7 +109,8 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
         born = state.counts[new] == 0
         state = refresh(state, new, 1.0, xi)
         state = state._replace(assignment=state.assignment.at[i].set(new))
-        moved = new != old
+        # a singleton re-seated alone in another empty slot keeps the partition: a relabelling, not a move
+        moved = (new != old) & ~(died & born)
         info = GibbsInfo(info.n_changed + moved, info.n_births + (born & moved), info.n_deaths + (died & moved))
         return state, key, info
 

@@ -224,3 +224,14 @@ def test_interrupt_keeps_the_draws_made(monkeypatch):
     draws = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=100, warmup=0, seed=0, progress=False, block=10)
     assert draws["assignment"].shape == (2, 30, 6)
     assert draws["n_clusters"].shape == (2, 30)
+
+
+def test_move_statistics_account_for_the_cluster_count(gibbs_draws_x6):
+    """Per sweep, clusters opened minus clusters emptied is the change in occupied clusters, and a sweep that
+    changes the partition reports at least one moved point."""
+    d = gibbs_draws_x6
+    delta = np.diff(d["n_clusters"], axis=1)
+    assert np.array_equal(delta, (d["n_births"] - d["n_deaths"])[:, 1:])
+    partition_changed = np.any(d["assignment"][:, 1:] != d["assignment"][:, :-1], axis=-1)
+    assert np.all(d["n_changed"][:, 1:][partition_changed] > 0)
+    assert np.all(d["n_changed"] <= X6.shape[0])
