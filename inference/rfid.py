@@ -114,12 +114,19 @@ class MappingSettings:
     liu_west_gamma: float = 0.95
 
 
+def mapped_tag_ids(log: RFIDLog) -> list:
+    """The ids of the tags that ``map_tags`` maps for ``log``: every tag it detected, in the order of the
+    world's tag table (then any read tag the table lacks, sorted). Known from the readings alone, before any
+    mapping is run."""
+    seen = set(log.readings.tag)
+    return [t for t in log.world.tags.tag if t in seen] + sorted(seen - set(log.world.tags.tag))
+
+
 def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingSettings = MappingSettings(),
              seed: int = 0, replicas: int = 1, progress: bool = False) -> TagMap:
     """Map every detected tag of ``log`` from its known poses with one particle filter per tag (Sec. 3.3)."""
-    seen = set(log.readings.tag)
-    ids = [t for t in log.world.tags.tag if t in seen] + sorted(seen - set(log.world.tags.tag))
-    undetected = [t for t in log.world.tags.tag if t not in seen]
+    ids = mapped_tag_ids(log)
+    undetected = [t for t in log.world.tags.tag if t not in set(ids)]
     d = detections(log, ids)
     model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range)
     out = pf.run(model, settings.n_particles, seed, liu_west_gamma=settings.liu_west_gamma, progress=progress)

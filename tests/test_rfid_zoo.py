@@ -59,3 +59,34 @@ def test_bad_config_refused(raw, field):
 def test_cli_bad_data_is_an_error(tmp_path, capsys):
     rc = cli.main(["fit", "rfid", "--sampler", "pf", "--data", str(tmp_path / "nope"), "--out", str(tmp_path)])
     assert rc == 2 and "readings" in capsys.readouterr().err
+
+
+def test_cli_localize_refuses_unmapped_tags_before_the_setup(tmp_path, monkeypatch, capsys):
+    """A --data log reading a tag the training logs never read is refused before the sensor model is learned
+    and the tags are mapped (SupermarketSetup must not even start)."""
+    import dataclasses
+
+    import pandas as pd
+
+    from spatialzoo.data import rfid as data
+
+    log = data.supermarket_logs("test", 0.05)[0]
+    mapped = set().union(*(set(lg.readings.tag) for lg in data.supermarket_logs("train", 0.05)))
+    keep = log.readings.tag.isin(mapped).to_numpy()
+    log = data.RFIDLog(log.readings[keep].reset_index(drop=True), log.poses, log.antennas, log.world,
+                       np.asarray(log.cycle)[keep])
+    tags = pd.concat([log.world.tags, pd.DataFrame({"tag": ["X999"], "x": [5.0], "y": [5.0]})], ignore_index=True)
+    readings = log.readings.copy()
+    readings.loc[3, "tag"] = "X999"
+    odd = data.RFIDLog(readings, log.poses, log.antennas, dataclasses.replace(log.world, tags=tags), log.cycle)
+    data.save_log(odd, tmp_path / "odd")
+
+    def no_setup(*args, **kwargs):
+        raise AssertionError("the expensive setup ran before the tag check")
+
+    monkeypatch.setattr(zoo_rfid, "SupermarketSetup", no_setup)
+    rc = cli.main(["rfid", "localize", "--data", str(tmp_path / "odd"), "--scale", "0.05",
+                   "--out", str(tmp_path / "out")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "readings.tag: 1 tag(s) not in the tag map" in err and "X999" in err

@@ -338,8 +338,8 @@ class SupermarketSetup:
     """Everything the localization experiments share: the training and test logs, the sensor model learned
     semi-autonomously on the training logs, the tags mapped from the training logs with it, the motion model."""
 
-    def __init__(self, scale=1.0, seed=0, n_map_particles=300, progress=False):
-        self.train = data.supermarket_logs("train", scale, seed)
+    def __init__(self, scale=1.0, seed=0, n_map_particles=300, progress=False, train=None):
+        self.train = data.supermarket_logs("train", scale, seed) if train is None else train
         self.test = data.supermarket_logs("test", scale, seed)
         self.sensor = inference.semi_autonomous_model(self.train)
         start = time.perf_counter()
@@ -398,10 +398,17 @@ def _cmd_bootstrap(args, models_) -> int:
 def _cmd_localize(args, models_) -> int:
     if args.model not in LOCALIZATION_MODELS:
         raise ValueError(f"model: must be one of {LOCALIZATION_MODELS}, got {args.model!r}")
-    setup = SupermarketSetup(args.scale, args.seed, progress=True)
+    train, log = None, None
     if args.data is not None:
-        setup.test = [data.load_log(args.data)]
-        data.check_tags_known(setup.test[0].readings, setup.tag_ids)
+        # refuse readings of tags outside the map before the expensive setup: the map holds exactly the tags
+        # that the training logs read (``map_tags`` on their concatenation)
+        log = data.load_log(args.data)
+        train = data.supermarket_logs("train", args.scale, args.seed)
+        data.check_tags_known(log.readings, inference.mapped_tag_ids(data.concatenate_logs(train)))
+    setup = SupermarketSetup(args.scale, args.seed, progress=True, train=train)
+    if log is not None:
+        setup.test = [log]
+        data.check_tags_known(log.readings, setup.tag_ids)
     table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True,
                                       unknown_tags="error" if args.data is not None else "ignore")
     args.out.mkdir(parents=True, exist_ok=True)
