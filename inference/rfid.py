@@ -268,13 +268,23 @@ class Localization(pf.StateSpaceModel):
     ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the summed log-likelihood of the cycle's
     K detections (``GridObservation``, ``GPObservation``); particles in occupied cells
     get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
+
+    ``pose_noise`` (sd of x, y, theta per cycle; default zero, the thesis' deterministic pose update) roughens
+    every particle's pose after the motion step. Without it, resampled copies of a particle stay identical until
+    one of them switches motion state, so a peaked likelihood collapses the cloud onto a few trajectories that
+    cannot follow the cart's along-track and lateral drift (scripts/diagnose_mcl_rfid.py: even the simulator's
+    exact likelihood loses 6 of the 7 test logs without it, and tracks all 7 with 0.05 m).
     """
 
     def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
-                 n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0):
+                 n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0,
+                 pose_noise=(0.0, 0.0, 0.0)):
         self.obs, self.motion, self.antennas, self.world = observation, motion, antennas, world
         self.det, self.n_steps, self.start = det, n_cycles, np.asarray(start, float)
         self.start_sd, self.log_occupied = np.asarray(start_sd, float), log_occupied
+        self.pose_noise = np.broadcast_to(np.asarray(pose_noise, float), (3,)).copy()
+        if np.any(self.pose_noise < 0) or not np.all(np.isfinite(self.pose_noise)):
+            raise ValueError(f"pose_noise must be three finite sds >= 0, got {pose_noise!r}")
         order = np.argsort(det.cycle, kind="stable")
         cyc = det.cycle[order]
         self._rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
@@ -302,7 +312,10 @@ class Localization(pf.StateSpaceModel):
         c, s = np.cos(th), np.sin(th)
         x[0, :, 0] += dt * (c * x[0, :, 3] - s * x[0, :, 4])
         x[0, :, 1] += dt * (s * x[0, :, 3] + c * x[0, :, 4])
-        x[0, :, 2] = (th + dt * x[0, :, 5] + np.pi) % (2 * np.pi) - np.pi
+        x[0, :, 2] = th + dt * x[0, :, 5]
+        if np.any(self.pose_noise > 0):
+            x[0, :, :3] += self.pose_noise * rng.standard_normal((x.shape[1], 3))
+        x[0, :, 2] = (x[0, :, 2] + np.pi) % (2 * np.pi) - np.pi
         return x
 
     def log_observation(self, t, x):
@@ -325,10 +338,10 @@ class LocalizationResult(NamedTuple):
 
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
              seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
-             unknown_tags: str = "error") -> LocalizationResult:
+             unknown_tags: str = "error", pose_noise=(0.0, 0.0, 0.0)) -> LocalizationResult:
     """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
     filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
-    ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``."""
+    ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``. ``pose_noise``: see ``Localization``."""
     import time
 
     if unknown_tags not in ("error", "ignore"):
@@ -341,7 +354,8 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
                       np.asarray(log.cycle)[known])
     det = detections(log, tag_ids)
     start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
-    model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd)
+    model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd,
+                         pose_noise=pose_noise)
 
     def summarize(t, x, lw):
         w = np.exp(lw[0])

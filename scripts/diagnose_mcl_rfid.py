@@ -57,18 +57,10 @@ def main():
         obs = inf.GridObservation(inf.semi_autonomous_model(train).with_kind(args.kind), xy)
     else:
         obs = OracleObservation(world)
-    step = inf.Localization.transition
-
-    def roughened(self, rng, t, x):
-        x = step(self, rng, t, x)
-        x[0, :, :3] += args.pose_jitter * np.array([1.0, 1.0, 0.5]) * rng.standard_normal((x.shape[1], 3))
-        return x
-
-    if args.pose_jitter > 0:
-        inf.Localization.transition = roughened
     errors = []
     for lg in test:
-        res = inf.localize(lg, obs, ids, motion, args.particles, seed=args.seed)
+        noise = args.pose_jitter * np.array([1.0, 1.0, 0.5])
+        res = inf.localize(lg, obs, ids, motion, args.particles, seed=args.seed, pose_noise=noise)
         errors.append(inf.localization_errors(res, lg)["position_error_m_best"])
         print(f"log {len(errors) - 1}: {errors[-1]:.2f} m", flush=True)
     print(f"{args.obs} {args.kind if args.obs == 'grid' else ''} jitter={args.pose_jitter} N={args.particles}: "

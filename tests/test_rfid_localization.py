@@ -104,3 +104,27 @@ def test_cli_bootstrap_writes_csv_and_figure(tmp_path):
     assert rc == 0
     table = pd.read_csv(tmp_path / "bootstrap.csv")
     assert list(table.iteration) == [0, 1] and (tmp_path / "bootstrap.png").exists()
+
+
+def test_pose_noise_keeps_resampled_copies_apart():
+    """Sec. 3.4 keeps a particle's velocities while its motion state stays, and moves the pose deterministically:
+    identical copies (as resampling makes them) stay identical. ``pose_noise`` roughens them apart."""
+    mm = models.MotionModel(np.eye(7), np.tile([0.8, 0.0, 0.0], (7, 1)), np.full((7, 3), 0.05))
+    world = data.supermarket_world()
+    det = inf.Detections(*(np.zeros(0, int),) * 3, np.zeros(0))
+    x = np.tile(np.array([5.0, 1.2, 0.0, 0.8, 0.0, 0.0, 1.0]), (1, 400, 1))
+    spreads = {}
+    for sd in (0.0, 0.05):
+        loc = inf.Localization(None, mm, data.CART_ANTENNAS, world, det, 10, x[0, 0, :3],
+                                     pose_noise=(sd, sd, sd / 2))
+        y = x.copy()
+        rng = np.random.default_rng(0)
+        for t in range(1, 10):
+            y = loc.transition(rng, t, y)
+        spreads[sd] = y[0, :, :3].std(0)
+        if sd == 0.0:
+            assert np.ptp(y[0, :, :3], axis=0).max() == 0.0  # every copy still identical
+        assert np.allclose(y[0, :, 0].mean(), 5.0 + 9 * 0.08, atol=0.02)
+    assert spreads[0.05] == pytest.approx([0.05 * 3, 0.05 * 3, 0.025 * 3], rel=0.25)
+    with pytest.raises(ValueError, match="pose_noise"):
+        inf.Localization(None, mm, data.CART_ANTENNAS, world, det, 10, x[0, 0, :3], pose_noise=-0.1)

@@ -361,7 +361,7 @@ class SupermarketSetup:
 
 
 def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False,
-                     unknown_tags="ignore"):
+                     unknown_tags="ignore", pose_noise=(0.0, 0.0, 0.0)):
     """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat).
     Readings of tags that the training logs never detected (so the map lacks them) are left out and counted
     (column ignored_readings) unless ``unknown_tags="error"``."""
@@ -373,7 +373,7 @@ def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats
         for k, log in enumerate(setup.test):
             for rep in range(repeats):
                 res = inference.localize(log, obs, setup.tag_ids, setup.motion, n_particles, seed=rep,
-                                         progress=progress, unknown_tags=unknown_tags)
+                                         progress=progress, unknown_tags=unknown_tags, pose_noise=pose_noise)
                 results[(name, k, rep)] = res
                 rows.append({"model": name, "log": k, "repeat": rep, "duration_s": log.duration,
                              "seconds": res.seconds, "ignored_readings": res.n_ignored,
@@ -410,7 +410,8 @@ def _cmd_localize(args, models_) -> int:
         setup.test = [log]
         data.check_tags_known(log.readings, setup.tag_ids)
     table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True,
-                                      unknown_tags="error" if args.data is not None else "ignore")
+                                      unknown_tags="error" if args.data is not None else "ignore",
+                                      pose_noise=(args.pose_noise, args.pose_noise, args.pose_noise / 2))
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "localization.csv", index=False)
     plot_trajectory(results[(args.model, 0, 0)], setup.test[0], args.out / "trajectory.png")
@@ -492,6 +493,8 @@ def add_commands(subparsers) -> None:
     loc.add_argument("--scale", type=float, default=0.25, help="length of the simulated supermarket logs")
     loc.add_argument("--particles", type=int, default=2500)
     loc.add_argument("--seed", type=int, default=0)
+    loc.add_argument("--pose-noise", type=float, default=0.0,
+                     help="roughen particle poses by this sd (m; half of it in rad) per cycle; 0 = the thesis")
     loc.add_argument("--out", type=Path, required=True)
     loc.set_defaults(func=_cmd_localize)
     ev = sub.add_parser("evaluate", help="Figs. 3.6 and 3.8: bootstrapping and localization, CSV and plots")
