@@ -387,9 +387,16 @@ class GPObservation:
         self.gp = gp
 
     def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
-        """As ``GridObservation.__call__``: summed over the K detections (N, K, 3) -> (N,)."""
-        return sum(sensor_models.gp_log_likelihood(self.gp, antenna_pose[:, k], g, s)
-                   for k, (g, s) in enumerate(zip(tags, log_rssi)))
+        """As ``GridObservation.__call__``: summed over the K detections (N, K, 3) -> (N,). The detections are
+        padded to a power of two (copies of the last, dropped from the sum) so that the jitted predictor compiles
+        once per size class rather than once per K."""
+        k = len(tags)
+        if k == 0:
+            return np.zeros(len(antenna_pose))
+        pad = (1 << (k - 1).bit_length()) - k
+        ll = sensor_models.gp_log_likelihood(self.gp, np.pad(antenna_pose, ((0, 0), (0, pad), (0, 0)), "edge"),
+                                             np.pad(tags, (0, pad), "edge"), np.pad(log_rssi, (0, pad), "edge"))
+        return ll[:, :k].sum(1)
 
 
 def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:

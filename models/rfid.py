@@ -15,12 +15,15 @@ jax, so that the particle filter and NUTS target exactly the same posterior and 
 """
 
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cached_property, partial
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
+import optax
+import tinygp
 
 KINDS = ("combined", "detection", "rssi")
 _LOG_2PI = float(np.log(2 * np.pi))
@@ -284,62 +287,190 @@ def learn_motion_model(trajectories, n_states: int = 7, dt: float = 0.1, prior_c
 
 
 # ----------------------------------------------------------------------------------- GP signal-strength maps
+class _PlanarSE(tinygp.kernels.Kernel):
+    """tinygp's squared exponential (ExpSquared) in the antenna position, the first two input coordinates."""
+
+    length: jax.Array
+
+    def evaluate(self, X1, X2):
+        return tinygp.kernels.ExpSquared(scale=self.length).evaluate(X1[:2], X2[:2])
+
+
+class _WrappedAngle(tinygp.kernels.Kernel):
+    """exp(-(1 - cos(theta_1 - theta_2)) / l^2) in the antenna heading, the third coordinate: 2 pi-periodic,
+    positive semi-definite (the exponential of the PSD kernel cos(theta_1 - theta_2) / l^2, times a constant) and
+    a squared exponential of length l for small angle differences."""
+
+    length: jax.Array
+
+    def evaluate(self, X1, X2):
+        return jnp.exp(-(1.0 - jnp.cos(X1[2] - X2[2])) / jnp.square(self.length))
+
+
+class _Weight(tinygp.kernels.Kernel):
+    """w_1 w_2 in the fourth coordinate, 1 for a training detection and 0 for padding: a padding point has zero
+    covariance with everything, so (with unit noise and a zero residual) it changes no prediction."""
+
+    def evaluate(self, X1, X2):
+        return X1[3] * X2[3]
+
+
+def _gp_kernel(kind, signal_sd, length, length_theta):
+    """The tinygp covariance of the maps over inputs (x, y, theta, w): sf^2 SE(x, y) w_1 w_2 for "point" (Ferris
+    et al.), times the wrapped-angle kernel in theta for "pose" (Sec. 3.5.3, Fig. 3.8)."""
+    k = tinygp.kernels.Constant(jnp.square(signal_sd)) * _PlanarSE(length) * _Weight()
+    return k * _WrappedAngle(length_theta) if kind == "pose" else k
+
+
 @dataclass(frozen=True)
 class GPSignalMap:
     """Per-tag Gaussian-process maps of log-RSSI over the detecting antenna's position ("point", after Ferris et
-    al.) or pose ("pose": a squared-exponential kernel in (x, y) times exp(-(1 - cos dtheta) / l_theta^2), which
-    respects the wrap-around of angles). Training sets are padded to the same size with inert points (huge noise)
-    so one compiled predictor serves every tag. The observation model is N(log s; mu_g(x), var_g(x) + sn^2)."""
+    al.) or pose ("pose"), Sec. 3.5.3 and Fig. 3.8; see ``_gp_kernel``. All tags share the hyperparameters. The
+    training sets are padded to one size with inert points (weight 0) so one compiled predictor serves every tag.
+    The observation model is N(log s; mu_g(x), var_g(x) + sn^2) with the GP's predictive mean and variance."""
 
     kind: str
-    inputs: np.ndarray  # (G, M, 3) antenna poses of the training detections
-    alpha: np.ndarray  # (G, M) K^-1 (y - m0)
-    k_inv: np.ndarray  # (G, M, M)
+    inputs: np.ndarray  # (G, M, 3) antenna poses of the training detections (padding rows zero)
+    values: np.ndarray  # (G, M) their log-RSSI (padding rows: the mean)
+    weight: np.ndarray  # (G, M) 1 for a training detection, 0 for padding
     mean: float
     signal_sd: float
     noise_sd: float
     length: float
-    length_theta: float
+    length_theta: float  # nan for "point"
+    log_marginal: np.ndarray  # (steps + 1,) log marginal likelihood per training detection along the learning
+
+    @property
+    def params(self) -> dict:
+        """The hyperparameters as ``_learn`` optimizes them (the unused angular length of "point" set to 1)."""
+        return _unconstrained(self.mean, self.signal_sd, self.length,
+                              1.0 if self.kind == "point" else self.length_theta, self.noise_sd)
 
 
-def _gp_kernel(a, b, kind, sf, length, length_theta, xp):
-    d2 = (a[..., :, None, 0] - b[..., None, :, 0]) ** 2 + (a[..., :, None, 1] - b[..., None, :, 1]) ** 2
-    k = sf * sf * xp.exp(-0.5 * d2 / length**2)
-    if kind == "pose":
-        k = k * xp.exp(-(1.0 - xp.cos(a[..., :, None, 2] - b[..., None, :, 2])) / length_theta**2)
-    return k
+def _unconstrained(mean, signal_sd, length, length_theta, noise_sd) -> dict:
+    """The hyperparameters as optax optimizes them: the mean, and the logs of the scales."""
+    return {"mean": jnp.asarray(mean, float), "log_signal_sd": jnp.log(signal_sd), "log_length": jnp.log(length),
+            "log_length_theta": jnp.log(length_theta), "log_noise_sd": jnp.log(noise_sd)}
+
+
+def _tag_process(params, kind, inputs, values, weight):
+    """One tag's tinygp GaussianProcess over its padded inputs (M, 3), and its values (padding: the mean)."""
+    kernel = _gp_kernel(kind, jnp.exp(params["log_signal_sd"]), jnp.exp(params["log_length"]),
+                        jnp.exp(params["log_length_theta"]))
+    x = jnp.concatenate([inputs, weight[:, None]], axis=1)
+    diag = weight * jnp.exp(2.0 * params["log_noise_sd"]) + (1.0 - weight)
+    gp = tinygp.GaussianProcess(kernel, x, diag=diag, mean=params["mean"])
+    return gp, kernel, jnp.where(weight > 0, values, params["mean"])
+
+
+def _log_marginal(params, kind, inputs, values, weight):
+    """log p(y | X, hyperparameters) of one tag's training detections (Rasmussen & Williams Eq. 2.30); a padding
+    point adds exactly log N(0; 0, 1), which is taken off again."""
+    gp, _, y = _tag_process(params, kind, inputs, values, weight)
+    return gp.log_probability(y) + 0.5 * _LOG_2PI * jnp.sum(1.0 - weight)
+
+
+def _predict(params, kind, inputs, values, weight, x_test):
+    """Predictive mean and variance of the latent map at antenna poses (N, 3) (Rasmussen & Williams Eqs. 2.25-2.26,
+    by their Algorithm 2.1 on tinygp's Cholesky factor L): mu = m + (L^-1 k*)^T L^-1 (y - m), var = k** - |L^-1 k*|^2."""
+    gp, kernel, y = _tag_process(params, kind, inputs, values, weight)
+    xt = jnp.concatenate([x_test, jnp.ones(x_test.shape[:-1] + (1,))], axis=-1)
+    a = gp.solver.solve_triangular(kernel(gp.X, xt))
+    return params["mean"] + a.T @ gp.solver.solve_triangular(y - gp.loc), kernel(xt) - jnp.sum(a * a, axis=0)
+
+
+@partial(jax.jit, static_argnums=1)
+def _log_likelihood(params, kind, inputs, values, weight, poses, tags, log_rssi):
+    """log N(log s_k; mu_g(x), var_g(x) + sn^2) for poses (N, K, 3) of the K detections (tags, log-RSSI) -> (N, K)."""
+    def one(pose, g, s):
+        mu, var = _predict(params, kind, inputs[g], values[g], weight[g], pose)
+        var = jnp.maximum(var, 0.0) + jnp.exp(2.0 * params["log_noise_sd"])
+        return -0.5 * (s - mu) ** 2 / var - 0.5 * jnp.log(2 * jnp.pi * var)
+
+    return jax.vmap(one, in_axes=(1, 0, 0), out_axes=1)(poses, tags, log_rssi)
+
+
+@partial(jax.jit, static_argnums=(1, 5))
+def _learn(params, kind, inputs, values, weight, steps, learning_rate):
+    """``steps`` Adam steps on minus the log marginal likelihood per training detection, summed over the tags
+    (vmapped); returns the parameters and the per-detection log marginal likelihood before each step and after."""
+    n = jnp.sum(weight)
+
+    def loss(p):
+        return -jnp.sum(jax.vmap(_log_marginal, (None, None, 0, 0, 0))(p, kind, inputs, values, weight)) / n
+
+    opt = optax.adam(learning_rate)
+
+    def step(carry, _):
+        p, state = carry
+        value, grad = jax.value_and_grad(loss)(p)
+        updates, state = opt.update(grad, state, p)
+        return (optax.apply_updates(p, updates), state), -value
+
+    (params, _), history = jax.lax.scan(step, (params, opt.init(params)), None, length=steps)
+    return params, jnp.append(history, -loss(params))
 
 
 def fit_gp_maps(poses_by_tag: list[np.ndarray], log_rssi_by_tag: list[np.ndarray], kind: str = "pose",
-                max_points: int = 50, length: float = 1.0, length_theta: float = 0.7, noise_sd: float = 0.35,
-                seed: int = 0) -> GPSignalMap:
-    """GP maps from each tag's training detections (antenna poses (n_g, 3) and log-RSSI (n_g,)); at most
-    ``max_points`` random detections per tag. Fixed hyperparameters: prior mean and signal sd are the global
-    mean and sd of the training log-RSSI."""
+                max_points: int = 50, steps: int = 300, learning_rate: float = 0.05, length: float = 1.0,
+                length_theta: float = 0.7, noise_sd: float | None = None, seed: int = 0) -> GPSignalMap:
+    """GP maps from each tag's training detections (antenna poses (n_g, 3) and log-RSSI (n_g,)).
+
+    Each tag keeps at most ``max_points`` random detections (the exact GP costs O(M^2) per particle and
+    detection, and the supermarket tags have ~200 detections each); the same subsample serves learning and
+    prediction. The hyperparameters (mean, signal sd, length scale(s), noise sd), shared by all tags, maximize
+    the marginal likelihood of all tags' subsamples at once (``steps`` optax Adam steps in log space, vmapped
+    over the padded tags), starting from the global mean and sd of the training log-RSSI, ``length``,
+    ``length_theta`` and ``noise_sd`` (default: half that sd); ``steps=0`` keeps these starting values."""
     if kind not in ("point", "pose"):
         raise ValueError(f"kind must be 'point' or 'pose', got {kind!r}")
+    if len(poses_by_tag) != len(log_rssi_by_tag) or not len(poses_by_tag):
+        raise ValueError("poses_by_tag and log_rssi_by_tag must be non-empty lists of the same length")
+    if int(max_points) != max_points or max_points < 1:
+        raise ValueError(f"max_points must be a positive integer, got {max_points!r}")
+    if int(steps) != steps or steps < 0:
+        raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+    for name, value in (("learning_rate", learning_rate), ("length", length), ("length_theta", length_theta),
+                        ("noise_sd", 1.0 if noise_sd is None else noise_sd)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    xs = [np.asarray(x, float).reshape(-1, 3) if np.size(x) else np.zeros((0, 3)) for x in poses_by_tag]
+    ys = [np.asarray(y, float).reshape(-1) for y in log_rssi_by_tag]
+    for g, (x, y) in enumerate(zip(xs, ys)):
+        if len(x) != len(y) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise ValueError(f"poses_by_tag[{g}] (n, 3) and log_rssi_by_tag[{g}] (n,) must be finite and match")
+    all_y = np.concatenate(ys)
+    if len(all_y) < 2 or np.ptp(all_y) == 0:
+        raise ValueError("log_rssi_by_tag must hold at least two different values")
     rng = np.random.default_rng(seed)
-    all_y = np.concatenate([np.asarray(y, float) for y in log_rssi_by_tag if len(y)])
     m0, sf = float(all_y.mean()), float(all_y.std())
-    n_tags = len(poses_by_tag)
-    inputs = np.zeros((n_tags, max_points, 3))
-    y = np.zeros((n_tags, max_points))
-    noise = np.full((n_tags, max_points), 1e6)  # padding: inert points
-    for g, (x, s) in enumerate(zip(poses_by_tag, log_rssi_by_tag)):
-        keep = rng.permutation(len(s))[:max_points]
-        inputs[g, : len(keep)], y[g, : len(keep)] = np.asarray(x)[keep], np.asarray(s)[keep] - m0
-        noise[g, : len(keep)] = noise_sd**2
-        inputs[g, len(keep):, :2] = 1e4  # far away
-    k = _gp_kernel(inputs, inputs, kind, sf, length, length_theta, np) + noise[:, :, None] * np.eye(max_points)
-    k_inv = np.linalg.inv(k)
-    alpha = np.einsum("gij,gj->gi", k_inv, y)
-    return GPSignalMap(kind, inputs, alpha, k_inv, m0, sf, noise_sd, length, length_theta)
+    inputs = np.zeros((len(xs), max_points, 3))
+    values = np.full((len(xs), max_points), m0)
+    weight = np.zeros((len(xs), max_points))
+    for g, (x, y) in enumerate(zip(xs, ys)):
+        keep = rng.permutation(len(y))[:max_points]
+        inputs[g, : len(keep)], values[g, : len(keep)], weight[g, : len(keep)] = x[keep], y[keep], 1.0
+    start = _unconstrained(m0, sf, length, length_theta, 0.5 * sf if noise_sd is None else noise_sd)
+    p, history = _learn(start, kind, jnp.asarray(inputs), jnp.asarray(values), jnp.asarray(weight), int(steps),
+                        learning_rate)
+    p = {k: float(v) for k, v in p.items()}
+    return GPSignalMap(kind, inputs, values, weight, p["mean"], float(np.exp(p["log_signal_sd"])),
+                       float(np.exp(p["log_noise_sd"])), float(np.exp(p["log_length"])),
+                       float(np.exp(p["log_length_theta"])) if kind == "pose" else float("nan"), np.asarray(history))
 
 
-def gp_log_likelihood(gp: GPSignalMap, antenna_pose: np.ndarray, tag: int, log_rssi: float) -> np.ndarray:
-    """log N(log s; mu_g(x), var_g(x) + sn^2) at antenna poses (N, 3) for tag index ``tag``."""
-    ks = _gp_kernel(antenna_pose, gp.inputs[tag], gp.kind, gp.signal_sd, gp.length, gp.length_theta, np)
-    mu = gp.mean + ks @ gp.alpha[tag]
-    var = np.maximum(gp.signal_sd**2 - np.sum((ks @ gp.k_inv[tag]) * ks, axis=-1), 1e-9)
-    var = var + gp.noise_sd**2
-    return -0.5 * (log_rssi - mu) ** 2 / var - 0.5 * np.log(2 * np.pi * var)
+def gp_log_likelihood(gp: GPSignalMap, antenna_pose: np.ndarray, tag, log_rssi) -> np.ndarray:
+    """log N(log s; mu_g(x), var_g(x) + sn^2) at antenna poses (N, 3) for one tag index ``tag`` -> (N,), or at
+    poses (N, K, 3) for K detections (``tag`` and ``log_rssi`` of shape (K,)) -> (N, K); jitted and vectorized."""
+    single = np.ndim(tag) == 0
+    tags = np.atleast_1d(np.asarray(tag))
+    s = np.atleast_1d(np.asarray(log_rssi, float))
+    pose = np.asarray(antenna_pose, float)
+    pose = pose[:, None] if single else pose
+    if pose.ndim != 3 or pose.shape[1:] != (len(tags), 3) or s.shape != tags.shape:
+        raise ValueError(f"antenna_pose must be (N, 3) with a scalar tag or (N, K, 3) with K tags and log_rssi, "
+                         f"got {np.shape(antenna_pose)}, {tags.shape} tags, {s.shape} log_rssi")
+    if not np.issubdtype(tags.dtype, np.integer) or np.any((tags < 0) | (tags >= len(gp.inputs))):
+        raise ValueError(f"tag must be integer indices in [0, {len(gp.inputs)}), got {tag!r}")
+    out = np.asarray(_log_likelihood(gp.params, gp.kind, gp.inputs, gp.values, gp.weight, pose, tags, s))
+    return out[:, 0] if single else out

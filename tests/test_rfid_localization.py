@@ -90,7 +90,7 @@ def test_gp_maps_interpolate_training_data_and_respect_angle_wrap():
     assert np.argmax(ll_true) == 0
     # angle wrap-around: theta = pi - eps and -pi + eps are neighbours
     q = np.array([[2.0, 1.0, np.pi - 0.01], [2.0, 1.0, -np.pi + 0.01]])
-    k = models._gp_kernel(q[:1], q[1:], "pose", 1.0, 1.0, 0.7, np)
+    k = models._gp_kernel("pose", 1.0, 1.0, 0.7)(np.c_[q[:1], [1.0]], np.c_[q[1:], [1.0]])
     assert k[0, 0] > 0.99
     point = models.fit_gp_maps([x], [y], "point", max_points=60, noise_sd=0.05)
     assert np.ptp(models.gp_log_likelihood(point, np.array([[2, 1, 0.0], [2, 1, 3.0]]), 0, 7.0)) < 1e-9
