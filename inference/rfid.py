@@ -400,7 +400,8 @@ class GPObservation:
 
 
 def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:
-    """Train one GP map per tag in ``tag_ids`` on the detections of ``logs`` at their (known) antenna poses."""
+    """Train one GP map per tag in ``tag_ids`` on the detections of ``logs`` at their (known) antenna poses;
+    ``kwargs`` go to ``models.rfid.fit_gp_maps`` (subsample cap, learning steps, starting hyperparameters)."""
     poses = [[] for _ in tag_ids]
     values = [[] for _ in tag_ids]
     for log in logs:
