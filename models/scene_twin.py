@@ -24,7 +24,9 @@ The generative model, site by site
   ``noise_label`` uniform over the L labels.
 
 Sites of slots that do not exist (m >= n_covers, e >= n_noise) or parts that are not active are still drawn
-(fixed shapes) but masked out of the log density, so they are draws from their priors and carry no weight.
+(fixed shapes). The pose and type of a cover slot keep their prior density whether the slot exists or not (a
+pseudo-prior equal to the prior, so the joint over the fixed-shape space is proper and the marginal of the
+existing slots is unchanged); the other unused sites are masked out of the log density.
 
 How it differs from the exact model
 -----------------------------------
@@ -127,7 +129,9 @@ def _cover_sites(width, depth, type_weights, config: SceneConfig, M: int):
         n_covers = numpyro.sample("n_covers", truncated_poisson(config.alpha_c * width * depth, M))
     exists = jnp.arange(M)[None, :] < n_covers[:, None]  # (S, M)
     w2, d2 = width[:, None] / 2, depth[:, None] / 2
-    with numpyro.plate("scenes_m", S, dim=-2), numpyro.plate("slots", M, dim=-1), numpyro.handlers.mask(mask=exists):
+    # every slot's pose and type carry their prior density, used or not (a pseudo-prior): the fixed-shape joint
+    # is then proper, as NUTS needs, and the marginal of the existing slots is unchanged
+    with numpyro.plate("scenes_m", S, dim=-2), numpyro.plate("slots", M, dim=-1):
         cx = numpyro.sample("cover_x", dist.Uniform(-w2, w2))
         cy = numpyro.sample("cover_y", dist.Uniform(-d2, d2))
         theta = numpyro.sample("cover_theta", dist.Uniform(-math.pi, math.pi))
