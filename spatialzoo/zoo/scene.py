@@ -17,6 +17,7 @@ from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.inference import scene as I
+from spatialzoo.inference import scene_twin as T
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings, ZooModel
 
@@ -36,6 +37,7 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
     for move, (proposed, accepted) in res.counts.items():
         stats[f"proposed_{move}"] = proposed
         stats[f"accepted_{move}"] = accepted
+    stats.update(getattr(res, "stats", {}))  # NUTS statistics of a TwinResult
     scenes = data.scenes[first_scene:]
     xy = np.concatenate([s.xy for s in scenes]) if scenes else np.zeros((0, 2))
     observed = {"x": xy[:, 0], "y": xy[:, 1],
@@ -55,8 +57,13 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
 
 
 def fit(sampler: str, data: SceneData, config: M.SceneConfig, settings: RunSettings) -> az.InferenceData:
-    if sampler != "exact":
-        raise ValueError(f"sampler: scene has samplers exact, not {sampler!r}")
+    if sampler not in MODEL.samplers:
+        raise ValueError(f"sampler: scene has samplers {', '.join(MODEL.samplers)}, not {sampler!r}")
+    if sampler == "numpyro":
+        res = T.run_twin(data, config, settings.chains, settings.draws, settings.warmup, settings.seed,
+                         settings.progress)
+        return _to_idata(res, data, config, extra={"compile_seconds": float(res.compile_seconds),
+                                                   "warmup_seconds": float(res.warmup_seconds)})
     problem = I.make_problem(data, config)
     res = I.run_chains(problem, settings.chains, settings.draws, settings.warmup, settings.seed, settings.progress)
     return _to_idata(res, data, config)
@@ -348,7 +355,7 @@ def add_commands(subparsers) -> None:
 MODEL = ZooModel(
     name="scene",
     summary="Ch. 5 hierarchical nonparametric scene model (covers, types, parts), exact MH",
-    samplers=("exact",),
+    samplers=("exact", "numpyro"),
     load_data=sd.load,
     load_config=M.load_config,
     fit=fit,
