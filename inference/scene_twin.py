@@ -96,7 +96,7 @@ class TwinResult(NamedTuple):
     final_states: list  # inference.scene.State of each chain's last draw
     sampling_seconds: float  # warm-up and kept draws, without compilation
     interrupted: bool
-    compile_seconds: float  # ahead-of-time compilation of the sampling block
+    compile_seconds: float  # building the chains' initial states and ahead-of-time compilation of the sampler
     samples: dict  # numpyro sites (constrained), (chain, draw, ...)
     stats: dict  # NUTS statistics per draw: accept_prob, diverging, num_steps, tree_depth, step_size
     warmup_seconds: float  # the warm-up part of sampling_seconds
@@ -266,7 +266,7 @@ def gibbs_update(rng_key, gibbs_sites, hmc_sites, arr: _Arrays, alpha_eps: float
     exists = jnp.arange(n_slots)[None, :] < n[:, None]
     t = jax.vmap(_sweep_types, (0, 0, None, 0, 0, 0, 0, None))(jax.random.split(kt, S), A, mass, arr.log_noise,
                                                              arr.mask, exists, t, log_w)
-    return {"n_covers": n.astype(gibbs_sites["n_covers"].dtype), "cover_type": t.astype(t.dtype)}
+    return {"n_covers": n.astype(gibbs_sites["n_covers"].dtype), "cover_type": t.astype(gibbs_sites["cover_type"].dtype)}
 
 
 # --- conversion to the exact model ------------------------------------------------------------------------
@@ -285,7 +285,7 @@ def _source_terms(arr: _Arrays, sites: dict, K: int):
 
 def _scene_correspondence(key, terms, mask):
     """Objects in random order each take a free source with probability proportional to its term: (N,) with
-    -1 = noise, else slot m * P + part p."""
+    -1 = noise (and padding), else slot m * P + part p."""
     k_order, k_pick = jax.random.split(key)
     N, n_src = terms.shape
     order = jax.random.permutation(k_order, N)
@@ -293,10 +293,10 @@ def _scene_correspondence(key, terms, mask):
     def body(taken, inp):
         i, k = inp
         c = jax.random.categorical(k, jnp.where(taken, -jnp.inf, terms[i]))
-        return taken.at[c].set((c > 0) & mask[i]), c
+        return taken.at[c].set(taken[c] | ((c > 0) & mask[i])), jnp.where(mask[i], c - 1, -1)
 
     _, choice = jax.lax.scan(body, jnp.zeros(n_src, bool), (order, jax.random.split(k_pick, N)))
-    return jnp.zeros(N, jnp.int64).at[order].set(choice - 1)
+    return jnp.zeros(N, jnp.int64).at[order].set(choice)
 
 
 @partial(jax.jit, static_argnums=3)
@@ -393,12 +393,16 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
     model, kernel = _kernel(data, config, truncation, max_tree_depth, target_accept)
     rng = np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
-    states = []
-    for c in range(chains):
-        cont, gibbs = _init_values(rng, data, truncation)
+    inits = [_init_values(rng, data, truncation) for _ in range(chains)]
+    cont, gibbs = (jax.tree.map(lambda *x: jnp.stack(x), *(v[i] for v in inits)) for i in (0, 1))
+
+    def init(k, cont, gibbs):
         unc = unconstrain_fn(handlers.condition(model, gibbs), (), {}, cont)
-        states.append(kernel.init(jax.random.fold_in(key, c), warmup, {**unc, **gibbs}, (), {}))
-    state = jax.tree.map(lambda *x: jnp.stack(x), *states)
+        return kernel.init(k, warmup, {**unc, **gibbs}, (), {})
+
+    t0 = time.perf_counter()
+    state = jax.jit(jax.vmap(init))(jax.random.split(key, chains), cont, gibbs)
+    init_seconds = time.perf_counter() - t0
     block = min(block, warmup + draws)
 
     def one(st, _):
@@ -407,7 +411,7 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
 
     t0 = time.perf_counter()
     run_block = jax.jit(jax.vmap(lambda st: jax.lax.scan(one, st, None, length=block))).lower(state).compile()
-    compile_seconds = time.perf_counter() - t0
+    compile_seconds = init_seconds + time.perf_counter() - t0
     kept, done, interrupted, warm_seconds = [], 0, False, 0.0
     total = warmup + draws
     bar = tqdm(total=total, desc=f"scene twin HMCGibbs ({chains} chains)", unit="it", disable=not progress)
