@@ -56,8 +56,8 @@ prod_i lambda(z_i) (``relaxed_log_likelihood``) sums every object-to-source corr
 activations and the noise count disappear; the other sites are those of ``scene_twin``. It differs from the exact
 model in allowing a part to emit zero, one or several objects per cover (the exact model keeps at most one, which
 stays the hand-written sampler's model). ``tests/test_scene_twin_relaxed.py`` checks the factor against a
-brute-force sum over assignments. The discrete sites ``n_covers`` and ``cover_type`` remain; an inference scheme
-(enumeration or HMCGibbs) is not part of this module.
+brute-force sum over assignments. The discrete sites ``n_covers`` and ``cover_type`` remain; ``inference.scene_twin``
+samples them inside numpyro's HMCGibbs.
 """
 
 import math

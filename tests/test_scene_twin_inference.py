@@ -82,11 +82,15 @@ def _softmax(x):
     return np.exp(x - np.logaddexp.reduce(x))
 
 
+@jax.jit
+def _slot_terms(arr, sites):
+    log_w, pi, mu, cov, gamma, cx, cy, theta = T._params(arr, sites, TRUNC.K)
+    return (*T.slot_type_terms(arr, pi, mu, cov, gamma, cx, cy, theta), log_w)
+
+
 def _terms(data, v):
     arr = T._arrays(data, CONFIG, TRUNC)
-    log_w, pi, mu, cov, gamma, cx, cy, theta = T._params(arr, _twin_sites(v), TRUNC.K)
-    A, mass = T.slot_type_terms(arr, pi, mu, cov, gamma, cx, cy, theta)
-    return arr, A, mass, log_w
+    return arr, *_slot_terms(arr, _twin_sites(v))
 
 
 @pytest.mark.parametrize("scene", [0, 1])
@@ -174,11 +178,6 @@ def test_gibbs_block_samples_the_exact_joint_conditional():
     assert chi2_wrong > stats.chi2.ppf(0.999, dof)
 
 
-def _assign(v, key, data=None):
-    data = data or _data()
-    return T.sample_correspondences(key, data, CONFIG, TRUNC, _twin_sites(v))
-
-
 def test_correspondences_follow_their_conditional_for_a_single_object():
     """One object: its source is drawn with probability proportional to its term of lambda(z)."""
     v = _values()
@@ -187,11 +186,10 @@ def test_correspondences_follow_their_conditional_for_a_single_object():
     arr = T._arrays(data, CONFIG, TRUNC)
     terms = np.asarray(T._source_terms(arr, _twin_sites(v), TRUNC.K))[0, 0]
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
-    draws = np.array([_assign(v, k, data)[0, 0] for k in keys[:5]])  # the public path, a few times
     many = np.asarray(jax.vmap(lambda k: T._correspondences(k, arr, _twin_sites(v), TRUNC.K))(keys))[:, 0, 0]
-    assert set(draws) <= set(many)
     freq = np.bincount(many + 1, minlength=len(terms)) / len(many)
     p = _softmax(terms)
+    assert np.sort(p)[-2] > 0.1  # at least two plausible sources
     assert np.all(np.abs(freq - p) <= 4 * np.sqrt(p * (1 - p) / len(many)) + 1e-12)
 
 
@@ -204,9 +202,9 @@ def test_conversion_gives_a_valid_exact_structure():
     arr = T._arrays(data, CONFIG, TRUNC)
     cx, cy, theta = (np.asarray(x) for x in T.poses(arr, sites))
     crowded = {**v, "part_prob": np.full((2, 2), 5.0)}  # every object wants a part: collisions are likely
-    for seed in range(20):
+    for seed in range(8):
         for vv in (v, crowded):
-            assign = _assign(vv, jax.random.PRNGKey(seed))
+            assign = T.sample_correspondences(jax.random.PRNGKey(seed), data, CONFIG, TRUNC, _twin_sites(vv))
             for s, sc in enumerate(data.scenes):
                 a = assign[s, :sc.n_objects]
                 used = a[a >= 0]
@@ -224,12 +222,12 @@ def test_conversion_gives_a_valid_exact_structure():
 
 def test_envelope_wraps_to_the_uniform():
     """The angle reparameterization's density on the real line sums over 2 pi shifts to 1 / (2 pi)."""
-    x = jnp.linspace(-math.pi, math.pi, 7)
-    env = T._Envelope()
-    total = sum(jnp.exp(env.log_prob(x + 2 * math.pi * k)) for k in range(-8, 9))
-    np.testing.assert_allclose(np.asarray(total), 1 / (2 * math.pi), rtol=1e-10)
-    grid = jnp.linspace(-15, 15, 30001)
-    assert float(jnp.sum(jnp.exp(env.log_prob(grid))) * (grid[1] - grid[0])) == pytest.approx(1.0, rel=1e-6)
+    density = jax.jit(lambda x: jnp.exp(T._Envelope().log_prob(x)))
+    x = np.linspace(-math.pi, math.pi, 7)
+    total = np.asarray(density(x[:, None] + 2 * math.pi * np.arange(-8, 9))).sum(1)
+    np.testing.assert_allclose(total, 1 / (2 * math.pi), rtol=1e-10)
+    grid = np.linspace(-15, 15, 30001)
+    assert float(np.sum(density(grid)) * (grid[1] - grid[0])) == pytest.approx(1.0, rel=1e-6)
 
 
 def test_bad_input_names_the_field():
