@@ -9,7 +9,8 @@ exact "at most one object per part" model stays the hand-written sampler's (``in
 Kernel: numpyro ``HMCGibbs``
 ----------------------------
 * NUTS moves every continuous site jointly: ``type_stick``, ``part_prob``, ``part_precision``, ``part_mean``,
-  ``part_label_probs`` (5.12-5.16) and the cover poses ``cover_x``, ``cover_y`` and ``cover_theta_unwrapped``.
+  ``part_label_probs`` (5.12-5.16) and the cover poses (5.4) ``cover_x_unit``, ``cover_y_unit`` and
+  ``cover_theta_unwrapped`` (below).
 * ``gibbs_fn`` (``gibbs_update``) draws the discrete sites from their exact full conditionals, vectorized over
   scenes: first ``n_covers[s]`` from its M + 1 options (the truncated Poisson prior 5.2 times the set likelihood
   with the first n slots existing; the likelihoods of all n come from one cumulative log-sum-exp over the slots,
@@ -29,7 +30,9 @@ wrapped density is exactly uniform (the wrapped sum of a period-uniform convolve
 the target is unchanged, and unlike VonMises(0, 0) with numpyro's ``CircularReparam`` (flat on the real line) it
 is proper, so the angle of an unused slot does not drift. A mode near +-pi appears at both x ~ pi and x ~ -pi,
 each with its share of the envelope; either copy is the same theta. The model's cover-slot priors are unmasked
-for the same reason (``models.scene_twin``: unused slots carry their prior as pseudo-prior).
+for the same reason (``models.scene_twin``: unused slots carry their prior as pseudo-prior). The centres are
+sampled as ``cover_x_unit``, ``cover_y_unit`` ~ Uniform(0, 1) scaled to the table (``UnitInterval``; numpyro's
+Gibbs refuses interval supports with array-valued bounds), which changes the joint by a constant only.
 
 Start: per chain, the first ceil(N_s / 3) slots of each scene exist, centred on randomly chosen objects of the
 scene with random angles and types; part means N(0, 0.1^2), part spread 5 cm, part rates 0.3, uniform labels.
@@ -99,7 +102,7 @@ class TwinResult(NamedTuple):
     compile_seconds: float  # building the chains' initial states and ahead-of-time compilation of the sampler
     samples: dict  # numpyro sites (constrained), (chain, draw, ...)
     stats: dict  # NUTS statistics per draw: accept_prob, diverging, num_steps, tree_depth, step_size
-    warmup_seconds: float  # the warm-up part of sampling_seconds
+    warmup_seconds: float  # the part of sampling_seconds up to the end of the block in which warm-up ends
     final_structures: list  # per chain the last draw's structure in the twin's labels (type k, part p)
 
 
@@ -342,7 +345,8 @@ def _check(data: SceneData, chains, draws, warmup, seed, trunc):
         raise ValueError("data: no scenes")
 
 
-def _init_values(rng: np.random.Generator, data: SceneData, trunc: Truncation) -> dict:
+def _init_values(rng: np.random.Generator, data: SceneData, trunc: Truncation) -> tuple[dict, dict]:
+    """A chain's start (module docstring): constrained continuous sites and the Gibbs sites."""
     K, P, Mx, L = trunc.K, trunc.P, trunc.M, len(data.labels)
     S = len(data.scenes)
     width, depth = np.array([sc.width for sc in data.scenes]), np.array([sc.depth for sc in data.scenes])
@@ -425,8 +429,8 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
                 kept.append(jax.tree.map(lambda a, f=first: a[:, f:], rec))
             if done < warmup <= done + block:
                 warm_seconds = time.perf_counter() - start
+            bar.update(min(block, total - done))
             done += block
-            bar.update(min(block, total - done + block))
             bar.set_postfix(accept=f"{float(rec[1]['accept_prob'].mean()):.2f}")
     except KeyboardInterrupt:
         interrupted = True
