@@ -80,11 +80,11 @@ ENVELOPE_SD = 1.0
 
 
 class Truncation(NamedTuple):
-    """K types, P parts per type, M cover slots per scene (the training scenes have at most 6 covers and use
-    2-3 types of at most 5 parts); E noise slots belong to the generative twin only -- the relaxation's noise
-    is an untruncated Poisson process."""
+    """K types, P parts per type, M cover slots per scene: the training scenes have at most 6 covers, and the
+    exact sampler's posterior on them uses 5-9 types and about 24 parts in all (so K = 5 would bind); E noise
+    slots belong to the generative twin only -- the relaxation's noise is an untruncated Poisson process."""
 
-    K: int = 5
+    K: int = 10
     P: int = 6
     M: int = 8
     E: int = 6
