@@ -310,8 +310,9 @@ def _correspondences(key, arr: _Arrays, sites: dict, K: int):
 
 
 def sample_correspondences(key, data: SceneData, config: M.SceneConfig, trunc: Truncation, sites: dict):
-    """Correspondences of one draw (constrained sites of ``scene_twin_relaxed`` with ``cover_theta_unwrapped``):
-    per scene an (N,) array, -1 noise, else m * P + p."""
+    """Correspondences of one draw, given as the sites the kernel samples (``n_covers``, ``cover_type``,
+    ``cover_x_unit``, ``cover_y_unit``, ``cover_theta_unwrapped``, the part sites and ``type_stick``): per scene
+    an (N,) array, -1 noise, else slot m * P + part p."""
     arr = _arrays(data, config, trunc)
     return np.asarray(_correspondences(key, arr, {k: jnp.asarray(v) for k, v in sites.items()}, trunc.K))
 
