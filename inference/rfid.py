@@ -247,39 +247,54 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
 
 
 # ------------------------------------------------------------------------------------ Monte Carlo localization
-class GridObservation:
-    """The grid sensor model as the observation of MCL: log p(z | Delta(antenna pose, l_g)) per particle."""
+DEFAULT_OUTLIER = 0.1  # eps of the robust grid likelihood in MCL (see ``Localization``)
+DEFAULT_POSE_NOISE = (0.1, 0.1, 0.05)  # sd of the pose roughening per cycle: x, y (m), theta (rad)
 
-    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray):
-        self.sensor, self.tag_xy = sensor, np.asarray(tag_xy, float)
+
+class GridObservation:
+    """The grid sensor model as the observation of MCL: per particle, the summed log-likelihood of the cycle's
+    detections at Delta(antenna pose, l_g), robust with ``outlier`` = eps (``SensorModel.robust_log_likelihood``:
+    (1 - eps) p(z | Delta) + eps p_out(z); eps = 0 is the plain Eq. 3.3)."""
+
+    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray, outlier: float = DEFAULT_OUTLIER):
+        if not (isinstance(outlier, (int, float)) and 0.0 <= outlier < 1.0):
+            raise ValueError(f"outlier must be a number in [0, 1), got {outlier!r}")
+        self.sensor, self.tag_xy, self.outlier = sensor, np.asarray(tag_xy, float), float(outlier)
 
     def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
         """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
         poses (N, K, 3) of N particles."""
         rel = relative_position(antenna_pose, self.tag_xy[tags][None])
-        return self.sensor.log_likelihood(rel, log_rssi[None], True).sum(-1)
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[None], self.outlier)
+        return ll[:, 0] if ll.shape[1] == 1 else ll.sum(-1)
 
 
 class Localization(pf.StateSpaceModel):
     """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
 
     Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
-    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation:
-    ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the summed log-likelihood of the cycle's
-    K detections (``GridObservation``, ``GPObservation``); particles in occupied cells
-    get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
+    else the old ones; the pose moves by the velocities for one cycle, then is roughened by N(0, diag(
+    ``pose_noise``)^2). Observation: ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the
+    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``); particles in
+    occupied cells (or outside the map) get ``log_occupied`` (weight close to zero). Initial law: Gaussian
+    around ``start`` (pose tracking).
 
-    ``pose_noise`` (sd of x, y, theta per cycle; default zero, the thesis' deterministic pose update) roughens
-    every particle's pose after the motion step. Without it, resampled copies of a particle stay identical until
-    one of them switches motion state, so a peaked likelihood collapses the cloud onto a few trajectories that
-    cannot follow the cart's along-track and lateral drift (scripts/diagnose_mcl_rfid.py: even the simulator's
-    exact likelihood loses 6 of the 7 test logs without it, and tracks all 7 with 0.05 m).
+    Two deviations from the thesis, both measured on the simulated supermarket (issue 5; with them the grid
+    models track the cart, without them they lose it in most test logs):
+
+    - ``pose_noise`` (default ``DEFAULT_POSE_NOISE``; zero gives the thesis' deterministic pose update): without
+      it, resampled copies of a particle stay identical until one of them switches motion state, so the cloud
+      collapses onto a few trajectories that cannot follow the cart's varying speed and lateral drift
+      ("roughening", Gordon et al. 1993).
+    - the grid observation is robust (``GridObservation``'s ``outlier``): one detection at a relative position
+      the learned grid deems (nearly) impossible, e.g. a tag read through a shelf or a tag mapped metres off,
+      no longer wipes out the particles near the true pose.
     """
 
     def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
                  n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0,
-                 pose_noise=(0.0, 0.0, 0.0)):
-        self.obs, self.motion, self.antennas, self.world = observation, motion, antennas, world
+                 pose_noise=DEFAULT_POSE_NOISE):
+        self.obs, self.motion, self.antennas, self.world = observation, motion, np.asarray(antennas, float), world
         self.det, self.n_steps, self.start = det, n_cycles, np.asarray(start, float)
         self.start_sd, self.log_occupied = np.asarray(start_sd, float), log_occupied
         self.pose_noise = np.broadcast_to(np.asarray(pose_noise, float), (3,)).copy()
@@ -287,9 +302,16 @@ class Localization(pf.StateSpaceModel):
             raise ValueError(f"pose_noise must be three finite sds >= 0, got {pose_noise!r}")
         order = np.argsort(det.cycle, kind="stable")
         cyc = det.cycle[order]
-        self._rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
-                                                 np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
-        self._cum = np.cumsum(motion.transition, axis=1)
+        rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
+                                           np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
+        # per cycle: (antenna offsets (K, 3), tag indices (K,), log-RSSI (K,)) of its detections, or None
+        self._cycles = [(self.antennas[det.antenna[r]], det.tag[r], det.log_rssi[r]) if len(r) else None
+                        for r in rows]
+        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T)  # [m', m]
+        # log-weight of the occupancy per map cell, padded with one occupied cell all round (outside = occupied)
+        occ = np.pad(world.occupancy, 1, constant_values=True)
+        self._occ_log = np.where(occ, float(log_occupied), 0.0).ravel()
+        self._occ_shape = occ.shape
 
     def initial(self, rng, n):
         x = np.empty((1, n, 7))
@@ -300,33 +322,60 @@ class Localization(pf.StateSpaceModel):
         return x
 
     def transition(self, rng, t, x):
-        x = x.copy()
-        m = x[0, :, 6].astype(int)
-        new = np.minimum((self._cum[m] < rng.random((len(m), 1))).sum(1), 6)
-        changed = new != m
+        s, out = x[0], np.empty_like(x)
+        o = out[0]
+        m = s[:, 6].astype(np.intp)
+        new = np.minimum((np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0), 6)
+        changed = np.flatnonzero(new != m)
         k = new[changed]
-        x[0, changed, 3:6] = (self.motion.velocity_mean[k]
-                              + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3)))
-        x[0, :, 6] = new
-        dt, th = self.motion.dt, x[0, :, 2]
-        c, s = np.cos(th), np.sin(th)
-        x[0, :, 0] += dt * (c * x[0, :, 3] - s * x[0, :, 4])
-        x[0, :, 1] += dt * (s * x[0, :, 3] + c * x[0, :, 4])
-        x[0, :, 2] = th + dt * x[0, :, 5]
+        o[:, 3:6] = s[:, 3:6]
+        o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
+        o[:, 6] = new
+        dt, th = self.motion.dt, s[:, 2]
+        c, sn = np.cos(th), np.sin(th)
+        vx, vy = o[:, 3], o[:, 4]
+        o[:, 0] = s[:, 0] + dt * (c * vx - sn * vy)
+        o[:, 1] = s[:, 1] + dt * (sn * vx + c * vy)
+        o[:, 2] = th + dt * o[:, 5]
         if np.any(self.pose_noise > 0):
-            x[0, :, :3] += self.pose_noise * rng.standard_normal((x.shape[1], 3))
-        x[0, :, 2] = (x[0, :, 2] + np.pi) % (2 * np.pi) - np.pi
-        return x
+            o[:, :3] += self.pose_noise * rng.standard_normal((len(m), 3))
+        o[:, 2] = _wrap_small(o[:, 2])
+        return out
+
+    def _log_occupancy(self, x, y):
+        """``log_occupied`` where ``world.occupied(x, y)``, else 0, by one lookup in the padded grid."""
+        w = self.world
+        rows, cols = self._occ_shape
+        col = np.clip(np.floor((x - w.origin[0]) / w.resolution) + 1, 0, cols - 1).astype(np.intp)
+        row = np.clip(np.floor((y - w.origin[1]) / w.resolution) + 1, 0, rows - 1).astype(np.intp)
+        return np.take(self._occ_log, row * cols + col)
 
     def log_observation(self, t, x):
-        from spatialzoo.data.rfid import antenna_poses
-
-        out = np.where(self.world.occupied(x[0, :, 0], x[0, :, 1]), self.log_occupied, 0.0)
-        rows = self._rows[t]
-        if len(rows):
-            ant = antenna_poses(x[0, :, :3], self.antennas)  # (N, A, 3)
-            out = out + self.obs(ant[:, self.det.antenna[rows]], self.det.tag[rows], self.det.log_rssi[rows])
+        s = x[0]
+        out = self._log_occupancy(s[:, 0], s[:, 1])
+        cycle = self._cycles[t]
+        if cycle is not None:
+            offsets, tags, log_rssi = cycle
+            out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
         return out[None]
+
+
+def _wrap_small(a: np.ndarray) -> np.ndarray:
+    """Angles into [-pi, pi) (in place) for angles that lie within one turn of it, as after one motion step."""
+    a[a >= np.pi] -= 2 * np.pi
+    a[a < -np.pi] += 2 * np.pi
+    return a
+
+
+def _antenna_poses(cart: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``data.rfid.antenna_poses`` of particles (N, >= 3) for antenna offsets (K, 3): (N, K, 3), angles in
+    [-pi, pi) (the particles' theta already is)."""
+    c, s = np.cos(cart[:, 2, None]), np.sin(cart[:, 2, None])
+    out = np.empty((len(cart), len(offsets), 3))
+    out[..., 0] = cart[:, 0, None] + c * offsets[:, 0] - s * offsets[:, 1]
+    out[..., 1] = cart[:, 1, None] + s * offsets[:, 0] + c * offsets[:, 1]
+    out[..., 2] = _wrap_small(cart[:, 2, None] + offsets[:, 2])
+    return out
 
 
 class LocalizationResult(NamedTuple):
@@ -338,7 +387,7 @@ class LocalizationResult(NamedTuple):
 
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
              seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
-             unknown_tags: str = "error", pose_noise=(0.0, 0.0, 0.0)) -> LocalizationResult:
+             unknown_tags: str = "error", pose_noise=DEFAULT_POSE_NOISE) -> LocalizationResult:
     """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
     filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
     ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``. ``pose_noise``: see ``Localization``."""
@@ -358,9 +407,10 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
                          pose_noise=pose_noise)
 
     def summarize(t, x, lw):
-        w = np.exp(lw[0])
-        mean = [w @ x[0, :, 0], w @ x[0, :, 1], np.arctan2(w @ np.sin(x[0, :, 2]), w @ np.cos(x[0, :, 2]))]
-        return np.concatenate([mean, x[0, int(np.argmax(lw[0])), :3]])
+        w, th = np.exp(lw[0]), x[0, :, 2]
+        xy = w @ x[0, :, :2]
+        best = x[0, int(np.argmax(lw[0])), :3]
+        return (xy[0], xy[1], np.arctan2(w @ np.sin(th), w @ np.cos(th)), best[0], best[1], best[2])
 
     t0 = time.perf_counter()
     out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)

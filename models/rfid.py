@@ -110,11 +110,72 @@ class SensorModel:
         """(nu, nv, 3): p, mu and log sigma, interpolated together."""
         return np.stack([self.p_detect, self.rssi_mean, np.log(self.rssi_sd)], axis=-1)
 
+    @cached_property
+    def _corners(self) -> np.ndarray:
+        """(4, 3, nu * nv): per lower-left cell centre the bilinear coefficients of ``stacked`` (v00, v10 - v00,
+        v01 - v00, v11 - v10 - v01 + v00), so that the numpy path needs one gather per point (``_interpolate``)."""
+        v = np.moveaxis(self.stacked, -1, 0)  # (3, nu, nv)
+        v10, v01 = np.roll(v, -1, 1), np.roll(v, -1, 2)
+        v11 = np.roll(v10, -1, 2)
+        nu, nv = self.grid.shape
+        return np.ascontiguousarray(np.stack([v, v10 - v, v01 - v, v11 - v10 - v01 + v]).reshape(4, 3, nu * nv))
+
+    def _interpolate(self, rel) -> np.ndarray:
+        """``moveaxis(bilinear(grid, stacked, rel), -1, 0)`` (numpy; p, mu, log sigma first, each contiguous)
+        from the corner table: the same values up to rounding."""
+        g = self.grid
+        nu, nv = g.shape
+        fu = np.clip((rel[..., 0] - g.u_min) / g.cell - 0.5, 0.0, nu - 1.0)
+        fv = np.clip((rel[..., 1] - g.v_min) / g.cell - 0.5, 0.0, nv - 1.0)
+        iu = np.minimum(fu.astype(np.intp), nu - 2)  # fu >= 0, so truncation is the floor
+        iv = np.minimum(fv.astype(np.intp), nv - 2)
+        wu, wv = fu - iu, fv - iv
+        c = np.take(self._corners, iu * nv + iv, axis=2)  # (4, 3, ...)
+        return c[0] + wu * c[1] + wv * (c[2] + wu * c[3])
+
+    @cached_property
+    def outlier_moments(self) -> tuple[float, float, float]:
+        """(p_peak, m0, sd0) of the outlier component of ``robust_log_likelihood``: the largest detection
+        probability of the grid and the marginal mean and sd of log-RSSI over the cells (weighted by the
+        positive counts when the model was learned, else uniform)."""
+        w = np.ones(self.grid.shape) if self.n_pos is None or self.n_pos.sum() <= 0 else self.n_pos
+        w = w / w.sum()
+        m0 = float(np.sum(w * self.rssi_mean))
+        var = float(np.sum(w * (self.rssi_sd**2 + (self.rssi_mean - m0) ** 2)))
+        return float(self.p_detect.max()), m0, float(np.sqrt(var))
+
+    def outlier_log_likelihood(self, log_rssi) -> np.ndarray:
+        """log p_out(z) of a detection that ignores where the tag is (``kind``'s components): log p_peak for the
+        detection part, log N(log s; m0, sd0^2) for the RSSI part (``outlier_moments``)."""
+        p_peak, m0, sd0 = self.outlier_moments
+        out = np.zeros(np.shape(log_rssi))
+        if self.kind in ("combined", "detection"):
+            out = out + np.log(p_peak)
+        if self.kind in ("combined", "rssi"):
+            z = (np.asarray(log_rssi) - m0) / sd0
+            out = out - 0.5 * z * z - np.log(sd0) - 0.5 * _LOG_2PI
+        return out
+
+    def robust_log_likelihood(self, rel, log_rssi, outlier: float) -> np.ndarray:
+        """log[(1 - eps) p(z | Delta) + eps p_out(z)] of detections, eps = ``outlier`` in [0, 1): Eq. (3.3) mixed
+        with a location-free outlier component (``outlier_log_likelihood``). Not in the thesis: a robust
+        likelihood (cf. the random-measurement term of Thrun et al., Probabilistic Robotics, Sec. 6.3) that
+        bounds what one detection at a relative position the grid deems (nearly) impossible can cost a pose,
+        e.g. a tag read through a shelf or a tag whose mapped location is off by metres."""
+        if not 0.0 <= outlier < 1.0:
+            raise ValueError(f"outlier must lie in [0, 1), got {outlier!r}")
+        ll = self.log_likelihood(rel, log_rssi, True)
+        if outlier == 0.0:
+            return ll
+        return np.logaddexp(np.log1p(-outlier) + ll, np.log(outlier) + self.outlier_log_likelihood(log_rssi))
+
     def log_likelihood(self, rel, log_rssi, detected, negative: bool = True):
         """log p(z | Delta) per observation: detections (``detected`` True) by Eq. (3.3) or its components;
         non-detections by log(1 - p) when ``negative`` (and for the detection-bearing kinds), else 0."""
-        vals = bilinear(self.grid, self.stacked, rel)
-        p, mu, log_sd = vals[..., 0], vals[..., 1], vals[..., 2]
+        p, mu, log_sd = self._interpolate(np.asarray(rel, float))
+        if detected is True and self.kind == "combined":  # the common case of mapping and MCL, in fewer passes
+            z = (log_rssi - mu) * np.exp(-log_sd)
+            return np.log(p) + (-0.5 * z * z - log_sd - 0.5 * _LOG_2PI)
         out = np.zeros(p.shape)
         if self.kind in ("combined", "detection"):
             out = out + np.where(detected, np.log(p), np.log1p(-p) if negative else 0.0)
