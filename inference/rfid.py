@@ -52,13 +52,15 @@ class TagMapping(pf.StateSpaceModel):
 
     Initial law: uniform over the box of half-width ``max_range`` around the antenna position at the tag's first
     detection. Steps: the cycles with detections (with ``negative``: every cycle, and every tag not detected by
-    an antenna in a cycle contributes log(1 - p(d | Delta))).
+    an antenna in a cycle contributes log(1 - p(d | Delta))). ``outlier`` > 0 scores detections by the robust
+    likelihood ``SensorModel.robust_log_likelihood`` (not in the thesis; see ``MappingSettings``).
     """
 
     static = True
 
-    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0):
-        self.sensor, self.ant, self.det = sensor, antenna_poses, det
+    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0,
+                 outlier=0.0):
+        self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
         self.n_tags, self.replicas, self.negative = n_tags, replicas, negative
         first = np.full(n_tags, -1)
         order = np.argsort(det.cycle, kind="stable")
@@ -91,7 +93,7 @@ class TagMapping(pf.StateSpaceModel):
         if len(rows):
             tags, ants = self.det.tag[rows], self.det.antenna[rows]
             rel = relative_position(self.ant[c, ants][None, :, None, :], g[:, tags])
-            ll = self.sensor.log_likelihood(rel, self.det.log_rssi[rows][None, :, None], True)
+            ll = self.sensor.robust_log_likelihood(rel, self.det.log_rssi[rows][None, :, None], self.outlier)
             if self.negative:  # replace the non-detection term of the detected (tag, antenna) pairs
                 ll = ll - self.sensor.log_likelihood(rel, 0.0, False, negative=True)
             np.add.at(out, (slice(None), tags), ll)
@@ -108,10 +110,22 @@ class TagMap(NamedTuple):
 
 @dataclass(frozen=True)
 class MappingSettings:
+    """Settings of ``map_tags``. ``outlier`` (eps in [0, 1); 0 = the thesis' Eq. 3.3, which the NUTS twin also
+    targets): score detections by (1 - eps) p(z | Delta) + eps p_out(z). A tag first detected from far away
+    (through a shelf, down an aisle) otherwise pulls the whole cloud of its filter into the antenna's lobe, and
+    the Liu-West moves cannot bring it back metres later: in the simulated supermarket 28 of 348 tags ended more
+    than 1 m off (mostly 2-4 m, at shelf ends), with a batch log-likelihood ~1000 below that of the true
+    location (issue 5)."""
+
     n_particles: int = 500
     negative: bool = False
     max_range: float = 4.0
     liu_west_gamma: float = 0.95
+    outlier: float = 0.0
+
+    def __post_init__(self):
+        if not (isinstance(self.outlier, (int, float)) and 0.0 <= self.outlier < 1.0):
+            raise ValueError(f"outlier must be a number in [0, 1), got {self.outlier!r}")
 
 
 def mapped_tag_ids(log: RFIDLog) -> list:
@@ -128,7 +142,8 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     ids = mapped_tag_ids(log)
     undetected = [t for t in log.world.tags.tag if t not in set(ids)]
     d = detections(log, ids)
-    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range)
+    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range,
+                       settings.outlier)
     out = pf.run(model, settings.n_particles, seed, liu_west_gamma=settings.liu_west_gamma, progress=progress)
     parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
     lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)

@@ -128,3 +128,37 @@ def test_pose_noise_keeps_resampled_copies_apart():
     assert spreads[0.05] == pytest.approx([0.05 * 3, 0.05 * 3, 0.025 * 3], rel=0.25)
     with pytest.raises(ValueError, match="pose_noise"):
         inf.Localization(None, mm, data.CART_ANTENNAS, world, det, 10, x[0, 0, :3], pose_noise=-0.1)
+
+
+def test_localization_steps_match_the_thesis_update_draw_for_draw():
+    """The vectorized transition is Sec. 3.4's update (new motion state; new velocities from Eqs. 3.13-3.15
+    only where it changed; deterministic pose step; then the roughening), drawing the same numbers from the
+    same seed; antenna poses and the occupancy term equal the data module's."""
+    rng = np.random.default_rng(3)
+    mm = models.MotionModel(rng.dirichlet(np.ones(7), 7), rng.normal(0, 0.5, (7, 3)), rng.uniform(0.05, 0.3, (7, 3)))
+    world = data.supermarket_world()
+    det = inf.Detections(*(np.zeros(0, int),) * 3, np.zeros(0))
+    loc = inf.Localization(None, mm, data.CART_ANTENNAS, world, det, 5, np.array([5.0, 1.2, 0.0]),
+                           pose_noise=(0.1, 0.2, 0.05))
+    x = loc.initial(np.random.default_rng(0), 300)
+    x[0, :, 2] = rng.uniform(-np.pi, np.pi, 300)
+    got = loc.transition(np.random.default_rng(7), 1, x)
+    r = np.random.default_rng(7)
+    m = x[0, :, 6].astype(int)
+    u = r.random((300, 1))
+    new = np.array([min(int(np.sum(np.cumsum(mm.transition[k]) < ui)), 6) for k, ui in zip(m, u[:, 0])])
+    v = x[0, :, 3:6].copy()
+    ch = new != m
+    v[ch] = mm.velocity_mean[new[ch]] + mm.velocity_sd[new[ch]] * r.standard_normal((ch.sum(), 3))
+    th = x[0, :, 2]
+    pose = np.column_stack([x[0, :, 0] + 0.1 * (np.cos(th) * v[:, 0] - np.sin(th) * v[:, 1]),
+                            x[0, :, 1] + 0.1 * (np.sin(th) * v[:, 0] + np.cos(th) * v[:, 1]), th + 0.1 * v[:, 2]])
+    pose += np.array([0.1, 0.2, 0.05]) * r.standard_normal((300, 3))
+    pose[:, 2] = (pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.array_equal(got[0, :, 6], new) and np.array_equal(got[0, :, 3:6], v)
+    assert np.allclose(got[0, :, :3], pose, rtol=0, atol=1e-12)
+    ant = inf._antenna_poses(got[0], data.CART_ANTENNAS[[1, 0, 1]])
+    ref = data.antenna_poses(got[0, :, :3], data.CART_ANTENNAS)[:, [1, 0, 1]]
+    assert np.allclose(ant, ref, rtol=0, atol=1e-12)
+    px, py = rng.uniform(-2, 35, 2000), rng.uniform(-2, 23, 2000)  # some outside the map (occupied)
+    assert np.array_equal(loc._log_occupancy(px, py), np.where(world.occupied(px, py), -20.0, 0.0))

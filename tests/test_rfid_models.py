@@ -130,3 +130,39 @@ def test_nuts_concentrates_on_the_truth():
                       round_to="none")
     assert float(np.hypot(nuts.loc["tag_x", "mean"] - 5.0, nuts.loc["tag_y", "mean"] - 1.3)) < 0.1
     assert float(np.hypot(nuts.loc["tag_x", "sd"], nuts.loc["tag_y", "sd"])) < 0.1
+
+
+def test_corner_table_interpolation_equals_bilinear():
+    sensor = smooth_model()
+    rel = np.random.default_rng(0).uniform(-9.0, 9.0, (400, 3, 2))  # many outside the grid (clamped)
+    fast = np.moveaxis(sensor._interpolate(rel), 0, -1)
+    assert np.allclose(fast, models.bilinear(GRID, sensor.stacked, rel), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", models.KINDS)
+def test_robust_likelihood_is_the_outlier_mixture(kind):
+    sensor = smooth_model(kind)
+    rng = np.random.default_rng(1)
+    rel = np.column_stack([rng.uniform(-2, 5, 200), rng.uniform(-3.5, 3.5, 200)])
+    s = rng.normal(7.0, 1.0, 200)
+    plain = sensor.log_likelihood(rel, s, True)
+    assert np.array_equal(sensor.robust_log_likelihood(rel, s, 0.0), plain)
+    p_peak, m0, sd0 = sensor.outlier_moments
+    out = np.zeros(200)
+    if kind != "rssi":
+        out += np.log(p_peak)
+    if kind != "detection":
+        out += -0.5 * ((s - m0) / sd0) ** 2 - np.log(sd0 * np.sqrt(2 * np.pi))
+    robust = sensor.robust_log_likelihood(rel, s, 0.2)
+    assert np.allclose(robust, np.log(0.8 * np.exp(plain) + 0.2 * np.exp(out)))
+    assert np.all(robust >= np.log(0.2) + out - 1e-12)  # the floor
+    # behind the antenna with a loud reading: the plain model all but rules the pose out, the robust one not
+    behind = sensor.log_likelihood(np.array([[-1.9, 3.4]]), 8.5, True)[0]
+    assert sensor.robust_log_likelihood(np.array([[-1.9, 3.4]]), 8.5, 0.2)[0] > behind + (kind != "rssi") * 1.0
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="outlier"):
+            sensor.robust_log_likelihood(rel, s, bad)
+        with pytest.raises(ValueError, match="outlier"):
+            inf.GridObservation(sensor, np.zeros((1, 2)), bad)
+        with pytest.raises(ValueError, match="outlier"):
+            inf.MappingSettings(outlier=bad)

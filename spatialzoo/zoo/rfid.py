@@ -352,24 +352,27 @@ class SupermarketSetup:
             [lg.poses[["x", "y", "theta", "motion_state"]].to_numpy(float) for lg in self.train])
         self._gp = {}
 
-    def observation(self, name):
+    def observation(self, name, outlier=inference.DEFAULT_OUTLIER):
+        """The MCL observation ``name`` (``LOCALIZATION_MODELS``); ``outlier``: eps of the robust grid models."""
         if name in models.KINDS:
-            return inference.GridObservation(self.sensor.with_kind(name), self.tag_xy)
+            return inference.GridObservation(self.sensor.with_kind(name), self.tag_xy, outlier)
         if name not in self._gp:
             self._gp[name] = inference.gp_maps_from_logs(self.train, self.tag_ids, name.split("_")[1])
         return inference.GPObservation(self._gp[name])
 
 
 def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False,
-                     unknown_tags="ignore", pose_noise=(0.0, 0.0, 0.0)):
+                     unknown_tags="ignore", pose_noise=inference.DEFAULT_POSE_NOISE,
+                     outlier=inference.DEFAULT_OUTLIER):
     """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat).
+    ``pose_noise`` and ``outlier`` (grid models only): see ``inference.rfid.Localization``.
     Readings of tags that the training logs never detected (so the map lacks them) are left out and counted
     (column ignored_readings) unless ``unknown_tags="error"``."""
     import pandas as pd
 
     rows, results = [], {}
     for name in names:
-        obs = setup.observation(name)
+        obs = setup.observation(name, outlier)
         for k, log in enumerate(setup.test):
             for rep in range(repeats):
                 res = inference.localize(log, obs, setup.tag_ids, setup.motion, n_particles, seed=rep,
@@ -411,7 +414,7 @@ def _cmd_localize(args, models_) -> int:
         data.check_tags_known(log.readings, setup.tag_ids)
     table, results = run_localization(setup, (args.model,), args.particles, 1, progress=True,
                                       unknown_tags="error" if args.data is not None else "ignore",
-                                      pose_noise=(args.pose_noise, args.pose_noise, args.pose_noise / 2))
+                                      pose_noise=_pose_noise(args.pose_noise), outlier=args.outlier)
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "localization.csv", index=False)
     plot_trajectory(results[(args.model, 0, 0)], setup.test[0], args.out / "trajectory.png")
@@ -443,7 +446,8 @@ def _cmd_evaluate(args, models_) -> int:
         neg.to_csv(args.out / "negative_information.csv", index=False)
     setup = SupermarketSetup(args.scale, args.seed, args.map_particles, progress=True)
     setup.test = setup.test[: args.test_logs]
-    loc, results = run_localization(setup, LOCALIZATION_MODELS, args.particles, args.repeats, progress=True)
+    loc, results = run_localization(setup, LOCALIZATION_MODELS, args.particles, args.repeats, progress=True,
+                                    pose_noise=_pose_noise(args.pose_noise), outlier=args.outlier)
     loc.to_csv(args.out / "localization.csv", index=False)
     plot_localization(loc, args.out / "localization.png")
     plot_trajectory(results[("combined", 0, 0)], setup.test[0], args.out / "trajectory.png")
@@ -468,11 +472,25 @@ def _cmd_evaluate(args, models_) -> int:
              f"{sum(len(lg.readings) for lg in setup.train)} detections), {len(setup.test)} test logs "
              f"({sum(lg.duration for lg in setup.test) / 60:.1f} min, {sum(len(lg.readings) for lg in setup.test)} "
              f"detections); tags mapped from the training logs: mean error {setup.tag_error.mean():.3f} m in "
-             f"{setup.mapping_seconds:.1f} s. MCL with {args.particles} particles, {args.repeats} repeat(s)."),
+             f"{setup.mapping_seconds:.1f} s. MCL with {args.particles} particles, {args.repeats} repeat(s), "
+             f"pose roughening {args.pose_noise} m, outlier weight {args.outlier} (grid models)."),
             "", markdown_table(summary), ""]
     (args.out / "evaluation.md").write_text("\n".join(text))
     print("\n".join(text))
     return 0
+
+
+def _pose_noise(sd: float) -> tuple[float, float, float]:
+    if not sd >= 0:
+        raise ValueError(f"--pose-noise: must be >= 0, got {sd!r}")
+    return (sd, sd, sd / 2)
+
+
+def _add_mcl_arguments(parser) -> None:
+    parser.add_argument("--pose-noise", type=float, default=inference.DEFAULT_POSE_NOISE[0],
+                        help="roughen particle poses by this sd (m; half of it in rad) per cycle; 0 = the thesis")
+    parser.add_argument("--outlier", type=float, default=inference.DEFAULT_OUTLIER,
+                        help="outlier weight of the robust grid likelihood (grid models); 0 = the thesis' Eq. 3.3")
 
 
 def add_commands(subparsers) -> None:
@@ -493,8 +511,7 @@ def add_commands(subparsers) -> None:
     loc.add_argument("--scale", type=float, default=0.25, help="length of the simulated supermarket logs")
     loc.add_argument("--particles", type=int, default=2500)
     loc.add_argument("--seed", type=int, default=0)
-    loc.add_argument("--pose-noise", type=float, default=0.0,
-                     help="roughen particle poses by this sd (m; half of it in rad) per cycle; 0 = the thesis")
+    _add_mcl_arguments(loc)
     loc.add_argument("--out", type=Path, required=True)
     loc.set_defaults(func=_cmd_localize)
     ev = sub.add_parser("evaluate", help="Figs. 3.6 and 3.8: bootstrapping and localization, CSV and plots")
@@ -504,6 +521,7 @@ def add_commands(subparsers) -> None:
     ev.add_argument("--scale", type=float, default=1.0, help="length of the simulated supermarket logs")
     ev.add_argument("--repeats", type=int, default=1)
     ev.add_argument("--test-logs", type=int, default=7, help="localize only the first N of the 7 test logs")
+    _add_mcl_arguments(ev)
     ev.add_argument("--reuse-bootstrap", action="store_true",
                     help="take bootstrap.csv and negative_information.csv from --out instead of recomputing")
     ev.add_argument("--seed", type=int, default=0)
