@@ -263,7 +263,7 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
 
 # ------------------------------------------------------------------------------------ Monte Carlo localization
 DEFAULT_OUTLIER = 0.1  # eps of the robust grid likelihood in MCL (see ``Localization``)
-DEFAULT_POSE_NOISE = (0.1, 0.1, 0.05)  # sd of the pose roughening per cycle: x, y (m), theta (rad)
+DEFAULT_POSE_NOISE = (0.2, 0.2, 0.1)  # sd of the pose roughening per cycle: x, y (m), theta (rad)
 
 
 class GridObservation:

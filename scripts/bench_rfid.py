@@ -5,10 +5,14 @@ logs, and GP-map localization over the same test logs.
     .venv/bin/python scripts/bench_rfid.py [--scale 1.0] [--gp-logs 7] [--out bench_rfid.json]
 
 One core is enough (the filters are vectorized numpy); run with OMP_NUM_THREADS=1 for a single-core figure.
+The combined grid model runs twice: with the defaults (robust likelihood, pose roughening: the extra normal
+draws of the roughening cost time) and with the thesis' settings (``combined_thesis``: outlier 0, no
+roughening). ``--gp-logs 0`` leaves the GP maps out.
 """
 
 import argparse
 import json
+import os
 import time
 
 from spatialzoo.inference import rfid as inference
@@ -32,19 +36,28 @@ def main(argv=None):
             "mapping_seconds": setup.mapping_seconds, "mapping_realtime_ratio": train_min * 60 / setup.mapping_seconds,
             "mapping_tags": len(setup.tag_ids), "mapping_mean_error_m": float(setup.tag_error.mean()),
             "setup_seconds": setup_seconds}
-    for name in ("combined", "gp_point", "gp_pose"):
-        logs = setup.test if name == "combined" else setup.test[: args.gp_logs]
-        obs = setup.observation(name)
+    runs = [("combined", "combined", {}),
+            ("combined_thesis", "combined", {"outlier": 0.0, "pose_noise": (0.0, 0.0, 0.0)})]
+    if args.gp_logs > 0:
+        runs += [("gp_point", "gp_point", {}), ("gp_pose", "gp_pose", {})]
+    rows["load_average_1min_at_start"] = os.getloadavg()[0]
+    for name, model, settings in runs:
+        logs = setup.test if model == "combined" else setup.test[: args.gp_logs]
+        obs = setup.observation(model, **({"outlier": settings["outlier"]} if "outlier" in settings else {}))
         seconds = duration = 0.0
         for log in logs:
-            res = inference.localize(log, obs, setup.tag_ids, setup.motion, args.particles, seed=0, progress=True)
+            res = inference.localize(log, obs, setup.tag_ids, setup.motion, args.particles, seed=0, progress=True,
+                                     pose_noise=settings.get("pose_noise", inference.DEFAULT_POSE_NOISE))
             seconds += res.seconds
             duration += log.duration
         rows[f"{name}_log_minutes"] = duration / 60
         rows[f"{name}_seconds"] = seconds
         rows[f"{name}_realtime_ratio"] = duration / seconds
-    rows["gp_pose_over_combined_time_per_log_second"] = ((rows["gp_pose_seconds"] / rows["gp_pose_log_minutes"])
-                                                         / (rows["combined_seconds"] / rows["combined_log_minutes"]))
+    if args.gp_logs > 0:
+        rows["gp_pose_over_combined_time_per_log_second"] = (
+            (rows["gp_pose_seconds"] / rows["gp_pose_log_minutes"])
+            / (rows["combined_seconds"] / rows["combined_log_minutes"]))
+    rows["load_average_1min_at_end"] = os.getloadavg()[0]
     for key, value in rows.items():
         print(f"{key:45s} {value:.4g}" if isinstance(value, float) else f"{key:45s} {value}")
     with open(args.out, "w") as f:

@@ -18,8 +18,18 @@ def office():
 @pytest.fixture(scope="module")
 def market():
     train = data.supermarket_logs("train", scale=0.15)
-    test = data.supermarket_logs("test", scale=0.3)[:1]
+    test = data.supermarket_logs("test", scale=0.3)[:2]
     return train, test
+
+
+@pytest.fixture(scope="module")
+def mapped_market(market):
+    """The training logs' tags mapped with the plain (thesis) likelihood: 30 of them end up more than 1 m off."""
+    train, _ = market
+    sensor = inf.semi_autonomous_model(train)
+    tm = inf.map_tags(data.concatenate_logs(train), sensor, inf.MappingSettings(n_particles=200), seed=0)
+    motion = models.learn_motion_model([lg.poses[["x", "y", "theta", "motion_state"]].to_numpy() for lg in train])
+    return sensor, tm, motion
 
 
 def test_bootstrap_improves_on_the_cone_model(office):
@@ -162,3 +172,18 @@ def test_localization_steps_match_the_thesis_update_draw_for_draw():
     assert np.allclose(ant, ref, rtol=0, atol=1e-12)
     px, py = rng.uniform(-2, 35, 2000), rng.uniform(-2, 23, 2000)  # some outside the map (occupied)
     assert np.array_equal(loc._log_occupancy(px, py), np.where(world.occupied(px, py), -20.0, 0.0))
+
+
+def test_mcl_with_mapped_tags_tracks_only_with_the_robust_likelihood_and_roughening(market, mapped_market):
+    """Issue 5: with mapped tags (some metres off) the thesis' MCL (plain Eq. 3.3, deterministic pose update)
+    loses the cart on this 50 s log; the defaults (robust likelihood, pose roughening) track it."""
+    _, test = market
+    sensor, tm, motion = mapped_market
+    log = test[1]
+    errors = {}
+    for name, outlier, noise in (("thesis", 0.0, (0.0, 0.0, 0.0)), ("default", inf.DEFAULT_OUTLIER, inf.DEFAULT_POSE_NOISE)):
+        res = inf.localize(log, inf.GridObservation(sensor, tm.mean, outlier), tm.tag_ids, motion, 500, seed=0,
+                           unknown_tags="ignore", pose_noise=noise)
+        errors[name] = inf.localization_errors(res, log)
+    assert errors["default"]["position_error_m_mean"] < 0.5 and errors["default"]["position_error_m_best"] < 0.7
+    assert errors["thesis"]["position_error_m_mean"] > 1.0

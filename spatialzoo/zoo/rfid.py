@@ -334,17 +334,22 @@ def negative_information_table(log, n_particles=300, seed=0):
     return pd.DataFrame(rows)
 
 
+MAP_OUTLIER = 0.3  # outlier weight of the robust likelihood when mapping the supermarket's tags (issue 5)
+
+
 class SupermarketSetup:
     """Everything the localization experiments share: the training and test logs, the sensor model learned
-    semi-autonomously on the training logs, the tags mapped from the training logs with it, the motion model."""
+    semi-autonomously on the training logs, the tags mapped from the training logs with it (robust likelihood,
+    ``map_outlier``: see ``inference.rfid.MappingSettings``), the motion model."""
 
-    def __init__(self, scale=1.0, seed=0, n_map_particles=300, progress=False, train=None):
+    def __init__(self, scale=1.0, seed=0, n_map_particles=300, progress=False, train=None, map_outlier=MAP_OUTLIER):
         self.train = data.supermarket_logs("train", scale, seed) if train is None else train
         self.test = data.supermarket_logs("test", scale, seed)
         self.sensor = inference.semi_autonomous_model(self.train)
         start = time.perf_counter()
         tm = inference.map_tags(data.concatenate_logs(self.train), self.sensor,
-                                inference.MappingSettings(n_particles=n_map_particles), seed=seed, progress=progress)
+                                inference.MappingSettings(n_particles=n_map_particles, outlier=map_outlier), seed=seed,
+                                progress=progress)
         self.mapping_seconds = time.perf_counter() - start
         self.tag_ids, self.tag_xy = tm.tag_ids, tm.mean
         self.tag_error = inference.tag_errors(tm, self.train[0])
