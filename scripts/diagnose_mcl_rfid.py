@@ -1,11 +1,13 @@
 """Diagnose MCL divergence on the supermarket test logs (not a test; issue 5, Sec. 3.4).
 
 Localizes the test logs with the TRUE tag positions and one observation model:
-  grid     the semi-autonomous grid model of Eq. (3.3) (``--kind``) learned on the training logs
+  grid     the semi-autonomous grid model of Eq. (3.3) (``--kind``) learned on the training logs, robust with
+           outlier weight ``--outlier`` (0 = the plain Eq. 3.3)
   oracle   the simulator's own ground-truth likelihood of a detection (lobe, per-tag gain, shelf attenuation):
            p(s, d=1 | pose) = p_max N(log s; m, sd)
 and optionally roughens the pose of every particle after each motion step by N(0, jitter^2 diag(1, 1, 0.25))
-(``--pose-jitter``; 0 = the thesis' deterministic pose update). Prints the best-particle position error per log.
+(``--pose-jitter``; 0 = the thesis' deterministic pose update; the default of ``localize`` is 0.2). Prints the
+best-particle position error per log.
 
     .venv/bin/python scripts/diagnose_mcl_rfid.py --obs oracle --particles 1000
     .venv/bin/python scripts/diagnose_mcl_rfid.py --obs grid --pose-jitter 0.05
@@ -43,6 +45,7 @@ def main():
     ap.add_argument("--kind", default="combined", choices=models.KINDS)
     ap.add_argument("--particles", type=int, default=1000)
     ap.add_argument("--pose-jitter", type=float, default=0.0)
+    ap.add_argument("--outlier", type=float, default=0.0)
     ap.add_argument("--train-scale", type=float, default=0.25)
     ap.add_argument("--test-scale", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
@@ -54,7 +57,7 @@ def main():
     motion = models.learn_motion_model([lg.poses[["x", "y", "theta", "motion_state"]].to_numpy(float)
                                         for lg in train])
     if args.obs == "grid":
-        obs = inf.GridObservation(inf.semi_autonomous_model(train).with_kind(args.kind), xy)
+        obs = inf.GridObservation(inf.semi_autonomous_model(train).with_kind(args.kind), xy, args.outlier)
     else:
         obs = OracleObservation(world)
     errors = []
