@@ -294,16 +294,20 @@ class Localization(pf.StateSpaceModel):
     occupied cells (or outside the map) get ``log_occupied`` (weight close to zero). Initial law: Gaussian
     around ``start`` (pose tracking).
 
-    Two deviations from the thesis, both measured on the simulated supermarket (issue 5; with them the grid
-    models track the cart, without them they lose it in most test logs):
+    Two deviations from the thesis, both measured on the simulated supermarket (issue 5: 7 test logs, 2,500
+    particles, combined grid model, tags mapped from the training logs; mean best-particle error 10.3 m with the
+    thesis' settings, 2.9 m with roughening alone, 0.58 m with both, 0.52 m when the tags are also mapped with
+    the robust likelihood, see ``MappingSettings``):
 
     - ``pose_noise`` (default ``DEFAULT_POSE_NOISE``; zero gives the thesis' deterministic pose update): without
-      it, resampled copies of a particle stay identical until one of them switches motion state, so the cloud
-      collapses onto a few trajectories that cannot follow the cart's varying speed and lateral drift
-      ("roughening", Gordon et al. 1993).
-    - the grid observation is robust (``GridObservation``'s ``outlier``): one detection at a relative position
-      the learned grid deems (nearly) impossible, e.g. a tag read through a shelf or a tag mapped metres off,
-      no longer wipes out the particles near the true pose.
+      it, resampled copies of a particle stay identical until one of them switches motion state, and a particle
+      keeps its sampled velocities for a whole motion state (tens of seconds along an aisle), so the cloud
+      collapses onto a few trajectories that cannot follow the cart's varying speed, steering and lateral drift
+      ("roughening", Gordon et al. 1993). Swept 0.02-0.3 m: 0.2 m (and 0.1 rad) per cycle tracked 7/7 logs.
+    - the grid observation is robust (``GridObservation``'s ``outlier`` = 0.1): one detection at a relative
+      position the learned grid deems (nearly) impossible (p ~ 1e-4 behind the antenna, an RSSI many sds off),
+      e.g. a tag read through a shelf or a tag mapped metres off, no longer wipes out the particles near the
+      true pose.
     """
 
     def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
