@@ -4,7 +4,9 @@ logs, and GP-map localization over the same test logs.
 
     .venv/bin/python scripts/bench_rfid.py [--scale 1.0] [--gp-logs 7] [--out bench_rfid.json]
 
-One core is enough (the filters are vectorized numpy); run with OMP_NUM_THREADS=1 for a single-core figure.
+One core is enough (the filters are vectorized numpy); run with OMP_NUM_THREADS=1 for a single-core figure
+(``*_realtime_ratio`` is wall clock; ``*_per_cpu_second`` counts this process's CPU time, which moves less when
+other jobs share the cores; the 1-minute load average is recorded).
 The combined grid model runs twice: with the defaults (robust likelihood, pose roughening: the extra normal
 draws of the roughening cost time) and with the thesis' settings (``combined_thesis``: outlier 0, no
 roughening). ``--gp-logs 0`` leaves the GP maps out.
@@ -44,15 +46,18 @@ def main(argv=None):
     for name, model, settings in runs:
         logs = setup.test if model == "combined" else setup.test[: args.gp_logs]
         obs = setup.observation(model, **({"outlier": settings["outlier"]} if "outlier" in settings else {}))
-        seconds = duration = 0.0
+        seconds = duration = cpu = 0.0
         for log in logs:
+            cpu_start = time.process_time()
             res = inference.localize(log, obs, setup.tag_ids, setup.motion, args.particles, seed=0, progress=True,
                                      pose_noise=settings.get("pose_noise", inference.DEFAULT_POSE_NOISE))
+            cpu += time.process_time() - cpu_start
             seconds += res.seconds
             duration += log.duration
         rows[f"{name}_log_minutes"] = duration / 60
         rows[f"{name}_seconds"] = seconds
         rows[f"{name}_realtime_ratio"] = duration / seconds
+        rows[f"{name}_realtime_ratio_per_cpu_second"] = duration / cpu  # less sensitive to a shared machine
     if args.gp_logs > 0:
         rows["gp_pose_over_combined_time_per_log_second"] = (
             (rows["gp_pose_seconds"] / rows["gp_pose_log_minutes"])
