@@ -164,6 +164,8 @@ def _resample_rows(rng, model, x, log_w, need, gamma):
     if model.static:
         mean, cov = weighted_mean_cov(x[rows], log_w[rows])
         x_new = liu_west_move(rng, x_new, mean, cov, gamma)
+    if len(rows) == len(x):  # every filter resampled (always so for a single one): no copies to patch
+        return x_new, np.full(log_w.shape, -np.log(x.shape[1]))
     x = x.copy()
     x[rows] = x_new
     log_w = log_w.copy()

@@ -365,8 +365,9 @@ class Localization(pf.StateSpaceModel):
         """``log_occupied`` where ``world.occupied(x, y)``, else 0, by one lookup in the padded grid."""
         w = self.world
         rows, cols = self._occ_shape
-        col = np.clip(np.floor((x - w.origin[0]) / w.resolution) + 1, 0, cols - 1).astype(np.intp)
-        row = np.clip(np.floor((y - w.origin[1]) / w.resolution) + 1, 0, rows - 1).astype(np.intp)
+        # truncation instead of the floor: the two differ only below zero, which the clipping maps to the border
+        col = np.minimum(np.maximum(((x - w.origin[0]) / w.resolution + 1).astype(np.intp), 0), cols - 1)
+        row = np.minimum(np.maximum(((y - w.origin[1]) / w.resolution + 1).astype(np.intp), 0), rows - 1)
         return np.take(self._occ_log, row * cols + col)
 
     def log_observation(self, t, x):
@@ -381,8 +382,9 @@ class Localization(pf.StateSpaceModel):
 
 def _wrap_small(a: np.ndarray) -> np.ndarray:
     """Angles into [-pi, pi) (in place) for angles that lie within one turn of it, as after one motion step."""
-    a[a >= np.pi] -= 2 * np.pi
-    a[a < -np.pi] += 2 * np.pi
+    for out, shift in ((a >= np.pi, -2 * np.pi), (a < -np.pi, 2 * np.pi)):
+        if out.any():
+            a[out] += shift
     return a
 
 

@@ -125,8 +125,8 @@ class SensorModel:
         from the corner table: the same values up to rounding."""
         g = self.grid
         nu, nv = g.shape
-        fu = np.clip((rel[..., 0] - g.u_min) / g.cell - 0.5, 0.0, nu - 1.0)
-        fv = np.clip((rel[..., 1] - g.v_min) / g.cell - 0.5, 0.0, nv - 1.0)
+        fu = np.minimum(np.maximum((rel[..., 0] - g.u_min) / g.cell - 0.5, 0.0), nu - 1.0)  # np.clip, leaner
+        fv = np.minimum(np.maximum((rel[..., 1] - g.v_min) / g.cell - 0.5, 0.0), nv - 1.0)
         iu = np.minimum(fu.astype(np.intp), nu - 2)  # fu >= 0, so truncation is the floor
         iv = np.minimum(fv.astype(np.intp), nv - 2)
         wu, wv = fu - iu, fv - iv
