@@ -84,6 +84,8 @@ def systematic_resample(rng: np.random.Generator, log_w: np.ndarray, n_out: int 
     cum = np.cumsum(w, axis=-1)
     cum[:, -1] = 1.0
     u = (rng.random((n_batch, 1)) + np.arange(n_out)) / n_out
+    if n_batch == 1:  # the same as below (the offset is 0), without the copies
+        return np.minimum(np.searchsorted(cum[0], u[0], side="right"), n - 1)[None]
     offsets = np.arange(n_batch)[:, None]
     idx = np.searchsorted((cum + 2.0 * offsets).ravel(), (u + 2.0 * offsets).ravel(), side="right")
     return np.clip(idx.reshape(n_batch, n_out) - n * offsets, 0, n - 1)
@@ -160,7 +162,7 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
 def _resample_rows(rng, model, x, log_w, need, gamma):
     rows = np.flatnonzero(need)
     idx = systematic_resample(rng, log_w[rows])
-    x_new = np.take_along_axis(x[rows], idx[:, :, None], axis=1)
+    x_new = x[rows[:, None], idx]  # (R, N, d): the ancestors' particles
     if model.static:
         mean, cov = weighted_mean_cov(x[rows], log_w[rows])
         x_new = liu_west_move(rng, x_new, mean, cov, gamma)
