@@ -295,9 +295,9 @@ class Localization(pf.StateSpaceModel):
     around ``start`` (pose tracking).
 
     Two deviations from the thesis, both measured on the simulated supermarket (issue 5: 7 test logs, 2,500
-    particles, combined grid model, tags mapped from the training logs; mean best-particle error 10.3 m with the
-    thesis' settings, 2.9 m with roughening alone, 0.58 m with both, 0.52 m when the tags are also mapped with
-    the robust likelihood, see ``MappingSettings``):
+    particles, combined grid model, tags mapped from the training logs; mean best-particle error 10.4 m with the
+    thesis' settings, 2.9 m with 0.1 m roughening alone, 4.0 m with the robust likelihood alone (1,000
+    particles), 0.58 m with both, 0.52 m when the tags are also mapped robustly, see ``MappingSettings``):
 
     - ``pose_noise`` (default ``DEFAULT_POSE_NOISE``; zero gives the thesis' deterministic pose update): without
       it, resampled copies of a particle stay identical until one of them switches motion state, and a particle
