@@ -279,9 +279,14 @@ class GridObservation:
     def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
         """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
         poses (N, K, 3) of N particles."""
-        rel = relative_position(antenna_pose, self.tag_xy[tags][None])
-        ll = self.sensor.robust_log_likelihood(rel, log_rssi[None], self.outlier)
-        return ll[:, 0] if ll.shape[1] == 1 else ll.sum(-1)
+        # work on (K, N) arrays (N innermost): numpy is slow on arrays whose innermost axis has only K entries
+        a = np.moveaxis(antenna_pose, 0, -1)  # (K, 3, N); a view of ``_antenna_poses``' memory, no copy
+        xy = self.tag_xy[tags]
+        dx, dy = xy[:, 0, None] - a[:, 0], xy[:, 1, None] - a[:, 1]
+        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+        rel = np.stack([c * dx + s * dy, c * dy - s * dx], axis=-1)  # Delta of Eq. (3.2), as relative_position
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        return ll[0] if len(ll) == 1 else ll.sum(0)
 
 
 class Localization(pf.StateSpaceModel):
@@ -390,13 +395,15 @@ def _wrap_small(a: np.ndarray) -> np.ndarray:
 
 def _antenna_poses(cart: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """``data.rfid.antenna_poses`` of particles (N, >= 3) for antenna offsets (K, 3): (N, K, 3), angles in
-    [-pi, pi) (the particles' theta already is)."""
-    c, s = np.cos(cart[:, 2, None]), np.sin(cart[:, 2, None])
-    out = np.empty((len(cart), len(offsets), 3))
-    out[..., 0] = cart[:, 0, None] + c * offsets[:, 0] - s * offsets[:, 1]
-    out[..., 1] = cart[:, 1, None] + s * offsets[:, 0] + c * offsets[:, 1]
-    out[..., 2] = _wrap_small(cart[:, 2, None] + offsets[:, 2])
-    return out
+    [-pi, pi) (the particles' theta already is). Stored as (K, 3, N) (one antenna at a time, N contiguous)."""
+    x, y, th = cart[:, 0], cart[:, 1], cart[:, 2]
+    c, s = np.cos(th), np.sin(th)
+    out = np.empty((len(offsets), 3, len(cart)))
+    for k, (dx, dy, dth) in enumerate(offsets):
+        out[k, 0] = x + c * dx - s * dy
+        out[k, 1] = y + s * dx + c * dy
+        out[k, 2] = _wrap_small(th + dth)
+    return out.transpose(2, 0, 1)
 
 
 class LocalizationResult(NamedTuple):
