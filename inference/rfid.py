@@ -52,13 +52,15 @@ class TagMapping(pf.StateSpaceModel):
 
     Initial law: uniform over the box of half-width ``max_range`` around the antenna position at the tag's first
     detection. Steps: the cycles with detections (with ``negative``: every cycle, and every tag not detected by
-    an antenna in a cycle contributes log(1 - p(d | Delta))).
+    an antenna in a cycle contributes log(1 - p(d | Delta))). ``outlier`` > 0 scores detections by the robust
+    likelihood ``SensorModel.robust_log_likelihood`` (not in the thesis; see ``MappingSettings``).
     """
 
     static = True
 
-    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0):
-        self.sensor, self.ant, self.det = sensor, antenna_poses, det
+    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0,
+                 outlier=0.0):
+        self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
         self.n_tags, self.replicas, self.negative = n_tags, replicas, negative
         first = np.full(n_tags, -1)
         order = np.argsort(det.cycle, kind="stable")
@@ -91,7 +93,7 @@ class TagMapping(pf.StateSpaceModel):
         if len(rows):
             tags, ants = self.det.tag[rows], self.det.antenna[rows]
             rel = relative_position(self.ant[c, ants][None, :, None, :], g[:, tags])
-            ll = self.sensor.log_likelihood(rel, self.det.log_rssi[rows][None, :, None], True)
+            ll = self.sensor.robust_log_likelihood(rel, self.det.log_rssi[rows][None, :, None], self.outlier)
             if self.negative:  # replace the non-detection term of the detected (tag, antenna) pairs
                 ll = ll - self.sensor.log_likelihood(rel, 0.0, False, negative=True)
             np.add.at(out, (slice(None), tags), ll)
@@ -108,10 +110,22 @@ class TagMap(NamedTuple):
 
 @dataclass(frozen=True)
 class MappingSettings:
+    """Settings of ``map_tags``. ``outlier`` (eps in [0, 1); 0 = the thesis' Eq. 3.3, which the NUTS twin also
+    targets): score detections by (1 - eps) p(z | Delta) + eps p_out(z). A tag first detected from far away
+    (through a shelf, down an aisle) otherwise pulls the whole cloud of its filter into the antenna's lobe, and
+    the Liu-West moves cannot bring it back metres later: in the simulated supermarket 28 of 348 tags ended more
+    than 1 m off (mostly 2-4 m, at shelf ends), with a batch log-likelihood ~1000 below that of the true
+    location (issue 5)."""
+
     n_particles: int = 500
     negative: bool = False
     max_range: float = 4.0
     liu_west_gamma: float = 0.95
+    outlier: float = 0.0
+
+    def __post_init__(self):
+        if not (isinstance(self.outlier, (int, float)) and 0.0 <= self.outlier < 1.0):
+            raise ValueError(f"outlier must be a number in [0, 1), got {self.outlier!r}")
 
 
 def mapped_tag_ids(log: RFIDLog) -> list:
@@ -128,7 +142,8 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     ids = mapped_tag_ids(log)
     undetected = [t for t in log.world.tags.tag if t not in set(ids)]
     d = detections(log, ids)
-    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range)
+    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range,
+                       settings.outlier)
     out = pf.run(model, settings.n_particles, seed, liu_west_gamma=settings.liu_west_gamma, progress=progress)
     parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
     lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)
@@ -247,39 +262,63 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
 
 
 # ------------------------------------------------------------------------------------ Monte Carlo localization
-class GridObservation:
-    """The grid sensor model as the observation of MCL: log p(z | Delta(antenna pose, l_g)) per particle."""
+DEFAULT_OUTLIER = 0.1  # eps of the robust grid likelihood in MCL (see ``Localization``)
+DEFAULT_POSE_NOISE = (0.2, 0.2, 0.1)  # sd of the pose roughening per cycle: x, y (m), theta (rad)
 
-    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray):
-        self.sensor, self.tag_xy = sensor, np.asarray(tag_xy, float)
+
+class GridObservation:
+    """The grid sensor model as the observation of MCL: per particle, the summed log-likelihood of the cycle's
+    detections at Delta(antenna pose, l_g), robust with ``outlier`` = eps (``SensorModel.robust_log_likelihood``:
+    (1 - eps) p(z | Delta) + eps p_out(z); eps = 0 is the plain Eq. 3.3)."""
+
+    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray, outlier: float = DEFAULT_OUTLIER):
+        if not (isinstance(outlier, (int, float)) and 0.0 <= outlier < 1.0):
+            raise ValueError(f"outlier must be a number in [0, 1), got {outlier!r}")
+        self.sensor, self.tag_xy, self.outlier = sensor, np.asarray(tag_xy, float), float(outlier)
 
     def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
         """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
         poses (N, K, 3) of N particles."""
-        rel = relative_position(antenna_pose, self.tag_xy[tags][None])
-        return self.sensor.log_likelihood(rel, log_rssi[None], True).sum(-1)
+        # work on (K, N) arrays (N innermost): numpy is slow on arrays whose innermost axis has only K entries
+        a = np.moveaxis(antenna_pose, 0, -1)  # (K, 3, N); a view of ``_antenna_poses``' memory, no copy
+        xy = self.tag_xy[tags]
+        dx, dy = xy[:, 0, None] - a[:, 0], xy[:, 1, None] - a[:, 1]
+        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+        rel = np.stack([c * dx + s * dy, c * dy - s * dx], axis=-1)  # Delta of Eq. (3.2), as relative_position
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        return ll[0] if len(ll) == 1 else ll.sum(0)
 
 
 class Localization(pf.StateSpaceModel):
     """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
 
     Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
-    else the old ones; the pose moves deterministically by the velocities for one cycle. Observation:
-    ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the summed log-likelihood of the cycle's
-    K detections (``GridObservation``, ``GPObservation``); particles in occupied cells
-    get ``log_occupied`` (weight close to zero). Initial law: Gaussian around ``start`` (pose tracking).
+    else the old ones; the pose moves by the velocities for one cycle, then is roughened by N(0, diag(
+    ``pose_noise``)^2). Observation: ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the
+    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``); particles in
+    occupied cells (or outside the map) get ``log_occupied`` (weight close to zero). Initial law: Gaussian
+    around ``start`` (pose tracking).
 
-    ``pose_noise`` (sd of x, y, theta per cycle; default zero, the thesis' deterministic pose update) roughens
-    every particle's pose after the motion step. Without it, resampled copies of a particle stay identical until
-    one of them switches motion state, so a peaked likelihood collapses the cloud onto a few trajectories that
-    cannot follow the cart's along-track and lateral drift (scripts/diagnose_mcl_rfid.py: even the simulator's
-    exact likelihood loses 6 of the 7 test logs without it, and tracks all 7 with 0.05 m).
+    Two deviations from the thesis, both measured on the simulated supermarket (issue 5: 7 test logs, 2,500
+    particles, combined grid model, tags mapped from the training logs; mean best-particle error 10.4 m with the
+    thesis' settings, 2.9 m with 0.1 m roughening alone, 4.0 m with the robust likelihood alone (1,000
+    particles), 0.58 m with both, 0.52 m when the tags are also mapped robustly, see ``MappingSettings``):
+
+    - ``pose_noise`` (default ``DEFAULT_POSE_NOISE``; zero gives the thesis' deterministic pose update): without
+      it, resampled copies of a particle stay identical until one of them switches motion state, and a particle
+      keeps its sampled velocities for a whole motion state (tens of seconds along an aisle), so the cloud
+      collapses onto a few trajectories that cannot follow the cart's varying speed, steering and lateral drift
+      ("roughening", Gordon et al. 1993). Swept 0.02-0.3 m: 0.2 m (and 0.1 rad) per cycle tracked 7/7 logs.
+    - the grid observation is robust (``GridObservation``'s ``outlier`` = 0.1): one detection at a relative
+      position the learned grid deems (nearly) impossible (p ~ 1e-4 behind the antenna, an RSSI many sds off),
+      e.g. a tag read through a shelf or a tag mapped metres off, no longer wipes out the particles near the
+      true pose.
     """
 
     def __init__(self, observation, motion: sensor_models.MotionModel, antennas: np.ndarray, world, det: Detections,
                  n_cycles: int, start: np.ndarray, start_sd=(0.3, 0.3, 0.15), log_occupied: float = -20.0,
-                 pose_noise=(0.0, 0.0, 0.0)):
-        self.obs, self.motion, self.antennas, self.world = observation, motion, antennas, world
+                 pose_noise=DEFAULT_POSE_NOISE):
+        self.obs, self.motion, self.antennas, self.world = observation, motion, np.asarray(antennas, float), world
         self.det, self.n_steps, self.start = det, n_cycles, np.asarray(start, float)
         self.start_sd, self.log_occupied = np.asarray(start_sd, float), log_occupied
         self.pose_noise = np.broadcast_to(np.asarray(pose_noise, float), (3,)).copy()
@@ -287,9 +326,16 @@ class Localization(pf.StateSpaceModel):
             raise ValueError(f"pose_noise must be three finite sds >= 0, got {pose_noise!r}")
         order = np.argsort(det.cycle, kind="stable")
         cyc = det.cycle[order]
-        self._rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
-                                                 np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
-        self._cum = np.cumsum(motion.transition, axis=1)
+        rows = [order[a:b] for a, b in zip(np.searchsorted(cyc, np.arange(n_cycles)),
+                                           np.searchsorted(cyc, np.arange(n_cycles), side="right"))]
+        # per cycle: (antenna offsets (K, 3), tag indices (K,), log-RSSI (K,)) of its detections, or None
+        self._cycles = [(self.antennas[det.antenna[r]], det.tag[r], det.log_rssi[r]) if len(r) else None
+                        for r in rows]
+        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T)  # [m', m]
+        # log-weight of the occupancy per map cell, padded with one occupied cell all round (outside = occupied)
+        occ = np.pad(world.occupancy, 1, constant_values=True)
+        self._occ_log = np.where(occ, float(log_occupied), 0.0).ravel()
+        self._occ_shape = occ.shape
 
     def initial(self, rng, n):
         x = np.empty((1, n, 7))
@@ -300,33 +346,64 @@ class Localization(pf.StateSpaceModel):
         return x
 
     def transition(self, rng, t, x):
-        x = x.copy()
-        m = x[0, :, 6].astype(int)
-        new = np.minimum((self._cum[m] < rng.random((len(m), 1))).sum(1), 6)
-        changed = new != m
+        s, out = x[0], np.empty_like(x)
+        o = out[0]
+        m = s[:, 6].astype(np.intp)
+        new = np.minimum((np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0), 6)
+        changed = np.flatnonzero(new != m)
         k = new[changed]
-        x[0, changed, 3:6] = (self.motion.velocity_mean[k]
-                              + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3)))
-        x[0, :, 6] = new
-        dt, th = self.motion.dt, x[0, :, 2]
-        c, s = np.cos(th), np.sin(th)
-        x[0, :, 0] += dt * (c * x[0, :, 3] - s * x[0, :, 4])
-        x[0, :, 1] += dt * (s * x[0, :, 3] + c * x[0, :, 4])
-        x[0, :, 2] = th + dt * x[0, :, 5]
+        o[:, 3:6] = s[:, 3:6]
+        o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
+        o[:, 6] = new
+        dt, th = self.motion.dt, s[:, 2]
+        c, sn = np.cos(th), np.sin(th)
+        vx, vy = o[:, 3], o[:, 4]
+        o[:, 0] = s[:, 0] + dt * (c * vx - sn * vy)
+        o[:, 1] = s[:, 1] + dt * (sn * vx + c * vy)
+        o[:, 2] = th + dt * o[:, 5]
         if np.any(self.pose_noise > 0):
-            x[0, :, :3] += self.pose_noise * rng.standard_normal((x.shape[1], 3))
-        x[0, :, 2] = (x[0, :, 2] + np.pi) % (2 * np.pi) - np.pi
-        return x
+            o[:, :3] += self.pose_noise * rng.standard_normal((len(m), 3))
+        o[:, 2] = _wrap_small(o[:, 2])
+        return out
+
+    def _log_occupancy(self, x, y):
+        """``log_occupied`` where ``world.occupied(x, y)``, else 0, by one lookup in the padded grid."""
+        w = self.world
+        rows, cols = self._occ_shape
+        # truncation instead of the floor: the two differ only below zero, which the clipping maps to the border
+        col = np.minimum(np.maximum(((x - w.origin[0]) / w.resolution + 1).astype(np.intp), 0), cols - 1)
+        row = np.minimum(np.maximum(((y - w.origin[1]) / w.resolution + 1).astype(np.intp), 0), rows - 1)
+        return np.take(self._occ_log, row * cols + col)
 
     def log_observation(self, t, x):
-        from spatialzoo.data.rfid import antenna_poses
-
-        out = np.where(self.world.occupied(x[0, :, 0], x[0, :, 1]), self.log_occupied, 0.0)
-        rows = self._rows[t]
-        if len(rows):
-            ant = antenna_poses(x[0, :, :3], self.antennas)  # (N, A, 3)
-            out = out + self.obs(ant[:, self.det.antenna[rows]], self.det.tag[rows], self.det.log_rssi[rows])
+        s = x[0]
+        out = self._log_occupancy(s[:, 0], s[:, 1])
+        cycle = self._cycles[t]
+        if cycle is not None:
+            offsets, tags, log_rssi = cycle
+            out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
         return out[None]
+
+
+def _wrap_small(a: np.ndarray) -> np.ndarray:
+    """Angles into [-pi, pi) (in place) for angles that lie within one turn of it, as after one motion step."""
+    for out, shift in ((a >= np.pi, -2 * np.pi), (a < -np.pi, 2 * np.pi)):
+        if out.any():
+            a[out] += shift
+    return a
+
+
+def _antenna_poses(cart: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``data.rfid.antenna_poses`` of particles (N, >= 3) for antenna offsets (K, 3): (N, K, 3), angles in
+    [-pi, pi) (the particles' theta already is). Stored as (K, 3, N) (one antenna at a time, N contiguous)."""
+    x, y, th = cart[:, 0], cart[:, 1], cart[:, 2]
+    c, s = np.cos(th), np.sin(th)
+    out = np.empty((len(offsets), 3, len(cart)))
+    for k, (dx, dy, dth) in enumerate(offsets):
+        out[k, 0] = x + c * dx - s * dy
+        out[k, 1] = y + s * dx + c * dy
+        out[k, 2] = _wrap_small(th + dth)
+    return out.transpose(2, 0, 1)
 
 
 class LocalizationResult(NamedTuple):
@@ -338,7 +415,7 @@ class LocalizationResult(NamedTuple):
 
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
              seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
-             unknown_tags: str = "error", pose_noise=(0.0, 0.0, 0.0)) -> LocalizationResult:
+             unknown_tags: str = "error", pose_noise=DEFAULT_POSE_NOISE) -> LocalizationResult:
     """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
     filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
     ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``. ``pose_noise``: see ``Localization``."""
@@ -358,9 +435,10 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
                          pose_noise=pose_noise)
 
     def summarize(t, x, lw):
-        w = np.exp(lw[0])
-        mean = [w @ x[0, :, 0], w @ x[0, :, 1], np.arctan2(w @ np.sin(x[0, :, 2]), w @ np.cos(x[0, :, 2]))]
-        return np.concatenate([mean, x[0, int(np.argmax(lw[0])), :3]])
+        w, th = np.exp(lw[0]), x[0, :, 2]
+        xy = w @ x[0, :, :2]
+        best = x[0, int(np.argmax(lw[0])), :3]
+        return (xy[0], xy[1], np.arctan2(w @ np.sin(th), w @ np.cos(th)), best[0], best[1], best[2])
 
     t0 = time.perf_counter()
     out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
