@@ -14,42 +14,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from sklearn.metrics import adjusted_rand_score
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
-
-
-def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict) -> float:
-    """Mean over draws and scenes of the ARI between cover_of (chain, draw, object) and the true covers."""
-    flat = cover_of.reshape(-1, cover_of.shape[-1])
-    scores, off = [], 0
-    for scene, tr in zip(data.scenes, truth["scenes"]):
-        n = scene.n_objects
-        true = [o["cover"] if o["cover"] is not None else 1000 + i for i, o in enumerate(tr["objects"])]
-        for draw in flat[:, off:off + n]:
-            pred = [c if c >= 0 else 1000 + i for i, c in enumerate(draw)]
-            scores.append(adjusted_rand_score(true, pred) if n > 1 else 1.0)
-        off += n
-    return float(np.mean(scores))
-
-
-def plates_recovered(entries, truth) -> float:
-    """Per chain, the fraction of scenes whose removed plate is predicted; averaged over chains."""
-    chains = sorted({e["chain"] for e in entries})
-    fractions = []
-    for c in chains:
-        hits = 0
-        for tr in truth["scenes"]:
-            rem = tr["removed"][0]
-            hits += any(e["chain"] == c and e["scene"] == tr["id"] and e["p_missing"] >= 0.5
-                        and e["label_probabilities"].get("plate", 0) >= 0.5
-                        and np.hypot(e["mean"][0] - rem["x"], e["mean"][1] - rem["y"]) <= 0.10 for e in entries)
-        fractions.append(hits / len(truth["scenes"]))
-    return float(np.mean(fractions))
+from spatialzoo.zoo.scene_compare import mean_ari, plates_recovered
 
 
 def main():

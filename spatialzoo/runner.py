@@ -117,13 +117,14 @@ def markdown_table(table: pd.DataFrame) -> str:
 
 
 def demo(out: Path, models: Mapping[str, ZooModel]) -> Path:
-    """``compare`` every model on its embedded data with its demo settings; write ``out/index.md``."""
+    """``compare`` every model on its embedded data with its demo settings, those marked ``demo_first`` first;
+    write ``out/index.md``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sections = ["# spatialzoo demo report", "",
                 ("Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
                 "embedded default data, compared with arviz."), ""]
-    for name, model in models.items():
+    for name, model in sorted(models.items(), key=lambda item: not item[1].demo_first):
         print(f"== {name}: {model.summary}", flush=True)
         table = compare(model, model.demo_settings, out / name)
         print(table.to_string(index=False), flush=True)

@@ -46,6 +46,7 @@ class ZooModel:
     compare_vars: posterior variables both samplers report, summarised by ``compare``.
     plot(idatas, data, config, out_dir) -> list of written figure paths (the model's own picture).
     demo_settings: the (small) settings ``spatialzoo demo`` uses.
+    demo_first: whether ``spatialzoo demo`` puts this model first (its centrepiece).
     check(data, config): optional; validates data and config together (e.g. dimensions), raising ValueError,
         before any output is written or sampling starts.
     describe(idatas, data, config) -> markdown: optional extra report text (model-specific metrics).
@@ -61,6 +62,7 @@ class ZooModel:
     compare_vars: tuple[str, ...]
     plot: Callable[[Mapping[str, az.InferenceData], Any, Any, Path], list[Path]]
     demo_settings: RunSettings = field(default_factory=RunSettings)
+    demo_first: bool = False
     check: Callable[[Any, Any], None] | None = None
     describe: Callable[[Mapping[str, az.InferenceData], Any, Any], str] | None = None
     add_commands: Callable[[Any], None] | None = None

@@ -13,12 +13,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Ellipse, Rectangle
 
+from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import scene_compare as C
 
 RUN_ATTR = "scene_run"
 
@@ -232,17 +234,26 @@ def _best_state(idata):
 
 
 def plot(idatas, data, config, out_dir: Path) -> list[Path]:
+    """The exact run's figures (Figs. 5.5, 5.7, 5.9 style); given the run's data, also the comparison of all
+    samplers (``scene_compare``): side-by-side arviz trace and rank plots, a forest of the covers per scene, and
+    the comparison tables as CSV and markdown."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     idata = idatas["exact"]
     problem, state, first = _best_state(idata)
     shown = list(range(first, min(first + 6, len(problem.data.scenes))))
-    return [plot_scenes(problem, state, shown, out_dir / "scene_parses.png", "parsed scenes (best chain)"),
-            plot_types(problem, state, out_dir / "scene_types.png"),
-            plot_traces(idata, out_dir / "scene_traces.png")]
+    paths = [plot_scenes(problem, state, shown, out_dir / "scene_parses.png", "parsed scenes (best chain)"),
+             plot_types(problem, state, out_dir / "scene_types.png"),
+             plot_traces(idata, out_dir / "scene_traces.png")]
+    if data is not None:
+        paths += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
+        paths += C.write(comparison(idatas, data, config), out_dir)
+    return paths
 
 
 def describe(idatas, data, config) -> str:
+    """The exact run's number of types, covers, parts and move acceptance; given the run's data, then the
+    comparison of all samplers (``scene_compare.markdown``)."""
     idata = idatas["exact"]
     post = idata.posterior
     types = post["n_types"].values.ravel()
@@ -255,7 +266,54 @@ def describe(idatas, data, config) -> str:
         p = int(idata.sample_stats[f"proposed_{move}"].values.sum())
         a = int(idata.sample_stats[f"accepted_{move}"].values.sum())
         lines.append(f"| {move} | {p} | {a} | {a / p if p else float('nan'):.3f} |")
+    if data is not None:
+        lines = [comparison(idatas, data, config).markdown, "", "### Exact sampler: moves", ""] + lines
     return "\n".join(lines)
+
+
+# --- the comparison of the samplers ----------------------------------------------------------------------------
+
+COMPLETION_SEED = 1
+_LAST: list = []  # the latest comparison with its inputs: ``plot`` and ``describe`` of one compare share it
+
+
+def _completion_scores(idatas, data: SceneData, config) -> dict:
+    """Plates recovered (``scene_compare.plates_recovered``) on the default incomplete set per sampler, when the
+    run's data are the default training set (else None): the exact sampler parses the incomplete scenes with each
+    chain's learned types held fixed, the twin runs ``complete_twin``; both with the run's chains and, as draws
+    and warm-up, the run's number of draws."""
+    if C.default_truth(data) is None:
+        return {name: None for name in idatas}
+    new = sd.load(default_path("scene_incomplete.json"))
+    truth = sd.load_truth(default_path("scene_incomplete.json"))
+    scores = {}
+    for name, idata in idatas.items():
+        draws = idata.posterior.sizes["draw"]
+        if name == "exact":
+            _, problem, res = parse(idata, new, draws, draws, COMPLETION_SEED, progress=False)
+            entries = completion(problem, res.final_states, len(data.scenes))
+        elif name == "numpyro":
+            from spatialzoo.inference.scene_twin import complete_twin
+
+            _, entries = complete_twin(data, new, config, idata.posterior.sizes["chain"], draws, draws,
+                                       COMPLETION_SEED)
+        else:
+            scores[name] = None
+            continue
+        scores[name] = C.plates_recovered(entries, truth)
+    return scores
+
+
+def comparison(idatas, data: SceneData, config) -> C.Comparison:
+    """``scene_compare.build`` of the samplers' runs on ``data``, with completion where the truth is known;
+    computed once per set of runs."""
+    runs = (data, *idatas.values())
+    if _LAST and _LAST[0][0] == tuple(idatas) and len(_LAST[0][1]) == len(runs) \
+            and all(a is b for a, b in zip(_LAST[0][1], runs)):
+        return _LAST[0][2]
+    result = C.build(idatas, data, _completion_scores(idatas, data, config))
+    _LAST[:] = [(tuple(idatas), runs, result)]
+    return result
 
 
 # --- the parse and complete verbs ------------------------------------------------------------------------------
@@ -354,7 +412,8 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
     plot=plot,
-    demo_settings=RunSettings(chains=2, draws=15, warmup=10, seed=0, progress=False),
+    demo_settings=RunSettings(chains=4, draws=20, warmup=20, seed=0, progress=False),
+    demo_first=True,
     describe=describe,
     add_commands=add_commands,
 )

@@ -1,0 +1,289 @@
+"""The Chapter 5 comparison of the exact scene sampler with its numpyro twin (thesis Sec. 5.1).
+
+The exact sampler works in the restaurant representation (a type CRP, Eq. 2.90 / 5.12, and per-type IBPs with the
+part parameters integrated out); the twin (``models.scene_twin``) uses truncated stick-breaking (Eq. 2.88) and a
+finite beta process, and observes the objects through the Poisson-process relaxation, in which a part of a cover
+may emit zero, one or several objects. This module holds what is measured on both: agreement with the true
+covers (adjusted Rand index), completion of the incomplete scenes (plates recovered), arviz summaries of the
+covers per scene and of the global variables with ESS per second, side-by-side arviz figures, and a paragraph
+saying where the two posteriors differ (covers merged or split).
+"""
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import NamedTuple
+
+import arviz as az
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from sklearn.metrics import adjusted_rand_score
+
+from spatialzoo.data import default_path
+from spatialzoo.data import scene as sd
+
+GLOBAL_VARS = ("n_types", "log_joint", "total_covers")
+DIFFERENCE = 0.5  # posterior mean covers of a scene that differ by more than this count as a merge or a split
+
+
+# --- metrics against the truth --------------------------------------------------------------------------------
+
+def default_truth(data: sd.SceneData) -> dict | None:
+    """The truth of the shipped training set when ``data`` are exactly that set, else None."""
+    if data.to_json() != sd.load(None).to_json():
+        return None
+    return sd.load_truth(default_path("scene_train.json"))
+
+
+def true_covers(truth: dict) -> np.ndarray:
+    """Number of true covers per scene (distinct cover ids of its objects; noise and clutter have none)."""
+    return np.array([len({o["cover"] for o in sc["objects"] if o["cover"] is not None}) for sc in truth["scenes"]])
+
+
+def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict) -> float:
+    """Mean over draws and scenes of the adjusted Rand index between ``cover_of`` (chain, draw, object) and the
+    true covers; noise objects (-1) and true clutter are singletons."""
+    flat = np.asarray(cover_of).reshape(-1, np.shape(cover_of)[-1])
+    scores, off = [], 0
+    for scene, tr in zip(data.scenes, truth["scenes"]):
+        n = scene.n_objects
+        true = [o["cover"] if o["cover"] is not None else 1000 + i for i, o in enumerate(tr["objects"])]
+        for draw in flat[:, off:off + n]:
+            pred = [c if c >= 0 else 1000 + i for i, c in enumerate(draw)]
+            scores.append(adjusted_rand_score(true, pred) if n > 1 else 1.0)
+        off += n
+    return float(np.mean(scores))
+
+
+def plates_recovered(entries, truth) -> float:
+    """Per chain, the fraction of incomplete scenes whose removed plate is predicted (an entry of
+    ``zoo.scene.completion`` with p_missing >= 0.5, plate probability >= 0.5, within 10 cm of the true place);
+    averaged over chains."""
+    chains = sorted({e["chain"] for e in entries})
+    fractions = []
+    for c in chains:
+        hits = 0
+        for tr in truth["scenes"]:
+            rem = tr["removed"][0]
+            hits += any(e["chain"] == c and e["scene"] == tr["id"] and e["p_missing"] >= 0.5
+                        and e["label_probabilities"].get("plate", 0) >= 0.5
+                        and np.hypot(e["mean"][0] - rem["x"], e["mean"][1] - rem["y"]) <= 0.10 for e in entries)
+        fractions.append(hits / len(truth["scenes"]))
+    return float(np.mean(fractions)) if fractions else float("nan")
+
+
+# --- tables ---------------------------------------------------------------------------------------------------
+
+def _seconds(idata):
+    attrs = idata.posterior.attrs
+    return float(attrs.get("sampling_seconds", np.nan)), float(attrs.get("compile_seconds", 0.0))
+
+
+def variable_table(idatas: Mapping[str, az.InferenceData], truth: dict | None = None) -> pd.DataFrame:
+    """Per sampler: arviz summary (mean, sd, ess_bulk, r_hat) of n_covers of every scene and of n_types,
+    log_joint and total_covers, the bulk ESS per second of sampling, and the true value where known."""
+    covers = true_covers(truth) if truth is not None else None
+    rows = []
+    for sampler, idata in idatas.items():
+        seconds, _ = _seconds(idata)
+        summary = az.summary(idata, var_names=["n_covers", *GLOBAL_VARS], kind="all", round_to="none")
+        scenes = [str(s) for s in idata.posterior["scene"].values]
+        for variable, row in summary.iterrows():
+            true = np.nan
+            if covers is not None and variable.startswith("n_covers["):
+                true = covers[scenes.index(variable[len("n_covers["):-1])]
+            elif covers is not None and variable == "total_covers":
+                true = covers.sum()
+            rows.append({"sampler": sampler, "variable": variable, "mean": row["mean"], "sd": row["sd"],
+                         "ess_bulk": row["ess_bulk"], "r_hat": row["r_hat"],
+                         "ess_bulk_per_second": row["ess_bulk"] / seconds if seconds > 0 else np.nan,
+                         "truth": float(true)})
+    return pd.DataFrame(rows)
+
+
+def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, truth: dict | None,
+                  completion: Mapping[str, float | None]) -> pd.DataFrame:
+    """One row per sampler: chains and draws, sampling, compile and wall seconds, bulk ESS per second of log_joint
+    and total_covers, ARI against the true covers and plates recovered on the incomplete set (NaN: not known),
+    and the posterior mean fraction of objects left as noise."""
+    rows = []
+    for sampler, idata in idatas.items():
+        post = idata.posterior
+        seconds, compile_seconds = _seconds(idata)
+        row = {"sampler": sampler, "chains": post.sizes["chain"], "draws": post.sizes["draw"],
+               "sampling_seconds": seconds, "compile_seconds": compile_seconds,
+               "wall_seconds": seconds + compile_seconds}
+        for var in ("log_joint", "total_covers"):
+            ess = float(az.ess(idata, var_names=[var], method="bulk")[var])
+            row[f"ess_per_second_{var}"] = ess / seconds if seconds > 0 else np.nan
+        row["ari"] = mean_ari(post["cover_of"].values, data, truth) if truth is not None else np.nan
+        value = completion.get(sampler)
+        row["plates_recovered"] = np.nan if value is None else value
+        row["noise_fraction"] = float(np.mean(post["cover_of"].values < 0))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _cell(v):
+    if isinstance(v, (float, np.floating)):
+        return "n/a" if np.isnan(v) else f"{v:.3g}"
+    return str(v)
+
+
+def _markdown(table: pd.DataFrame) -> str:
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def scene_markdown(variables: pd.DataFrame) -> str:
+    """The per-scene covers as one wide markdown table: truth, then mean (sd) and ess_bulk / r_hat per sampler."""
+    rows = variables[variables["variable"].str.startswith("n_covers[")]
+    samplers = list(dict.fromkeys(rows["sampler"]))
+    wide = {}
+    for r in rows.itertuples(index=False):
+        entry = wide.setdefault(r.variable[len("n_covers["):-1], {"scene": r.variable[len("n_covers["):-1],
+                                                                  "truth": _cell(r.truth)})
+        entry[f"{r.sampler} mean (sd)"] = f"{r.mean:.2f} ({r.sd:.2f})"
+        entry[f"{r.sampler} ess / r_hat"] = f"{_cell(r.ess_bulk)} / {_cell(r.r_hat)}"
+    cols = ["scene", "truth"] + [f"{s} {c}" for s in samplers for c in ("mean (sd)", "ess / r_hat")]
+    return _markdown(pd.DataFrame(list(wide.values()), columns=cols))
+
+
+# --- what the relaxation changed ------------------------------------------------------------------------------
+
+def _scene_means(idata) -> dict:
+    post = idata.posterior
+    means = post["n_covers"].values.reshape(-1, post.sizes["scene"]).mean(0)
+    return dict(zip([str(s) for s in post["scene"].values], means))
+
+
+def _listing(pairs) -> str:
+    return ", ".join(f"{sid} ({a:.1f} vs {b:.1f})" for sid, a, b in pairs) or "none"
+
+
+def relaxation_paragraph(idatas: Mapping[str, az.InferenceData], truth: dict | None, exact: str = "exact",
+                         twin: str = "numpyro") -> str:
+    """Markdown paragraph from the results: scenes whose posterior mean number of covers differs by more than
+    DIFFERENCE between the twin and the exact sampler (fewer in the twin: merged; more: split), and each
+    sampler's merges and splits against the true covers."""
+    if exact not in idatas or twin not in idatas:
+        return f"(No relaxation paragraph: it needs both the {exact!r} and the {twin!r} runs.)"
+    m_exact, m_twin = _scene_means(idatas[exact]), _scene_means(idatas[twin])
+    merged = [(s, m_twin[s], m_exact[s]) for s in m_exact if m_twin[s] < m_exact[s] - DIFFERENCE]
+    split = [(s, m_twin[s], m_exact[s]) for s in m_exact if m_twin[s] > m_exact[s] + DIFFERENCE]
+    mean = {k: float(idatas[k].posterior["total_covers"].values.mean()) for k in (exact, twin)}
+    types = {k: float(idatas[k].posterior["n_types"].values.mean()) for k in (exact, twin)}
+    text = [(f"**What the relaxation changed.** The twin replaces \"each active part emits exactly one object\" by "
+            f"a Poisson number of objects per part and truncates the type and part processes "
+            f"(stick-breaking, Eq. 2.88, instead of the restaurant). Over {len(m_exact)} scenes it finds "
+            f"{mean[twin]:.1f} covers in total against {mean[exact]:.1f} for the exact sampler and "
+            f"{types[twin]:.1f} types against {types[exact]:.1f}. Scenes where the twin merges covers (posterior "
+            f"mean covers lower by more than {DIFFERENCE}; twin vs exact): {_listing(merged)}. Scenes where it "
+            f"splits them (higher by more than {DIFFERENCE}): {_listing(split)}.")]
+    if truth is not None:
+        true = dict(zip([sc["id"] for sc in truth["scenes"]], true_covers(truth)))
+        for name, means in ((exact, m_exact), (twin, m_twin)):
+            below = [(s, means[s], true[s]) for s in means if means[s] < true[s] - DIFFERENCE]
+            above = [(s, means[s], true[s]) for s in means if means[s] > true[s] + DIFFERENCE]
+            text.append(f"Against the {int(sum(true.values()))} true covers, {name} merges in {len(below)} scenes "
+                        f"({_listing(below)}; {name} vs truth) and splits in {len(above)} ({_listing(above)}).")
+    return " ".join(text)
+
+
+# --- figures --------------------------------------------------------------------------------------------------
+
+def _float_posterior(idata, var_names):
+    # arviz's rank plot fails on an integer variable that is constant; ranks of a float copy are the same
+    return az.InferenceData(posterior=idata.posterior[list(var_names)].astype(float))
+
+
+def _counts_as_int(idata, var_names):
+    # the counts are stored as floats; as integers arviz's trace plot shows them as histograms, not as KDEs
+    post = idata.posterior[list(var_names)]
+    for var in var_names:
+        if var != "log_joint" and np.all(post[var].values == np.round(post[var].values)):
+            post[var] = post[var].astype(np.int64)
+    return az.InferenceData(posterior=post)
+
+
+def plot_side_by_side(idatas: Mapping[str, az.InferenceData], var_names, out_dir: Path) -> list[Path]:
+    """arviz trace and rank plots of every sampler side by side (one column group per sampler) and a forest plot
+    of the covers per scene of all samplers; returns the PNG paths."""
+    out_dir = Path(out_dir)
+    var_names, names = list(var_names), list(idatas)
+    paths = []
+    fig, axes = plt.subplots(len(var_names), 2 * len(names), figsize=(5.5 * len(names), 1.9 * len(var_names)),
+                             squeeze=False)
+    for i, name in enumerate(names):
+        az.plot_trace(_counts_as_int(idatas[name], var_names), var_names=var_names, compact=True,
+                      axes=axes[:, 2 * i:2 * i + 2])
+        axes[0, 2 * i].set_title(f"{name}: {var_names[0]}")
+    fig.tight_layout()
+    paths.append(out_dir / "scene_trace_side_by_side.png")
+    fig.savefig(paths[-1], dpi=80)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(len(var_names), len(names), figsize=(4 * len(names), 2.1 * len(var_names)),
+                             squeeze=False)
+    for i, name in enumerate(names):
+        az.plot_rank(_float_posterior(idatas[name], var_names), var_names=var_names, ax=axes[:, i])
+        axes[0, i].set_title(f"{name}: {var_names[0]}")
+    fig.tight_layout()
+    paths.append(out_dir / "scene_rank_side_by_side.png")
+    fig.savefig(paths[-1], dpi=80)
+    plt.close(fig)
+
+    n_scenes = idatas[names[0]].posterior.sizes["scene"]
+    axes = az.plot_forest([_float_posterior(idatas[n], ["n_covers"]) for n in names], model_names=names,
+                          var_names=["n_covers"], combined=True, figsize=(6, 1.5 + 0.25 * n_scenes * len(names)))
+    np.ravel(axes)[0].set_title("covers per scene: 94% HDI (thick: 50%)")
+    fig = np.ravel(axes)[0].figure
+    paths.append(out_dir / "scene_forest_covers.png")
+    fig.savefig(paths[-1], dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    return paths
+
+
+# --- everything together --------------------------------------------------------------------------------------
+
+class Comparison(NamedTuple):
+    variables: pd.DataFrame  # variable_table
+    samplers: pd.DataFrame  # sampler_table
+    markdown: str  # both tables and the relaxation paragraph
+
+
+def build(idatas: Mapping[str, az.InferenceData], data: sd.SceneData,
+          completion: Mapping[str, float | None]) -> Comparison:
+    """The comparison of ``idatas`` (sampler -> InferenceData of one run on ``data``); ``completion`` holds each
+    sampler's plates recovered on the incomplete set (None: not measured)."""
+    truth = default_truth(data)
+    variables = variable_table(idatas, truth)
+    samplers = sampler_table(idatas, data, truth, completion)
+    return Comparison(variables, samplers, markdown(variables, samplers, relaxation_paragraph(idatas, truth),
+                                                    truth is not None))
+
+
+def write(comparison: Comparison, out_dir: Path) -> list[Path]:
+    """scene_table.csv (per sampler and variable), scene_samplers.csv (per sampler), scene_table.md."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / "scene_table.csv", out_dir / "scene_samplers.csv", out_dir / "scene_table.md"]
+    comparison.variables.to_csv(paths[0], index=False)
+    comparison.samplers.to_csv(paths[1], index=False)
+    paths[2].write_text(comparison.markdown + "\n")
+    return paths
+
+
+def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, has_truth: bool) -> str:
+    """The comparison as markdown: sampler table, global variables, per-scene covers, the relaxation paragraph."""
+    glob = variables[~variables["variable"].str.startswith("n_covers[")].drop(columns="truth")
+    note = ("ARI: adjusted Rand index of the covers against the truth of the default training set; plates "
+            "recovered: completion of the default incomplete set (n/a: the data are not the default training set, "
+            "or the sampler has no completion)." if has_truth else
+            "ARI and plates recovered: n/a (the data are not the default training set, whose truth is known).")
+    return "\n\n".join(["### Exact sampler vs numpyro twin", _markdown(samplers), note, _markdown(glob),
+                        "Covers per scene:", scene_markdown(variables), paragraph])
