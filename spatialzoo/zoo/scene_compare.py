@@ -89,7 +89,8 @@ def variable_table(idatas: Mapping[str, az.InferenceData], truth: dict | None = 
     rows = []
     for sampler, idata in idatas.items():
         seconds, _ = _seconds(idata)
-        summary = az.summary(idata, var_names=["n_covers", *GLOBAL_VARS], kind="all", round_to="none")
+        with np.errstate(divide="ignore", invalid="ignore"):  # r_hat of a constant: nan, said by arviz
+            summary = az.summary(idata, var_names=["n_covers", *GLOBAL_VARS], kind="all", round_to="none")
         scenes = [str(s) for s in idata.posterior["scene"].values]
         for variable, row in summary.iterrows():
             true = np.nan

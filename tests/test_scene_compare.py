@@ -1,0 +1,130 @@
+"""The scene sampler comparison (spatialzoo.zoo.scene_compare): metrics against the truth, the tables built from
+real (tiny) exact runs, the merge/split paragraph, and the side-by-side figures."""
+
+import arviz as az
+import numpy as np
+import pytest
+
+from spatialzoo.data import default_path
+from spatialzoo.data import scene as sd
+from spatialzoo.data.scene import SceneData
+from spatialzoo.inference import arviz_bridge
+from spatialzoo.models import scene as M
+from spatialzoo.zoo import RunSettings
+from spatialzoo.zoo import scene as Z
+from spatialzoo.zoo import scene_compare as C
+
+N_SCENES = 3
+
+
+@pytest.fixture(scope="module")
+def small():
+    """Two tiny exact runs (different seeds) on the first scenes of the default training set, and their truth."""
+    full = sd.load(None)
+    data = SceneData(full.labels, full.scenes[:N_SCENES])
+    truth = sd.load_truth(default_path("scene_train.json"))
+    truth = {"scenes": truth["scenes"][:N_SCENES]}
+    runs = {name: Z.fit("exact", data, M.SceneConfig(), RunSettings(2, 6, 3, seed, False))
+            for name, seed in (("exact", 0), ("other", 1))}
+    return data, truth, runs
+
+
+def test_ari_is_one_for_the_true_partition_and_below_one_otherwise():
+    full = sd.load(None)
+    truth = sd.load_truth(default_path("scene_train.json"))
+    data = SceneData(full.labels, full.scenes[:1])
+    tr = truth["scenes"][0]
+    true = [o["cover"] if o["cover"] is not None else -1 for o in tr["objects"]]
+    assert len({c for c in true if c >= 0}) >= 2  # the check below needs two covers to merge
+    # any labelling of the same partition, noise kept as noise
+    relabelled = [{c: 7 - c for c in set(true)}[c] if c >= 0 else -1 for c in true]
+    for cover_of in (true, relabelled):
+        assert C.mean_ari(np.array(cover_of)[None, None], data, {"scenes": [tr]}) == pytest.approx(1.0)
+    merged = [0 if c >= 0 else -1 for c in true]  # every true cover merged into one
+    score = C.mean_ari(np.array(merged)[None, None], data, {"scenes": [tr]})
+    assert score < 0.9
+    # averaged over draws: one perfect draw and one merged draw
+    both = np.array([true, merged])[None]
+    assert C.mean_ari(both, data, {"scenes": [tr]}) == pytest.approx((1.0 + score) / 2)
+
+
+def test_plates_recovered_counts_hits_per_chain():
+    truth = {"scenes": [{"id": "a", "removed": [{"x": 0.5, "y": 0.0, "label": "plate"}]},
+                        {"id": "b", "removed": [{"x": 0.0, "y": 0.3, "label": "plate"}]}]}
+
+    def entry(chain, scene, x, y, p_missing=0.9, p_plate=0.8):
+        return {"chain": chain, "scene": scene, "p_missing": p_missing, "mean": [x, y],
+                "label_probabilities": {"plate": p_plate, "cup": 1 - p_plate}}
+
+    hits = [entry(0, "a", 0.55, 0.0), entry(0, "b", 0.0, 0.35)]
+    assert C.plates_recovered(hits, truth) == 1.0
+    misses = [entry(1, "a", 0.7, 0.0), entry(1, "b", 0.0, 0.3, p_missing=0.3), entry(1, "b", 0.0, 0.3, p_plate=0.2)]
+    assert C.plates_recovered(misses, truth) == 0.0
+    assert C.plates_recovered(hits + misses, truth) == 0.5
+
+
+def test_variable_table_has_the_rows_and_columns_asked(small):
+    data, truth, runs = small
+    table = C.variable_table(runs, truth)
+    assert list(table.columns) == ["sampler", "variable", "mean", "sd", "ess_bulk", "r_hat", "ess_bulk_per_second",
+                                   "truth"]
+    expected = [f"n_covers[{sc.id}]" for sc in data.scenes] + list(C.GLOBAL_VARS)
+    for name, idata in runs.items():
+        rows = table[table.sampler == name]
+        assert list(rows.variable) == expected
+        row = rows.set_index("variable").loc[f"n_covers[{data.scenes[1].id}]"]
+        covers = idata.posterior["n_covers"].values[..., 1]
+        assert row["mean"] == pytest.approx(covers.mean())
+        assert row["ess_bulk"] == pytest.approx(float(az.ess(covers.astype(float), method="bulk")))
+        assert row["ess_bulk_per_second"] == pytest.approx(row["ess_bulk"] / idata.posterior.attrs["sampling_seconds"])
+    true = C.true_covers(truth)
+    rows = table[table.sampler == "exact"].set_index("variable")
+    assert rows.loc[f"n_covers[{data.scenes[0].id}]", "truth"] == true[0]
+    assert rows.loc["total_covers", "truth"] == true.sum()
+    assert np.isnan(rows.loc["log_joint", "truth"])
+
+
+def test_sampler_table_and_markdown(small):
+    data, truth, runs = small
+    table = C.sampler_table(runs, data, truth, {"exact": 0.25})
+    assert list(table.sampler) == ["exact", "other"]
+    for col in ("sampling_seconds", "compile_seconds", "wall_seconds", "ess_per_second_log_joint",
+                "ess_per_second_total_covers", "ari", "plates_recovered", "noise_fraction"):
+        assert col in table.columns
+    row = table.iloc[0]
+    assert row.plates_recovered == 0.25 and np.isnan(table.iloc[1].plates_recovered)
+    assert row.ari == pytest.approx(C.mean_ari(runs["exact"].posterior["cover_of"].values, data, truth))
+    assert 0 < row.ari <= 1
+    # the default training set is recognised only when the data are exactly that set
+    assert C.default_truth(data) is None and C.default_truth(sd.load(None)) is not None
+    text = C.build(runs, data, {}).markdown
+    assert "n/a" in text and f"| {data.scenes[2].id} |" in text
+
+
+def _covers_idata(means_per_chain):
+    covers = np.asarray(means_per_chain, float)  # (scene,) -> constant draws
+    n = np.broadcast_to(covers, (2, 4, covers.size)).copy()
+    n[0, 0] += 1  # not constant, arviz's summaries stay finite
+    return arviz_bridge.to_inference_data({"n_covers": n, "total_covers": n.sum(-1), "n_types": np.full((2, 4), 3.0)},
+                                          dims={"n_covers": ["scene"]}, coords={"scene": ["s0", "s1", "s2"]})
+
+
+def test_relaxation_paragraph_names_merged_and_split_scenes():
+    idatas = {"exact": _covers_idata([3, 2, 1]), "numpyro": _covers_idata([1, 2, 3])}
+    text = C.relaxation_paragraph(idatas, None)
+    merged, split = text.split("merges covers")[1].split("splits them")
+    assert "s0" in merged and "s2" not in merged and "s1" not in merged
+    assert "s2" in split and "s0" not in split and "s1" not in split
+    truth = {"scenes": [{"id": f"s{i}", "objects": [{"cover": c} for c in range(k)]} for i, k in enumerate([3, 2, 1])]}
+    text = C.relaxation_paragraph(idatas, truth)
+    assert "exact merges in 0 scenes" in text and "exact" in text.split("exact merges in 0 scenes")[1][:40]
+    assert "numpyro merges in 1 scenes (s0 (1.1 vs 3.0)" in text and "numpyro vs truth) and splits in 1 (s2" in text
+    assert "needs both" in C.relaxation_paragraph({"exact": idatas["exact"]}, None)
+
+
+def test_side_by_side_figures(small, tmp_path):
+    _, _, runs = small
+    paths = C.plot_side_by_side(runs, C.GLOBAL_VARS, tmp_path)
+    assert [p.name for p in paths] == ["scene_trace_side_by_side.png", "scene_rank_side_by_side.png",
+                                       "scene_forest_covers.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
