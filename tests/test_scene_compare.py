@@ -101,12 +101,31 @@ def test_sampler_table_and_markdown(small):
     assert "n/a" in text and f"| {data.scenes[2].id} |" in text
 
 
-def _covers_idata(means_per_chain):
-    covers = np.asarray(means_per_chain, float)  # (scene,) -> constant draws
-    n = np.broadcast_to(covers, (2, 4, covers.size)).copy()
+def _covers_idata(occupied):
+    """Three scenes of four objects; in scene s the first occupied[s] objects own one cover each, the rest are
+    noise; n_covers counts one empty cover more (as the exact sampler may)."""
+    cover_of = np.concatenate([[c if c < k else -1 for c in range(4)] for k in occupied])
+    n = np.broadcast_to(np.asarray(occupied, float) + 1, (2, 4, 3)).copy()
     n[0, 0] += 1  # not constant, arviz's summaries stay finite
-    return arviz_bridge.to_inference_data({"n_covers": n, "total_covers": n.sum(-1), "n_types": np.full((2, 4), 3.0)},
-                                          dims={"n_covers": ["scene"]}, coords={"scene": ["s0", "s1", "s2"]})
+    return arviz_bridge.to_inference_data(
+        {"n_covers": n, "total_covers": n.sum(-1), "n_types": np.full((2, 4), 3.0),
+         "cover_of": np.broadcast_to(cover_of, (2, 4, 12))},
+        observed_data={"scene_of": np.repeat(np.arange(3), 4)},
+        dims={"n_covers": ["scene"], "cover_of": ["object"], "scene_of": ["object"]},
+        coords={"scene": ["s0", "s1", "s2"]})
+
+
+def test_occupied_covers_count_the_covers_owning_objects(small):
+    data, _, runs = small
+    idata = runs["exact"]
+    occupied = C.occupied_covers(idata)
+    cover_of = idata.posterior["cover_of"].values
+    scene_of = idata.observed_data["scene_of"].values
+    for s in range(len(data.scenes)):
+        distinct = [[len(set(d[scene_of == s]) - {-1}) for d in chain] for chain in cover_of]
+        np.testing.assert_array_equal(occupied[..., s], distinct)
+    assert np.all(occupied <= idata.posterior["n_covers"].values)
+    np.testing.assert_array_equal(C.occupied_covers(_covers_idata([3, 0, 1]))[1, 2], [3, 0, 1])
 
 
 def test_relaxation_paragraph_names_merged_and_split_scenes():
@@ -118,7 +137,7 @@ def test_relaxation_paragraph_names_merged_and_split_scenes():
     truth = {"scenes": [{"id": f"s{i}", "objects": [{"cover": c} for c in range(k)]} for i, k in enumerate([3, 2, 1])]}
     text = C.relaxation_paragraph(idatas, truth)
     assert "exact merges in 0 scenes" in text and "exact" in text.split("exact merges in 0 scenes")[1][:40]
-    assert "numpyro merges in 1 scenes (s0 (1.1 vs 3.0)" in text and "numpyro vs truth) and splits in 1 (s2" in text
+    assert "numpyro merges in 1 scenes (s0 (1.0 vs 3.0)" in text and "numpyro vs truth) and splits in 1 (s2" in text
     assert "needs both" in C.relaxation_paragraph({"exact": idatas["exact"]}, None)
 
 

@@ -156,10 +156,23 @@ def scene_markdown(variables: pd.DataFrame) -> str:
 
 # --- what the relaxation changed ------------------------------------------------------------------------------
 
+def occupied_covers(idata) -> np.ndarray:
+    """Per draw and scene the number of covers that own at least one object, from ``cover_of`` (covers are ranked
+    0, 1, ... within a scene, so it is the largest rank + 1), shape (chain, draw, scene). Unlike ``n_covers`` it
+    is defined alike for both samplers: the exact sampler's ``n_covers`` also counts empty covers, the twin's
+    conversion drops them."""
+    cover_of = idata.posterior["cover_of"].values
+    scene_of = idata.observed_data["scene_of"].values
+    out = np.zeros(cover_of.shape[:2] + (idata.posterior.sizes["scene"],))
+    for s in range(out.shape[-1]):
+        in_scene = cover_of[..., scene_of == s]
+        out[..., s] = in_scene.max(axis=-1, initial=-1) + 1
+    return out
+
+
 def _scene_means(idata) -> dict:
-    post = idata.posterior
-    means = post["n_covers"].values.reshape(-1, post.sizes["scene"]).mean(0)
-    return dict(zip([str(s) for s in post["scene"].values], means))
+    means = occupied_covers(idata).reshape(-1, idata.posterior.sizes["scene"]).mean(0)
+    return dict(zip([str(s) for s in idata.posterior["scene"].values], means))
 
 
 def _listing(pairs) -> str:
@@ -168,23 +181,24 @@ def _listing(pairs) -> str:
 
 def relaxation_paragraph(idatas: Mapping[str, az.InferenceData], truth: dict | None, exact: str = "exact",
                          twin: str = "numpyro") -> str:
-    """Markdown paragraph from the results: scenes whose posterior mean number of covers differs by more than
-    DIFFERENCE between the twin and the exact sampler (fewer in the twin: merged; more: split), and each
-    sampler's merges and splits against the true covers."""
+    """Markdown paragraph from the results: scenes whose posterior mean number of occupied covers
+    (``occupied_covers``) differs by more than DIFFERENCE between the twin and the exact sampler (fewer in the
+    twin: merged; more: split), and each sampler's merges and splits against the true covers."""
     if exact not in idatas or twin not in idatas:
         return f"(No relaxation paragraph: it needs both the {exact!r} and the {twin!r} runs.)"
     m_exact, m_twin = _scene_means(idatas[exact]), _scene_means(idatas[twin])
     merged = [(s, m_twin[s], m_exact[s]) for s in m_exact if m_twin[s] < m_exact[s] - DIFFERENCE]
     split = [(s, m_twin[s], m_exact[s]) for s in m_exact if m_twin[s] > m_exact[s] + DIFFERENCE]
-    mean = {k: float(idatas[k].posterior["total_covers"].values.mean()) for k in (exact, twin)}
-    types = {k: float(idatas[k].posterior["n_types"].values.mean()) for k in (exact, twin)}
+    mean = {k: float(sum(m.values())) for k, m in ((exact, m_exact), (twin, m_twin))}
+    types = {k: idatas[k].posterior["n_types"].values for k in (exact, twin)}
     text = [(f"**What the relaxation changed.** The twin replaces \"each active part emits exactly one object\" by "
-            f"a Poisson number of objects per part and truncates the type and part processes "
-            f"(stick-breaking, Eq. 2.88, instead of the restaurant). Over {len(m_exact)} scenes it finds "
-            f"{mean[twin]:.1f} covers in total against {mean[exact]:.1f} for the exact sampler and "
-            f"{types[twin]:.1f} types against {types[exact]:.1f}. Scenes where the twin merges covers (posterior "
-            f"mean covers lower by more than {DIFFERENCE}; twin vs exact): {_listing(merged)}. Scenes where it "
-            f"splits them (higher by more than {DIFFERENCE}): {_listing(split)}.")]
+             f"a Poisson number of objects per part and truncates the type and part processes (stick-breaking, "
+             f"Eq. 2.88, instead of the restaurant). Over {len(m_exact)} scenes it finds {mean[twin]:.1f} covers "
+             f"owning objects in total against {mean[exact]:.1f} for the exact sampler, and {types[twin].mean():.1f} "
+             f"types (at most {types[twin].max():.0f}) against {types[exact].mean():.1f} (at most "
+             f"{types[exact].max():.0f}). Scenes where the twin merges covers (posterior mean number of covers "
+             f"owning objects lower by more than {DIFFERENCE}; twin vs exact): {_listing(merged)}. Scenes where it "
+             f"splits them (higher by more than {DIFFERENCE}): {_listing(split)}.")]
     if truth is not None:
         true = dict(zip([sc["id"] for sc in truth["scenes"]], true_covers(truth)))
         for name, means in ((exact, m_exact), (twin, m_twin)):
