@@ -5,12 +5,13 @@ import arviz as az
 import numpy as np
 import pytest
 
+from spatialzoo import runner
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.models import scene as M
-from spatialzoo.zoo import RunSettings
+from spatialzoo.zoo import RunSettings, ZooModel
 from spatialzoo.zoo import scene as Z
 from spatialzoo.zoo import scene_compare as C
 
@@ -147,3 +148,18 @@ def test_side_by_side_figures(small, tmp_path):
     assert [p.name for p in paths] == ["scene_trace_side_by_side.png", "scene_rank_side_by_side.png",
                                        "scene_forest_covers.png"]
     assert all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_demo_puts_the_demo_first_model_first(tmp_path):
+    def model(name, first):
+        def fit(sampler, data, config, settings):
+            rng = np.random.default_rng(settings.seed)
+            return arviz_bridge.to_inference_data({"v": rng.normal(size=(2, 20))}, attrs={"sampling_seconds": 1.0})
+
+        return ZooModel(name=name, summary=f"model {name}", samplers=("exact",), load_data=lambda path: None,
+                        load_config=lambda raw: None, fit=fit, compare_vars=("v",), plot=lambda *args: [],
+                        demo_settings=RunSettings(2, 20, 0, 0, False), demo_first=first)
+
+    index = runner.demo(tmp_path, {"a": model("a", False), "b": model("b", True), "c": model("c", False)})
+    headings = [line for line in index.read_text().splitlines() if line.startswith("## ")]
+    assert headings == ["## b", "## a", "## c"]
