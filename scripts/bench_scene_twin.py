@@ -2,7 +2,8 @@
 one run with the same chains, draws, warm-up and seed.
 
 Prints a markdown table: per sampler the compile seconds (numpyro's first-call tracing and compilation; the exact
-sampler is plain Python and has none), the sampling seconds, bulk ESS (arviz) of log_joint and of the total number
+sampler is plain Python and has none), the sampling seconds, the wall seconds of the whole call (for the twin
+also the conversion of every draw to the exact model's structure and its log joint), bulk ESS (arviz) of log_joint and of the total number
 of covers, their ESS per second of sampling and per second of compile plus sampling, and the ratio exact / numpyro
 of each ESS per second. ``--out FILE.csv`` or ``FILE.json`` also writes the rows.
 
@@ -11,6 +12,7 @@ of each ESS per second. ``--out FILE.csv`` or ``FILE.json`` also writes the rows
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import arviz as az
@@ -27,10 +29,11 @@ from spatialzoo.zoo import RunSettings
 VARS = ("log_joint", "total_covers")
 
 
-def _row(name, draws, sampling_seconds, compile_seconds):
+def _row(name, draws, sampling_seconds, compile_seconds, wall_seconds):
     values = {"log_joint": np.asarray(draws["log_joint"], float),
               "total_covers": np.asarray(draws["n_covers"], float).sum(-1)}
-    row = {"sampler": name, "compile_seconds": compile_seconds, "sampling_seconds": sampling_seconds}
+    row = {"sampler": name, "compile_seconds": compile_seconds, "sampling_seconds": sampling_seconds,
+           "wall_seconds": wall_seconds}
     for var in VARS:
         ess = float(az.ess(values[var], method="bulk"))
         row[f"ess_{var}"] = ess
@@ -58,13 +61,17 @@ def main() -> None:
           f"{args.draws} draws, {args.warmup} warm-up, seed {args.seed}; twin {truncation}; jax {jax.__version__} "
           f"on {jax.devices()[0].platform}", flush=True)
 
+    start = time.perf_counter()
     exact = I.run_chains(I.make_problem(data, config), args.chains, args.draws, args.warmup, args.seed, False)
+    exact_wall = time.perf_counter() - start
+    start = time.perf_counter()
     twin = T.run_twin(data, config, args.chains, args.draws, args.warmup, args.seed, progress=False,
                       truncation=truncation)
-    rows = [_row("exact", exact.draws, exact.sampling_seconds, 0.0),
-            _row("numpyro", twin.draws, twin.sampling_seconds, twin.compile_seconds)]
+    twin_wall = time.perf_counter() - start
+    rows = [_row("exact", exact.draws, exact.sampling_seconds, 0.0, exact_wall),
+            _row("numpyro", twin.draws, twin.sampling_seconds, twin.compile_seconds, twin_wall)]
     table = pd.DataFrame(rows)
-    cols = ["sampler", "compile_seconds", "sampling_seconds"] + [f"{k}_{v}" for v in VARS for k in
+    cols = ["sampler", "compile_seconds", "sampling_seconds", "wall_seconds"] + [f"{k}_{v}" for v in VARS for k in
                                                                  ("mean", "ess", "ess_per_s", "ess_per_s_with_compile")]
     print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
     for row in rows:
