@@ -95,6 +95,7 @@ def compare(model: ZooModel, settings: RunSettings, out: Path, data_path: str | 
         start = time.perf_counter()
         idatas[sampler] = model.fit(sampler, data, config, settings)
         walls[sampler] = time.perf_counter() - start
+        idatas[sampler].posterior.attrs["wall_seconds"] = walls[sampler]
         arviz_bridge.save(idatas[sampler], out / f"{sampler}.nc")
     table = arviz_bridge.compare_table(idatas, list(model.compare_vars))
     table.to_csv(out / "summary.csv", index=False)

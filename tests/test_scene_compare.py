@@ -93,6 +93,7 @@ def test_sampler_table_and_markdown(small):
                 "ess_per_second_total_covers", "ari", "plates_recovered", "noise_fraction"):
         assert col in table.columns
     row = table.iloc[0]
+    assert row.wall_seconds == row.sampling_seconds + row.compile_seconds  # no wall time recorded by compare
     assert row.plates_recovered == 0.25 and np.isnan(table.iloc[1].plates_recovered)
     assert row.ari == pytest.approx(C.mean_ari(runs["exact"].posterior["cover_of"].values, data, truth))
     assert 0 < row.ari <= 1

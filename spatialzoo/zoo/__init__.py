@@ -42,7 +42,8 @@ class ZooModel:
     load_data(path or None) -> data: None gives the embedded default; raises ValueError on bad input.
     load_config(dict or None) -> config: raises ValueError on unknown keys and bad values.
     fit(sampler, data, config, settings) -> az.InferenceData with groups posterior, sample_stats and
-        observed_data; the posterior's attrs carry ``sampling_seconds`` (and ``compile_seconds`` if any).
+        observed_data; the posterior's attrs carry ``sampling_seconds`` (and ``compile_seconds`` if any);
+        ``compare`` adds ``wall_seconds``, the time of the whole call.
     compare_vars: posterior variables both samplers report, summarised by ``compare``.
     plot(idatas, data, config, out_dir) -> list of written figure paths (the model's own picture).
     demo_settings: the (small) settings ``spatialzoo demo`` uses.

@@ -107,16 +107,17 @@ def variable_table(idatas: Mapping[str, az.InferenceData], truth: dict | None = 
 
 def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, truth: dict | None,
                   completion: Mapping[str, float | None]) -> pd.DataFrame:
-    """One row per sampler: chains and draws, sampling, compile and wall seconds, bulk ESS per second of log_joint
-    and total_covers, ARI against the true covers and plates recovered on the incomplete set (NaN: not known),
-    and the posterior mean fraction of objects left as noise."""
+    """One row per sampler: chains and draws, sampling, compile and wall seconds (``compare`` records the wall
+    time of the whole fit, e.g. with the twin's conversion of its draws; else sampling + compile), bulk ESS per
+    second of sampling of log_joint and total_covers, ARI against the true covers and plates recovered on the
+    incomplete set (NaN: not known), and the posterior mean fraction of objects left as noise."""
     rows = []
     for sampler, idata in idatas.items():
         post = idata.posterior
         seconds, compile_seconds = _seconds(idata)
         row = {"sampler": sampler, "chains": post.sizes["chain"], "draws": post.sizes["draw"],
                "sampling_seconds": seconds, "compile_seconds": compile_seconds,
-               "wall_seconds": seconds + compile_seconds}
+               "wall_seconds": float(post.attrs.get("wall_seconds", seconds + compile_seconds))}
         for var in ("log_joint", "total_covers"):
             ess = float(az.ess(idata, var_names=[var], method="bulk")[var])
             row[f"ess_per_second_{var}"] = ess / seconds if seconds > 0 else np.nan
