@@ -300,10 +300,8 @@ def _completion_scores(idatas, data: SceneData, config) -> dict:
             _, problem, res = parse(idata, new, draws, draws, COMPLETION_SEED, progress=False)
             entries = completion(problem, res.final_states, len(data.scenes))
         elif name == "numpyro":
-            from spatialzoo.inference.scene_twin import complete_twin
-
-            _, entries = complete_twin(data, new, config, idata.posterior.sizes["chain"], draws, draws,
-                                       COMPLETION_SEED)
+            _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], draws, draws,
+                                         COMPLETION_SEED, progress=False)
         else:
             scores[name] = None
             continue
