@@ -1,11 +1,14 @@
 """The scene sampler comparison (spatialzoo.zoo.scene_compare): metrics against the truth, the tables built from
 real (tiny) exact runs, the merge/split paragraph, and the side-by-side figures."""
 
+import json
+
 import arviz as az
 import numpy as np
+import pandas as pd
 import pytest
 
-from spatialzoo import runner
+from spatialzoo import cli, runner
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
@@ -164,3 +167,45 @@ def test_demo_puts_the_demo_first_model_first(tmp_path):
     index = runner.demo(tmp_path, {"a": model("a", False), "b": model("b", True), "c": model("c", False)})
     headings = [line for line in index.read_text().splitlines() if line.startswith("## ")]
     assert headings == ["## b", "## a", "## c"]
+
+
+def _compare_files(out):
+    names = {p.name for p in out.iterdir()}
+    expected = {"summary.csv", "scene_table.csv", "scene_samplers.csv", "scene_table.md", "exact.nc", "numpyro.nc",
+                "scene_trace_side_by_side.png", "scene_rank_side_by_side.png", "scene_forest_covers.png",
+                "forest.png", "notes.md", "run.json"}
+    assert expected <= names, expected - names
+    samplers = pd.read_csv(out / "scene_samplers.csv")
+    assert list(samplers.sampler) == ["exact", "numpyro"]
+    assert samplers.set_index("sampler").loc["numpyro", "compile_seconds"] > 0
+    assert (samplers.wall_seconds >= samplers.sampling_seconds).all()
+    table = pd.read_csv(out / "scene_table.csv")
+    summary = pd.read_csv(out / "summary.csv")
+    assert {"log_joint", "n_types", "total_covers"} <= set(summary.variable)
+    return samplers, table
+
+
+def test_compare_scene_end_to_end(tmp_path):
+    raw = json.loads(default_path("scene_train.json").read_text())
+    raw["scenes"] = raw["scenes"][:2]
+    data = tmp_path / "two.json"
+    data.write_text(json.dumps(raw))
+    out = tmp_path / "cmp"
+    rc = cli.main(["compare", "scene", "--data", str(data), "--chains", "1", "--draws", "2", "--warmup", "2",
+                   "--no-progress", "--out", str(out)])
+    assert rc == 0
+    samplers, table = _compare_files(out)
+    assert samplers.ari.isna().all() and samplers.plates_recovered.isna().all()  # not the default training set
+    for sampler in ("exact", "numpyro"):
+        rows = table[table.sampler == sampler].variable.tolist()
+        assert rows == [f"n_covers[{sc['id']}]" for sc in raw["scenes"]] + list(C.GLOBAL_VARS)
+    assert "What the relaxation changed" in (out / "notes.md").read_text()
+
+
+@pytest.mark.slow
+def test_compare_scene_on_the_default_data_completes_both(tmp_path):
+    out = tmp_path / "cmp"
+    assert cli.main(["compare", "scene", "--chains", "1", "--draws", "2", "--warmup", "2", "--no-progress",
+                     "--out", str(out)]) == 0
+    samplers, _ = _compare_files(out)
+    assert samplers.ari.between(-1, 1).all() and samplers.plates_recovered.between(0, 1).all()
