@@ -109,7 +109,7 @@ def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, tr
                   completion: Mapping[str, float | None]) -> pd.DataFrame:
     """One row per sampler: chains and draws, sampling, compile and wall seconds (``compare`` records the wall
     time of the whole fit, e.g. with the twin's conversion of its draws; else sampling + compile), bulk ESS per
-    second of sampling of log_joint and total_covers, ARI against the true covers and plates recovered on the
+    second of sampling and per wall second of log_joint and total_covers, ARI against the true covers and plates recovered on the
     incomplete set (NaN: not known), and the posterior mean fraction of objects left as noise."""
     rows = []
     for sampler, idata in idatas.items():
@@ -121,6 +121,7 @@ def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, tr
         for var in ("log_joint", "total_covers"):
             ess = float(az.ess(idata, var_names=[var], method="bulk")[var])
             row[f"ess_per_second_{var}"] = ess / seconds if seconds > 0 else np.nan
+            row[f"ess_per_wall_second_{var}"] = ess / row["wall_seconds"] if row["wall_seconds"] > 0 else np.nan
         row["ari"] = mean_ari(post["cover_of"].values, data, truth) if truth is not None else np.nan
         value = completion.get(sampler)
         row["plates_recovered"] = np.nan if value is None else value
