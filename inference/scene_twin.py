@@ -9,7 +9,8 @@ exact "at most one object per part" model stays the hand-written sampler's (``in
 Kernel: numpyro ``HMCGibbs``
 ----------------------------
 * NUTS moves every continuous site jointly: ``type_stick``, ``part_prob``, ``part_precision``, ``part_mean``,
-  ``part_label_probs`` (5.12-5.16) and the cover poses ``cover_x``, ``cover_y`` and ``cover_theta_unwrapped``.
+  ``part_label_probs`` (5.12-5.16) and the cover poses (5.4) ``cover_x_unit``, ``cover_y_unit`` and
+  ``cover_theta_unwrapped`` (below).
 * ``gibbs_fn`` (``gibbs_update``) draws the discrete sites from their exact full conditionals, vectorized over
   scenes: first ``n_covers[s]`` from its M + 1 options (the truncated Poisson prior 5.2 times the set likelihood
   with the first n slots existing; the likelihoods of all n come from one cumulative log-sum-exp over the slots,
@@ -29,7 +30,9 @@ wrapped density is exactly uniform (the wrapped sum of a period-uniform convolve
 the target is unchanged, and unlike VonMises(0, 0) with numpyro's ``CircularReparam`` (flat on the real line) it
 is proper, so the angle of an unused slot does not drift. A mode near +-pi appears at both x ~ pi and x ~ -pi,
 each with its share of the envelope; either copy is the same theta. The model's cover-slot priors are unmasked
-for the same reason (``models.scene_twin``: unused slots carry their prior as pseudo-prior).
+for the same reason (``models.scene_twin``: unused slots carry their prior as pseudo-prior). The centres are
+sampled as ``cover_x_unit``, ``cover_y_unit`` ~ Uniform(0, 1) scaled to the table (``UnitInterval``; numpyro's
+Gibbs refuses interval supports with array-valued bounds), which changes the joint by a constant only.
 
 Start: per chain, the first ceil(N_s / 3) slots of each scene exist, centred on randomly chosen objects of the
 scene with random angles and types; part means N(0, 0.1^2), part spread 5 cm, part rates 0.3, uniform labels.
@@ -77,11 +80,11 @@ ENVELOPE_SD = 1.0
 
 
 class Truncation(NamedTuple):
-    """K types, P parts per type, M cover slots per scene (the training scenes have at most 6 covers and use
-    2-3 types of at most 5 parts); E noise slots belong to the generative twin only -- the relaxation's noise
-    is an untruncated Poisson process."""
+    """K types, P parts per type, M cover slots per scene: the training scenes have at most 6 covers, and the
+    exact sampler's posterior on them uses 5-9 types and about 24 parts in all (so K = 5 would bind); E noise
+    slots belong to the generative twin only -- the relaxation's noise is an untruncated Poisson process."""
 
-    K: int = 5
+    K: int = 10
     P: int = 6
     M: int = 8
     E: int = 6
@@ -96,10 +99,10 @@ class TwinResult(NamedTuple):
     final_states: list  # inference.scene.State of each chain's last draw
     sampling_seconds: float  # warm-up and kept draws, without compilation
     interrupted: bool
-    compile_seconds: float  # ahead-of-time compilation of the sampling block
+    compile_seconds: float  # building the chains' initial states and ahead-of-time compilation of the sampler
     samples: dict  # numpyro sites (constrained), (chain, draw, ...)
     stats: dict  # NUTS statistics per draw: accept_prob, diverging, num_steps, tree_depth, step_size
-    warmup_seconds: float  # the warm-up part of sampling_seconds
+    warmup_seconds: float  # the part of sampling_seconds up to the end of the block in which warm-up ends
     final_structures: list  # per chain the last draw's structure in the twin's labels (type k, part p)
 
 
@@ -266,7 +269,7 @@ def gibbs_update(rng_key, gibbs_sites, hmc_sites, arr: _Arrays, alpha_eps: float
     exists = jnp.arange(n_slots)[None, :] < n[:, None]
     t = jax.vmap(_sweep_types, (0, 0, None, 0, 0, 0, 0, None))(jax.random.split(kt, S), A, mass, arr.log_noise,
                                                              arr.mask, exists, t, log_w)
-    return {"n_covers": n.astype(gibbs_sites["n_covers"].dtype), "cover_type": t.astype(t.dtype)}
+    return {"n_covers": n.astype(gibbs_sites["n_covers"].dtype), "cover_type": t.astype(gibbs_sites["cover_type"].dtype)}
 
 
 # --- conversion to the exact model ------------------------------------------------------------------------
@@ -285,7 +288,7 @@ def _source_terms(arr: _Arrays, sites: dict, K: int):
 
 def _scene_correspondence(key, terms, mask):
     """Objects in random order each take a free source with probability proportional to its term: (N,) with
-    -1 = noise, else slot m * P + part p."""
+    -1 = noise (and padding), else slot m * P + part p."""
     k_order, k_pick = jax.random.split(key)
     N, n_src = terms.shape
     order = jax.random.permutation(k_order, N)
@@ -293,10 +296,10 @@ def _scene_correspondence(key, terms, mask):
     def body(taken, inp):
         i, k = inp
         c = jax.random.categorical(k, jnp.where(taken, -jnp.inf, terms[i]))
-        return taken.at[c].set((c > 0) & mask[i]), c
+        return taken.at[c].set(taken[c] | ((c > 0) & mask[i])), jnp.where(mask[i], c - 1, -1)
 
     _, choice = jax.lax.scan(body, jnp.zeros(n_src, bool), (order, jax.random.split(k_pick, N)))
-    return jnp.zeros(N, jnp.int64).at[order].set(choice - 1)
+    return jnp.zeros(N, jnp.int64).at[order].set(choice)
 
 
 @partial(jax.jit, static_argnums=3)
@@ -342,7 +345,8 @@ def _check(data: SceneData, chains, draws, warmup, seed, trunc):
         raise ValueError("data: no scenes")
 
 
-def _init_values(rng: np.random.Generator, data: SceneData, trunc: Truncation) -> dict:
+def _init_values(rng: np.random.Generator, data: SceneData, trunc: Truncation) -> tuple[dict, dict]:
+    """A chain's start (module docstring): constrained continuous sites and the Gibbs sites."""
     K, P, Mx, L = trunc.K, trunc.P, trunc.M, len(data.labels)
     S = len(data.scenes)
     width, depth = np.array([sc.width for sc in data.scenes]), np.array([sc.depth for sc in data.scenes])
@@ -393,12 +397,16 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
     model, kernel = _kernel(data, config, truncation, max_tree_depth, target_accept)
     rng = np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
-    states = []
-    for c in range(chains):
-        cont, gibbs = _init_values(rng, data, truncation)
+    inits = [_init_values(rng, data, truncation) for _ in range(chains)]
+    cont, gibbs = (jax.tree.map(lambda *x: jnp.stack(x), *(v[i] for v in inits)) for i in (0, 1))
+
+    def init(k, cont, gibbs):
         unc = unconstrain_fn(handlers.condition(model, gibbs), (), {}, cont)
-        states.append(kernel.init(jax.random.fold_in(key, c), warmup, {**unc, **gibbs}, (), {}))
-    state = jax.tree.map(lambda *x: jnp.stack(x), *states)
+        return kernel.init(k, warmup, {**unc, **gibbs}, (), {})
+
+    t0 = time.perf_counter()
+    state = jax.jit(jax.vmap(init))(jax.random.split(key, chains), cont, gibbs)
+    init_seconds = time.perf_counter() - t0
     block = min(block, warmup + draws)
 
     def one(st, _):
@@ -407,7 +415,7 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
 
     t0 = time.perf_counter()
     run_block = jax.jit(jax.vmap(lambda st: jax.lax.scan(one, st, None, length=block))).lower(state).compile()
-    compile_seconds = time.perf_counter() - t0
+    compile_seconds = init_seconds + time.perf_counter() - t0
     kept, done, interrupted, warm_seconds = [], 0, False, 0.0
     total = warmup + draws
     bar = tqdm(total=total, desc=f"scene twin HMCGibbs ({chains} chains)", unit="it", disable=not progress)
@@ -421,8 +429,8 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
                 kept.append(jax.tree.map(lambda a, f=first: a[:, f:], rec))
             if done < warmup <= done + block:
                 warm_seconds = time.perf_counter() - start
+            bar.update(min(block, total - done))
             done += block
-            bar.update(min(block, total - done + block))
             bar.set_postfix(accept=f"{float(rec[1]['accept_prob'].mean()):.2f}")
     except KeyboardInterrupt:
         interrupted = True
