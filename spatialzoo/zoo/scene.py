@@ -287,20 +287,21 @@ _LAST: list = []  # the latest comparison with its inputs: ``plot`` and ``descri
 def _completion_scores(idatas, data: SceneData, config) -> dict:
     """Plates recovered (``scene_compare.plates_recovered``) on the default incomplete set per sampler, when the
     run's data are the default training set (else None): the exact sampler parses the incomplete scenes with each
-    chain's learned types held fixed, the twin runs ``complete_twin``; both with the run's chains and, as draws
-    and warm-up, the run's number of draws."""
+    chain's learned types held fixed, the twin runs ``complete_twin``; both with the run's chains, for twice the
+    run's number of draws. Completion reads only each chain's final state, so one draw is kept (the twin converts
+    every kept draw to an exact structure, which costs time)."""
     if C.default_truth(data) is None:
         return {name: None for name in idatas}
     new = sd.load(default_path("scene_incomplete.json"))
     truth = sd.load_truth(default_path("scene_incomplete.json"))
     scores = {}
     for name, idata in idatas.items():
-        draws = idata.posterior.sizes["draw"]
+        warmup = 2 * idata.posterior.sizes["draw"] - 1
         if name == "exact":
-            _, problem, res = parse(idata, new, draws, draws, COMPLETION_SEED, progress=False)
+            _, problem, res = parse(idata, new, 1, warmup, COMPLETION_SEED, progress=False)
             entries = completion(problem, res.final_states, len(data.scenes))
         elif name == "numpyro":
-            _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], draws, draws,
+            _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], 1, warmup,
                                          COMPLETION_SEED, progress=False)
         else:
             scores[name] = None
@@ -417,7 +418,7 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
     plot=plot,
-    demo_settings=RunSettings(chains=4, draws=20, warmup=20, seed=0, progress=False),
+    demo_settings=RunSettings(chains=4, draws=12, warmup=20, seed=0, progress=False),
     demo_first=True,
     describe=describe,
     add_commands=add_commands,
