@@ -95,6 +95,7 @@ def compare(model: ZooModel, settings: RunSettings, out: Path, data_path: str | 
         start = time.perf_counter()
         idatas[sampler] = model.fit(sampler, data, config, settings)
         walls[sampler] = time.perf_counter() - start
+        idatas[sampler].posterior.attrs["wall_seconds"] = walls[sampler]
         arviz_bridge.save(idatas[sampler], out / f"{sampler}.nc")
     table = arviz_bridge.compare_table(idatas, list(model.compare_vars))
     table.to_csv(out / "summary.csv", index=False)
@@ -117,13 +118,14 @@ def markdown_table(table: pd.DataFrame) -> str:
 
 
 def demo(out: Path, models: Mapping[str, ZooModel]) -> Path:
-    """``compare`` every model on its embedded data with its demo settings; write ``out/index.md``."""
+    """``compare`` every model on its embedded data with its demo settings, those marked ``demo_first`` first;
+    write ``out/index.md``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sections = ["# spatialzoo demo report", "",
                 ("Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
                 "embedded default data, compared with arviz."), ""]
-    for name, model in models.items():
+    for name, model in sorted(models.items(), key=lambda item: not item[1].demo_first):
         print(f"== {name}: {model.summary}", flush=True)
         table = compare(model, model.demo_settings, out / name)
         print(table.to_string(index=False), flush=True)

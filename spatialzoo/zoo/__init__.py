@@ -42,10 +42,12 @@ class ZooModel:
     load_data(path or None) -> data: None gives the embedded default; raises ValueError on bad input.
     load_config(dict or None) -> config: raises ValueError on unknown keys and bad values.
     fit(sampler, data, config, settings) -> az.InferenceData with groups posterior, sample_stats and
-        observed_data; the posterior's attrs carry ``sampling_seconds`` (and ``compile_seconds`` if any).
+        observed_data; the posterior's attrs carry ``sampling_seconds`` (and ``compile_seconds`` if any);
+        ``compare`` adds ``wall_seconds``, the time of the whole call.
     compare_vars: posterior variables both samplers report, summarised by ``compare``.
     plot(idatas, data, config, out_dir) -> list of written figure paths (the model's own picture).
     demo_settings: the (small) settings ``spatialzoo demo`` uses.
+    demo_first: whether ``spatialzoo demo`` puts this model first (its centrepiece).
     check(data, config): optional; validates data and config together (e.g. dimensions), raising ValueError,
         before any output is written or sampling starts.
     describe(idatas, data, config) -> markdown: optional extra report text (model-specific metrics).
@@ -61,6 +63,7 @@ class ZooModel:
     compare_vars: tuple[str, ...]
     plot: Callable[[Mapping[str, az.InferenceData], Any, Any, Path], list[Path]]
     demo_settings: RunSettings = field(default_factory=RunSettings)
+    demo_first: bool = False
     check: Callable[[Any, Any], None] | None = None
     describe: Callable[[Mapping[str, az.InferenceData], Any, Any], str] | None = None
     add_commands: Callable[[Any], None] | None = None
