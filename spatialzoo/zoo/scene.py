@@ -243,7 +243,7 @@ def _best_state(idata):
 def plot(idatas, data, config, out_dir: Path) -> list[Path]:
     """The exact run's figures (Figs. 5.5, 5.7, 5.9 style); given the run's data, also the comparison of all
     samplers (``scene_compare``): side-by-side arviz trace and rank plots, a forest of the covers per scene, and
-    the comparison tables as CSV and markdown."""
+    the comparison tables as CSV and markdown. Returns the figure paths only (the ZooModel contract)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     idata = idatas["exact"]
@@ -254,7 +254,7 @@ def plot(idatas, data, config, out_dir: Path) -> list[Path]:
              plot_traces(idata, out_dir / "scene_traces.png")]
     if data is not None:
         paths += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
-        paths += C.write(comparison(idatas, data, config), out_dir)
+        C.write(comparison(idatas, data, config), out_dir)  # tables, not figures: not in the returned list
     return paths
 
 
