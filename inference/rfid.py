@@ -124,6 +124,8 @@ class MappingSettings:
     outlier: float = 0.0
 
     def __post_init__(self):
+        if not (isinstance(self.max_range, (int, float)) and self.max_range > 0):
+            raise ValueError(f"max_range must be a positive number of metres, got {self.max_range!r}")
         if not (isinstance(self.outlier, (int, float)) and 0.0 <= self.outlier < 1.0):
             raise ValueError(f"outlier must be a number in [0, 1), got {self.outlier!r}")
 

@@ -42,6 +42,27 @@ def test_bootstrap_improves_on_the_cone_model(office):
         inf.bootstrap(office, iterations=-1)
 
 
+def test_bootstrap_runner_maps_from_the_reading_range_robustly(office):
+    """The runner's mapping (``READ_RANGE`` box, robust likelihood) keeps every office tag within 1 m after 3
+    bootstrapping iterations of the combined model; ``MappingSettings``' 4 m box misses tag O07 (first read
+    6.3 m away), which stays metres off; and with the plain likelihood the cone model (iteration 0) maps the
+    tags worse (measured 0.87 m mean error against 0.54 m robust, 200 particles)."""
+    from spatialzoo.zoo import rfid as zoo
+
+    settings = inf.MappingSettings(n_particles=200, max_range=zoo.READ_RANGE, outlier=zoo.MAP_OUTLIER)
+    _, tm, records = inf.bootstrap(office, "combined", iterations=3, settings=settings)
+    _, small_box, _ = inf.bootstrap(office, "combined", iterations=3, settings=inf.MappingSettings(n_particles=200))
+    _, _, plain = inf.bootstrap(office, "combined", iterations=0,
+                                settings=inf.MappingSettings(n_particles=200, max_range=zoo.READ_RANGE))
+    assert inf.tag_errors(tm, office).max() < 1.0
+    assert inf.tag_errors(small_box, office)[tm.tag_ids.index("O07")] > 2.0
+    assert plain[0].mean_error_m > records[0].mean_error_m + 0.2
+    with pytest.raises(ValueError, match="max_range"):
+        zoo.run_bootstrap(office, iterations=1, max_range=-1.0)
+    with pytest.raises(ValueError, match="outlier"):
+        zoo.run_bootstrap(office, iterations=1, map_outlier=1.5)
+
+
 def test_negative_information_changes_the_posterior(office):
     sensor = inf.semi_autonomous_model([office])
     sub = data.validate_log(data.RFIDLog(office.readings[office.readings.t < 40], office.poses[office.poses.t < 40],

@@ -298,13 +298,27 @@ def plot_trajectory(result, log: data.RFIDLog, path: Path) -> Path:
 LOCALIZATION_MODELS = ("combined", "detection", "rssi", "gp_point", "gp_pose")
 
 
+MAP_OUTLIER = 0.3  # outlier weight of the robust likelihood when mapping tags (supermarket: issue 5; office)
+READ_RANGE = 7.0  # m, the simulated antennas' maximum reading range (``data.rfid.simulate_readings``)
+
+
 def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False,
-                  table=None):
+                  table=None, map_outlier=MAP_OUTLIER, max_range=READ_RANGE):
     """Bootstrapping on ``log`` for each kind (skipped when ``table`` holds earlier results), plus the
-    semi-autonomous reference errors; returns (table, reference)."""
+    semi-autonomous reference errors; returns (table, reference).
+
+    The tags are mapped, in the bootstrap and in the reference alike, (a) from an initial box of half-width
+    ``max_range`` (Sec. 3.3: "bounded by the maximum reading range of the antenna"; ``MappingSettings``'
+    default of 4 m is shorter than the office log's reads, up to 6.35 m, so the box of 3 of its 28 tags, first
+    read 4.3-6.3 m away, misses the true location) and (b) robustly, ``MappingSettings.outlier`` =
+    ``map_outlier`` (0 = the thesis' Eq. 3.3; an addition): a tag first read far away otherwise pulls its cloud
+    into the lobe of a learned model. Which tag then ends metres off changes from seed to seed and iteration to
+    iteration, and that one tag decided the combined curve. Office log, 300 particles, combined, mean tag error
+    at iteration 25 for seeds 0/100/200: 0.642/0.378/0.365 m with (4 m, 0), 0.256/0.306/0.281 m with (4 m, 0.3),
+    0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off)."""
     import pandas as pd
 
-    settings = inference.MappingSettings(n_particles=n_particles)
+    settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier)
     reference_model = inference.semi_autonomous_model([log])
     rows, reference = [], {}
     for kind in kinds:
@@ -332,9 +346,6 @@ def negative_information_table(log, n_particles=300, seed=0):
             rows.append({"kind": kind, "negative": negative, "mean_error_m": float(err.mean()),
                          "median_error_m": float(np.median(err)), "seconds": time.perf_counter() - start})
     return pd.DataFrame(rows)
-
-
-MAP_OUTLIER = 0.3  # outlier weight of the robust likelihood when mapping the supermarket's tags (issue 5)
 
 
 class SupermarketSetup:
@@ -392,7 +403,8 @@ def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats
 def _cmd_bootstrap(args, models_) -> int:
     log = data.load_log(args.data)
     kinds = models.KINDS if args.kind == "all" else (args.kind,)
-    table, reference = run_bootstrap(log, args.iterations, args.particles, args.seed, kinds, progress=True)
+    table, reference = run_bootstrap(log, args.iterations, args.particles, args.seed, kinds, progress=True,
+                                     map_outlier=args.map_outlier, max_range=args.max_range)
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "bootstrap.csv", index=False)
     plot_bootstrap(table, reference, args.out / "bootstrap.png")
@@ -508,6 +520,10 @@ def add_commands(subparsers) -> None:
     boot.add_argument("--iterations", type=int, default=25)
     boot.add_argument("--particles", type=int, default=300)
     boot.add_argument("--seed", type=int, default=0)
+    boot.add_argument("--map-outlier", type=float, default=MAP_OUTLIER,
+                      help="outlier weight of the robust likelihood when mapping the tags; 0 = the thesis' Eq. 3.3")
+    boot.add_argument("--max-range", type=float, default=READ_RANGE,
+                      help="half-width (m) of each tag filter's initial box around its first detection pose")
     boot.add_argument("--out", type=Path, required=True)
     boot.set_defaults(func=_cmd_bootstrap)
     loc = sub.add_parser("localize", help="MCL on the supermarket test logs (or --data) with mapped tags")
