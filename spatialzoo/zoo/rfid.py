@@ -315,7 +315,10 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
     into the lobe of a learned model. Which tag then ends metres off changes from seed to seed and iteration to
     iteration, and that one tag decided the combined curve. Office log, 300 particles, combined, mean tag error
     at iteration 25 for seeds 0/100/200: 0.642/0.378/0.365 m with (4 m, 0), 0.256/0.306/0.281 m with (4 m, 0.3),
-    0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off)."""
+    0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off). With (7 m, 0.3), seed 0, detection ends at 0.291 m
+    and RSSI at 0.110 m (semi-autonomous: 0.081/0.202/0.081 m): unlike Fig. 3.6 the combined bootstrap still
+    ends behind RSSI-only, because it converges to a worse model (mapped by its RSSI part alone: 0.155 m; the
+    RSSI bootstrap's model mapped as combined: 0.116 m; 3 seeds each)."""
     import pandas as pd
 
     settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier)
