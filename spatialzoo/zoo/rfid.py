@@ -317,8 +317,9 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
     at iteration 25 for seeds 0/100/200: 0.642/0.378/0.365 m with (4 m, 0), 0.256/0.306/0.281 m with (4 m, 0.3),
     0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off). With (7 m, 0.3), seed 0, detection ends at 0.291 m
     and RSSI at 0.110 m (semi-autonomous: 0.081/0.202/0.081 m): unlike Fig. 3.6 the combined bootstrap still
-    ends behind RSSI-only, because it converges to a worse model (mapped by its RSSI part alone: 0.155 m; the
-    RSSI bootstrap's model mapped as combined: 0.116 m; 3 seeds each)."""
+    ends behind RSSI-only: it converges more slowly from the cone model (0.53 m at iteration 0 against 0.32 m,
+    still 0.14 m after 50 iterations) to a worse model (mapped by its RSSI part alone: 0.155 m; the RSSI
+    bootstrap's model mapped as combined: 0.116 m; 3 seeds each)."""
     import pandas as pd
 
     settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier)
