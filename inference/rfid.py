@@ -288,6 +288,21 @@ class GridObservation:
         ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
         return ll[0] if len(ll) == 1 else ll.sum(0)
 
+    def from_cart(self, cart: np.ndarray, cos_sin: tuple, offsets: np.ndarray, tags: np.ndarray,
+                  log_rssi: np.ndarray) -> np.ndarray:
+        """``self(_antenna_poses(cart, offsets), tags, log_rssi)`` up to rounding, from the carts' poses (N, >= 3)
+        and the cosine and sine of their headings: Delta of Eq. (3.2) at antenna pose (p + R(th) o, th + dth) is
+        R(-dth) [R(-th) (l - p) - o], so no trigonometry per particle and antenna is needed."""
+        c, s = cos_sin
+        xy = self.tag_xy[tags]
+        dx, dy = xy[:, 0, None] - cart[:, 0], xy[:, 1, None] - cart[:, 1]  # (K, N)
+        u = c * dx + s * dy - offsets[:, 0, None]
+        v = c * dy - s * dx - offsets[:, 1, None]
+        cd, sd = np.cos(offsets[:, 2, None]), np.sin(offsets[:, 2, None])
+        rel = np.stack([cd * u + sd * v, cd * v - sd * u], axis=-1)
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        return ll[0] if len(ll) == 1 else ll.sum(0)
+
 
 class Localization(pf.StateSpaceModel):
     """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
@@ -336,6 +351,7 @@ class Localization(pf.StateSpaceModel):
         occ = np.pad(world.occupancy, 1, constant_values=True)
         self._occ_log = np.where(occ, float(log_occupied), 0.0).ravel()
         self._occ_shape = occ.shape
+        self._trig = None  # (theta, cos theta, sin theta) of the last headings seen (``_cos_sin``)
 
     def initial(self, rng, n):
         x = np.empty((1, n, 7))
@@ -356,7 +372,7 @@ class Localization(pf.StateSpaceModel):
         o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
         o[:, 6] = new
         dt, th = self.motion.dt, s[:, 2]
-        c, sn = np.cos(th), np.sin(th)
+        c, sn = self._cos_sin(th)
         vx, vy = o[:, 3], o[:, 4]
         o[:, 0] = s[:, 0] + dt * (c * vx - sn * vy)
         o[:, 1] = s[:, 1] + dt * (sn * vx + c * vy)
@@ -375,13 +391,24 @@ class Localization(pf.StateSpaceModel):
         row = np.minimum(np.maximum(((y - w.origin[1]) / w.resolution + 1).astype(np.intp), 0), rows - 1)
         return np.take(self._occ_log, row * cols + col)
 
+    def _cos_sin(self, th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(cos th, sin th), reused while the headings stay those of the last call (the next step's motion update
+        when no resampling came between, the summary of ``localize``)."""
+        last = self._trig
+        if last is None or not np.array_equal(last[0], th):
+            last = self._trig = (th.copy(), np.cos(th), np.sin(th))
+        return last[1], last[2]
+
     def log_observation(self, t, x):
         s = x[0]
         out = self._log_occupancy(s[:, 0], s[:, 1])
         cycle = self._cycles[t]
         if cycle is not None:
             offsets, tags, log_rssi = cycle
-            out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
+            if hasattr(self.obs, "from_cart"):  # GridObservation: no antenna poses needed
+                out = out + self.obs.from_cart(s, self._cos_sin(s[:, 2]), offsets, tags, log_rssi)
+            else:
+                out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
         return out[None]
 
 
@@ -435,10 +462,11 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
                          pose_noise=pose_noise)
 
     def summarize(t, x, lw):
-        w, th = np.exp(lw[0]), x[0, :, 2]
+        w = np.exp(lw[0])
+        c, s = model._cos_sin(x[0, :, 2])
         xy = w @ x[0, :, :2]
         best = x[0, int(np.argmax(lw[0])), :3]
-        return (xy[0], xy[1], np.arctan2(w @ np.sin(th), w @ np.cos(th)), best[0], best[1], best[2])
+        return (xy[0], xy[1], np.arctan2(w @ s, w @ c), best[0], best[1], best[2])
 
     t0 = time.perf_counter()
     out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
