@@ -167,9 +167,16 @@ class SensorModel:
         e.g. a tag read through a shelf or a tag whose mapped location is off by metres."""
         if not 0.0 <= outlier < 1.0:
             raise ValueError(f"outlier must lie in [0, 1), got {outlier!r}")
-        ll = self.log_likelihood(rel, log_rssi, True)
         if outlier == 0.0:
-            return ll
+            return self.log_likelihood(rel, log_rssi, True)
+        if self.kind == "combined":  # the MCL default: the mixture in one log, (1 - eps) p N(z) + eps p_out
+            p, mu, log_sd = self._interpolate(np.asarray(rel, float))
+            inv_sd = np.exp(-log_sd)
+            z = (log_rssi - mu) * inv_sd
+            dens = p * inv_sd * np.exp(-0.5 * z * z)
+            return np.log((1.0 - outlier) * np.exp(-0.5 * _LOG_2PI) * dens
+                          + outlier * np.exp(self.outlier_log_likelihood(log_rssi)))
+        ll = self.log_likelihood(rel, log_rssi, True)
         return np.logaddexp(np.log1p(-outlier) + ll, np.log(outlier) + self.outlier_log_likelihood(log_rssi))
 
     def log_likelihood(self, rel, log_rssi, detected, negative: bool = True):
