@@ -378,7 +378,9 @@ class Localization(pf.StateSpaceModel):
         o[:, 1] = s[:, 1] + dt * (sn * vx + c * vy)
         o[:, 2] = th + dt * o[:, 5]
         if np.any(self.pose_noise > 0):
-            o[:, :3] += self.pose_noise * rng.standard_normal((len(m), 3))
+            z = rng.standard_normal((len(m), 3))
+            for j, sd in enumerate(self.pose_noise):  # column by column: numpy is slow on (N, 3) broadcasts
+                o[:, j] += sd * z[:, j]
         o[:, 2] = _wrap_small(o[:, 2])
         return out
 
