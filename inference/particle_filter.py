@@ -162,7 +162,10 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
 def _resample_rows(rng, model, x, log_w, need, gamma):
     rows = np.flatnonzero(need)
     idx = systematic_resample(rng, log_w[rows])
-    x_new = x[rows[:, None], idx]  # (R, N, d): the ancestors' particles
+    if len(rows) == 1:  # the ancestors' particles (1, N, d); a flat take is much faster than fancy indexing
+        x_new = np.take(x[rows[0]], idx[0], axis=0)[None]
+    else:
+        x_new = x[rows[:, None], idx]  # (R, N, d)
     if model.static:
         mean, cov = weighted_mean_cov(x[rows], log_w[rows])
         x_new = liu_west_move(rng, x_new, mean, cov, gamma)

@@ -362,13 +362,12 @@ class Localization(pf.StateSpaceModel):
         return x
 
     def transition(self, rng, t, x):
-        s, out = x[0], np.empty_like(x)
+        s, out = x[0], x.copy()  # one copy keeps the old velocities (numpy is slow on (N, 3) column blocks)
         o = out[0]
         m = s[:, 6].astype(np.intp)
         new = np.minimum((np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0), 6)
         changed = np.flatnonzero(new != m)
         k = new[changed]
-        o[:, 3:6] = s[:, 3:6]
         o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
         o[:, 6] = new
         dt, th = self.motion.dt, s[:, 2]
