@@ -310,7 +310,8 @@ class Localization(pf.StateSpaceModel):
     Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
     else the old ones; the pose moves by the velocities for one cycle, then is roughened by N(0, diag(
     ``pose_noise``)^2). Observation: ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the
-    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``); particles in
+    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``), or, where the
+    observation has one, ``from_cart`` (the same from the carts' poses, ``GridObservation``); particles in
     occupied cells (or outside the map) get ``log_occupied`` (weight close to zero). Initial law: Gaussian
     around ``start`` (pose tracking).
 

@@ -187,3 +187,28 @@ def test_mcl_with_mapped_tags_tracks_only_with_the_robust_likelihood_and_roughen
         errors[name] = inf.localization_errors(res, log)
     assert errors["default"]["position_error_m_mean"] < 0.5 and errors["default"]["position_error_m_best"] < 0.7
     assert errors["thesis"]["position_error_m_mean"] > 1.0
+
+
+def test_grid_observation_from_the_carts_equals_the_antenna_pose_path():
+    """``GridObservation.from_cart`` (what ``Localization`` calls) is the log-likelihood at the antenna poses of
+    ``_antenna_poses``; the headings' cached cos/sin follow headings changed in place."""
+    rng = np.random.default_rng(1)
+    g = models.DEFAULT_GRID
+    sensor = models.SensorModel(g, rng.uniform(0.01, 0.9, g.shape), rng.normal(3.0, 0.5, g.shape),
+                                rng.uniform(0.1, 0.5, g.shape))
+    cart = np.column_stack([rng.uniform(0, 10, (500, 2)), rng.uniform(-np.pi, np.pi, 500)])
+    tag_xy = cart[:20, :2] + rng.uniform(-3, 3, (20, 2))
+    offsets, tags, log_rssi = data.CART_ANTENNAS[[1, 0, 1, 0]], rng.integers(0, 20, 4), rng.normal(3.0, 1.0, 4)
+    for outlier in (0.0, 0.1):
+        obs = inf.GridObservation(sensor, tag_xy, outlier)
+        for k in (1, 4):
+            want = obs(inf._antenna_poses(cart, offsets[:k]), tags[:k], log_rssi[:k])
+            got = obs.from_cart(cart, (np.cos(cart[:, 2]), np.sin(cart[:, 2])), offsets[:k], tags[:k], log_rssi[:k])
+            assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    mm = models.MotionModel(np.eye(7), np.zeros((7, 3)), np.ones((7, 3)))
+    det = inf.Detections(*(np.zeros(0, int),) * 3, np.zeros(0))
+    loc = inf.Localization(None, mm, data.CART_ANTENNAS, data.supermarket_world(), det, 5, cart[0])
+    th = cart[:, 2].copy()
+    loc._cos_sin(th)
+    th += 0.5
+    assert np.array_equal(loc._cos_sin(th)[1], np.sin(th))
