@@ -347,7 +347,8 @@ class Localization(pf.StateSpaceModel):
         # per cycle: (antenna offsets (K, 3), tag indices (K,), log-RSSI (K,)) of its detections, or None
         self._cycles = [(self.antennas[det.antenna[r]], det.tag[r], det.log_rssi[r]) if len(r) else None
                         for r in rows]
-        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T)  # [m', m]
+        # [m', m] for m' < 6: the new state is the number of these below a uniform (at most 6, as cum rises)
+        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T[:-1])
         # log-weight of the occupancy per map cell, padded with one occupied cell all round (outside = occupied)
         occ = np.pad(world.occupancy, 1, constant_values=True)
         self._occ_log = np.where(occ, float(log_occupied), 0.0).ravel()
@@ -366,7 +367,7 @@ class Localization(pf.StateSpaceModel):
         s, out = x[0], x.copy()  # one copy keeps the old velocities (numpy is slow on (N, 3) column blocks)
         o = out[0]
         m = s[:, 6].astype(np.intp)
-        new = np.minimum((np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0), 6)
+        new = (np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0)
         changed = np.flatnonzero(new != m)
         k = new[changed]
         o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
