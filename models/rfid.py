@@ -169,15 +169,15 @@ class SensorModel:
             raise ValueError(f"outlier must lie in [0, 1), got {outlier!r}")
         if outlier == 0.0:
             return self.log_likelihood(rel, log_rssi, True)
-        if self.kind == "combined":  # the MCL default: the mixture in one log, (1 - eps) p N(z) + eps p_out
+        out = self.outlier_log_likelihood(log_rssi)
+        if self.kind == "combined" and np.min(out) > -600.0:  # the mixture in one log (no underflow of p_out)
             p, mu, log_sd = self._interpolate(np.asarray(rel, float))
             inv_sd = np.exp(-log_sd)
             z = (log_rssi - mu) * inv_sd
             dens = p * inv_sd * np.exp(-0.5 * z * z)
-            return np.log((1.0 - outlier) * np.exp(-0.5 * _LOG_2PI) * dens
-                          + outlier * np.exp(self.outlier_log_likelihood(log_rssi)))
+            return np.log((1.0 - outlier) * np.exp(-0.5 * _LOG_2PI) * dens + outlier * np.exp(out))
         ll = self.log_likelihood(rel, log_rssi, True)
-        return np.logaddexp(np.log1p(-outlier) + ll, np.log(outlier) + self.outlier_log_likelihood(log_rssi))
+        return np.logaddexp(np.log1p(-outlier) + ll, np.log(outlier) + out)
 
     def log_likelihood(self, rel, log_rssi, detected, negative: bool = True):
         """log p(z | Delta) per observation: detections (``detected`` True) by Eq. (3.3) or its components;
