@@ -156,6 +156,10 @@ def test_robust_likelihood_is_the_outlier_mixture(kind):
     robust = sensor.robust_log_likelihood(rel, s, 0.2)
     assert np.allclose(robust, np.log(0.8 * np.exp(plain) + 0.2 * np.exp(out)))
     assert np.all(robust >= np.log(0.2) + out - 1e-12)  # the floor
+    far = m0 + 60.0 * sd0  # p_out underflows in the linear domain: still finite, the floor
+    assert np.allclose(sensor.robust_log_likelihood(rel[:3], far, 0.2),
+                       np.logaddexp(np.log(0.8) + sensor.log_likelihood(rel[:3], far, True),
+                                    np.log(0.2) + sensor.outlier_log_likelihood(far)))
     # behind the antenna with a loud reading: the plain model all but rules the pose out, the robust one not
     behind = sensor.log_likelihood(np.array([[-1.9, 3.4]]), 8.5, True)[0]
     assert sensor.robust_log_likelihood(np.array([[-1.9, 3.4]]), 8.5, 0.2)[0] > behind + (kind != "rssi") * 1.0
