@@ -290,6 +290,21 @@ class GridObservation:
         ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
         return ll[0] if len(ll) == 1 else ll.sum(0)
 
+    def from_cart(self, cart: np.ndarray, cos_sin: tuple, offsets: np.ndarray, tags: np.ndarray,
+                  log_rssi: np.ndarray) -> np.ndarray:
+        """``self(_antenna_poses(cart, offsets), tags, log_rssi)`` up to rounding, from the carts' poses (N, >= 3)
+        and the cosine and sine of their headings: Delta of Eq. (3.2) at antenna pose (p + R(th) o, th + dth) is
+        R(-dth) [R(-th) (l - p) - o], so no trigonometry per particle and antenna is needed."""
+        c, s = cos_sin
+        xy = self.tag_xy[tags]
+        dx, dy = xy[:, 0, None] - cart[:, 0], xy[:, 1, None] - cart[:, 1]  # (K, N)
+        u = c * dx + s * dy - offsets[:, 0, None]
+        v = c * dy - s * dx - offsets[:, 1, None]
+        cd, sd = np.cos(offsets[:, 2, None]), np.sin(offsets[:, 2, None])
+        rel = np.stack([cd * u + sd * v, cd * v - sd * u], axis=-1)
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        return ll[0] if len(ll) == 1 else ll.sum(0)
+
 
 class Localization(pf.StateSpaceModel):
     """MCL (Sec. 3.4, Eq. 3.11) with 7-D particles s = (x, y, theta, v_x, v_y, v_theta, m) (Eq. 3.12).
@@ -297,7 +312,8 @@ class Localization(pf.StateSpaceModel):
     Transition: m' ~ p(m' | m); where m changed, new velocities from the state's Gaussians (Eqs. 3.13-3.15),
     else the old ones; the pose moves by the velocities for one cycle, then is roughened by N(0, diag(
     ``pose_noise``)^2). Observation: ``observation(antenna_poses (N, K, 3), tags (K,), log_rssi (K,))``, the
-    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``); particles in
+    summed log-likelihood of the cycle's K detections (``GridObservation``, ``GPObservation``), or, where the
+    observation has one, ``from_cart`` (the same from the carts' poses, ``GridObservation``); particles in
     occupied cells (or outside the map) get ``log_occupied`` (weight close to zero). Initial law: Gaussian
     around ``start`` (pose tracking).
 
@@ -333,11 +349,13 @@ class Localization(pf.StateSpaceModel):
         # per cycle: (antenna offsets (K, 3), tag indices (K,), log-RSSI (K,)) of its detections, or None
         self._cycles = [(self.antennas[det.antenna[r]], det.tag[r], det.log_rssi[r]) if len(r) else None
                         for r in rows]
-        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T)  # [m', m]
+        # [m', m] for m' < 6: the new state is the number of these below a uniform (at most 6, as cum rises)
+        self._cum_t = np.ascontiguousarray(np.cumsum(motion.transition, axis=1).T[:-1])
         # log-weight of the occupancy per map cell, padded with one occupied cell all round (outside = occupied)
         occ = np.pad(world.occupancy, 1, constant_values=True)
         self._occ_log = np.where(occ, float(log_occupied), 0.0).ravel()
         self._occ_shape = occ.shape
+        self._trig = None  # (theta, cos theta, sin theta) of the last headings seen (``_cos_sin``)
 
     def initial(self, rng, n):
         x = np.empty((1, n, 7))
@@ -348,23 +366,24 @@ class Localization(pf.StateSpaceModel):
         return x
 
     def transition(self, rng, t, x):
-        s, out = x[0], np.empty_like(x)
+        s, out = x[0], x.copy()  # one copy keeps the old velocities (numpy is slow on (N, 3) column blocks)
         o = out[0]
         m = s[:, 6].astype(np.intp)
-        new = np.minimum((np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0), 6)
+        new = (np.take(self._cum_t, m, axis=1) < rng.random((len(m), 1))[:, 0]).sum(0)
         changed = np.flatnonzero(new != m)
         k = new[changed]
-        o[:, 3:6] = s[:, 3:6]
         o[changed, 3:6] = self.motion.velocity_mean[k] + self.motion.velocity_sd[k] * rng.standard_normal((len(k), 3))
         o[:, 6] = new
         dt, th = self.motion.dt, s[:, 2]
-        c, sn = np.cos(th), np.sin(th)
+        c, sn = self._cos_sin(th)
         vx, vy = o[:, 3], o[:, 4]
         o[:, 0] = s[:, 0] + dt * (c * vx - sn * vy)
         o[:, 1] = s[:, 1] + dt * (sn * vx + c * vy)
         o[:, 2] = th + dt * o[:, 5]
         if np.any(self.pose_noise > 0):
-            o[:, :3] += self.pose_noise * rng.standard_normal((len(m), 3))
+            z = rng.standard_normal((len(m), 3))
+            for j, sd in enumerate(self.pose_noise):  # column by column: numpy is slow on (N, 3) broadcasts
+                o[:, j] += sd * z[:, j]
         o[:, 2] = _wrap_small(o[:, 2])
         return out
 
@@ -377,13 +396,24 @@ class Localization(pf.StateSpaceModel):
         row = np.minimum(np.maximum(((y - w.origin[1]) / w.resolution + 1).astype(np.intp), 0), rows - 1)
         return np.take(self._occ_log, row * cols + col)
 
+    def _cos_sin(self, th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(cos th, sin th), reused while the headings stay those of the last call (the next step's motion update
+        when no resampling came between, the summary of ``localize``)."""
+        last = self._trig
+        if last is None or not np.array_equal(last[0], th):
+            last = self._trig = (th.copy(), np.cos(th), np.sin(th))
+        return last[1], last[2]
+
     def log_observation(self, t, x):
         s = x[0]
         out = self._log_occupancy(s[:, 0], s[:, 1])
         cycle = self._cycles[t]
         if cycle is not None:
             offsets, tags, log_rssi = cycle
-            out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
+            if hasattr(self.obs, "from_cart"):  # GridObservation: no antenna poses needed
+                out = out + self.obs.from_cart(s, self._cos_sin(s[:, 2]), offsets, tags, log_rssi)
+            else:
+                out = out + self.obs(_antenna_poses(s, offsets), tags, log_rssi)
         return out[None]
 
 
@@ -437,10 +467,11 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
                          pose_noise=pose_noise)
 
     def summarize(t, x, lw):
-        w, th = np.exp(lw[0]), x[0, :, 2]
+        w = np.exp(lw[0])
+        c, s = model._cos_sin(x[0, :, 2])
         xy = w @ x[0, :, :2]
         best = x[0, int(np.argmax(lw[0])), :3]
-        return (xy[0], xy[1], np.arctan2(w @ np.sin(th), w @ np.cos(th)), best[0], best[1], best[2])
+        return (xy[0], xy[1], np.arctan2(w @ s, w @ c), best[0], best[1], best[2])
 
     t0 = time.perf_counter()
     out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
