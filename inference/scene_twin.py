@@ -132,15 +132,21 @@ def wrap(x):
     return jnp.remainder(x + math.pi, 2 * math.pi) - math.pi
 
 
+def _uniform_base(name, fn, obs, reparam: str) -> dist.Uniform:
+    """The Uniform behind a latent site (possibly expanded); ValueError for observed or non-uniform sites."""
+    if obs is not None:
+        raise ValueError(f"{name}: {reparam} does not support observed sites")
+    base = fn.base_dist if isinstance(fn, dist.ExpandedDistribution) else fn
+    if not isinstance(base, dist.Uniform):
+        raise ValueError(f"{name}: {reparam} needs a Uniform site, got {type(base).__name__}")
+    return base
+
+
 class CircularEnvelope(Reparam):
     """Replace a Uniform(-pi, pi) site ``name`` by ``name_unwrapped`` ~ ``_Envelope`` and theta = wrap(x)."""
 
     def __call__(self, name, fn, obs):
-        if obs is not None:
-            raise ValueError(f"{name}: CircularEnvelope does not support observed sites")
-        base = fn.base_dist if isinstance(fn, dist.ExpandedDistribution) else fn
-        if not isinstance(base, dist.Uniform):
-            raise ValueError(f"{name}: CircularEnvelope needs a Uniform(-pi, pi) site, got {type(base).__name__}")
+        _uniform_base(name, fn, obs, "CircularEnvelope")
         x = numpyro.sample(f"{name}_unwrapped", _Envelope(fn.batch_shape))
         return None, wrap(x)
 
@@ -162,11 +168,7 @@ class UnitInterval(Reparam):
     (numpyro's Gibbs refuses array-valued interval bounds as possibly value-dependent supports)."""
 
     def __call__(self, name, fn, obs):
-        if obs is not None:
-            raise ValueError(f"{name}: UnitInterval does not support observed sites")
-        base = fn.base_dist if isinstance(fn, dist.ExpandedDistribution) else fn
-        if not isinstance(base, dist.Uniform):
-            raise ValueError(f"{name}: UnitInterval needs a Uniform site, got {type(base).__name__}")
+        base = _uniform_base(name, fn, obs, "UnitInterval")
         u = numpyro.sample(f"{name}_unit", dist.Uniform(0.0, 1.0).expand(fn.batch_shape))
         return None, base.low + (base.high - base.low) * u
 
