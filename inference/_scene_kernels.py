@@ -1,0 +1,276 @@
+"""Compiled (numba) kernels of the exact scene sampler (inference/scene.py): scalar loops over its tiny arrays.
+
+Each mirrors a numpy expression of the sampler or of models/scene.py (tests/test_scene_kernels.py checks them
+against those): the 2-D normal-Wishart marginal of a part's positions (5.15, Appendix A.1), the
+Dirichlet-multinomial of its labels (5.16), the association walk of the birth proposal and its matching mode
+(5.22). ``nw`` is (kappa0, nu0, t0, beta, gamma table of ``models.scene._nw_gamma_table``).
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+LOG_PI = math.log(math.pi)
+
+
+@njit(cache=True)
+def _gamma2(n, nu0, table):
+    """log Gamma_2((nu0 + n) / 2) - log Gamma_2(nu0 / 2) without the pi terms: ``table[n]`` within the table,
+    math.lgamma beyond it (or for a non-integer n)."""
+    i = int(n)
+    if i == n and 0 <= i < table.shape[0]:
+        return table[i]
+    vn = nu0 + n
+    return math.lgamma(vn / 2) + math.lgamma(vn / 2 - 0.5) - math.lgamma(nu0 / 2) - math.lgamma(nu0 / 2 - 0.5)
+
+
+@njit(cache=True)
+def nw_log_ml(n, sx0, sx1, s00, s01, s11, nw):
+    """log NW marginal (5.15) of n points in 2-D with sums (sx0, sx1) and outer-product sums s, mu0 = 0, T0 = t0 I."""
+    k0, v0, t0, _, table = nw
+    kn = k0 + n
+    m0, m1 = sx0 / kn, sx1 / kn
+    a = s00 - kn * m0 * m0 + t0
+    b = s01 - kn * m0 * m1
+    d = s11 - kn * m1 * m1 + t0
+    return (-n * LOG_PI + _gamma2(n, v0, table) + v0 * math.log(t0) - 0.5 * (v0 + n) * math.log(a * d - b * b)
+            + math.log(k0) - math.log(kn))
+
+
+@njit(cache=True)
+def part_log_ml(n, sx, sxx, counts, nw):
+    """A part's log marginal: NW of its positions (5.15) plus Dirichlet-multinomial of its label counts (5.16)."""
+    beta = nw[3]
+    lb = math.lgamma(beta)
+    lab = 0.0
+    for c in counts:
+        if c > 0:
+            lab += math.lgamma(beta + c) - lb
+    nl = counts.shape[0]
+    return (nw_log_ml(n, sx[0], sx[1], sxx[0, 0], sxx[0, 1], sxx[1, 1], nw)
+            + math.lgamma(nl * beta) - math.lgamma(nl * beta + n) + lab)
+
+
+@njit(cache=True)
+def stats_add(sx, sxx, counts, u, label, sign):
+    """A part's statistics with point u (label) added (sign 1) or removed (sign -1): new arrays."""
+    sx, sxx, counts = sx.copy(), sxx.copy(), counts.copy()
+    for i in range(2):
+        sx[i] += sign * u[i]
+        for j in range(2):
+            sxx[i, j] += sign * (u[i] * u[j])
+    counts[label] += sign
+    return sx, sxx, counts
+
+
+@njit(cache=True)
+def _pred(u0, u1, label, n, sx, sxx, counts, base, nw):
+    """log p(u, label | part) (5.15 x 5.16); ``base`` = the part's own NW marginal."""
+    beta, nl = nw[3], counts.shape[0]
+    lp = nw_log_ml(n + 1, sx[0] + u0, sx[1] + u1, sxx[0, 0] + u0 * u0, sxx[0, 1] + u0 * u1, sxx[1, 1] + u1 * u1,
+                   nw) - base
+    return lp + math.log(counts[label] + beta) - math.log(n + nl * beta)
+
+
+@njit(cache=True)
+def log_pred(u, labels, n, sx, sxx, counts, nw):
+    """log p(u_o, omega_o | part k) for objects o (rows) and parts k (columns): (5.15) x (5.16)."""
+    out = np.empty((u.shape[0], n.shape[0]))
+    for k in range(n.shape[0]):
+        base = nw_log_ml(n[k], sx[k, 0], sx[k, 1], sxx[k, 0, 0], sxx[k, 0, 1], sxx[k, 1, 1], nw)
+        for o in range(u.shape[0]):
+            out[o, k] = _pred(u[o, 0], u[o, 1], labels[o], n[k], sx[k], sxx[k], counts[k], base, nw)
+    return out
+
+
+@njit(cache=True)
+def log_pred_new(u, nw):
+    """log NW marginal (5.15) of each single point u_o: its predictive under a new part (labels apart)."""
+    out = np.empty(u.shape[0])
+    for o in range(u.shape[0]):
+        out[o] = nw_log_ml(1.0, u[o, 0], u[o, 1], u[o, 0] * u[o, 0], u[o, 0] * u[o, 1], u[o, 1] * u[o, 1], nw)
+    return out
+
+
+@njit(cache=True)
+def cover_frame(xy, cx, cy, theta):
+    """u = R(theta)^T (x - c) of each row of xy (``models.scene.to_cover_frame``)."""
+    c, s = math.cos(theta), math.sin(theta)
+    u = np.empty(xy.shape)
+    for o in range(xy.shape[0]):
+        dx, dy = xy[o, 0] - cx, xy[o, 1] - cy
+        u[o, 0] = dx * c + dy * s
+        u[o, 1] = dx * -s + dy * c
+    return u
+
+
+@njit(cache=True)
+def logsumexp(x):
+    """log sum exp of a 1-D array; -inf when empty."""
+    if x.shape[0] == 0:
+        return -np.inf
+    m = np.max(x)
+    if not np.isfinite(m):
+        m = 0.0
+    total = 0.0
+    for v in x:
+        total += math.exp(v - m)
+    return math.log(total) + m
+
+
+@njit(cache=True)
+def categorical(logw, r):
+    """Index drawn with probabilities proportional to exp(logw), given a uniform draw r on [0, 1)."""
+    m = np.max(logw)
+    w = np.exp(logw - m)
+    target = r * np.sum(w)
+    acc = 0.0
+    for i in range(w.shape[0]):
+        acc += w[i]
+        if acc > target:
+            return i
+    return w.shape[0] - 1
+
+
+@njit(cache=True)
+def birth_table(xy, labels, cx, cy, theta, n, sx, sxx, counts, n_t, c_p, log_new, log_l, log_noise, nw):
+    """The birth proposal's association options (Sec. 5.1.2.7) for noise objects xy (rows): log weights of the
+    type's K parts (IBP 5.13 x predictive), of a new part (IBP weight ``log_new`` (5.14) x predictive, labels
+    uniform: ``log_l`` = log L) and of noise, shape (E, K + 2); and the order of the objects by distance to
+    (cx, cy), ties by row."""
+    e, k = xy.shape[0], n.shape[0]
+    u = cover_frame(xy, cx, cy, theta)
+    out = np.empty((e, k + 2))
+    out[:, :k] = log_pred(u, labels, n, sx, sxx, counts, nw)
+    for j in range(k):
+        out[:, j] += math.log(n[j] / (n_t + c_p))
+    out[:, k] = log_new + (log_pred_new(u, nw) - log_l)
+    out[:, k + 1] = log_noise
+    d2 = (xy[:, 0] - cx) ** 2 + (xy[:, 1] - cy) ** 2
+    return out, np.argsort(d2, kind="mergesort")
+
+
+@njit(cache=True)
+def assoc_walk(table, order, r, fixed):
+    """Offer the objects in ``order`` to the options of ``table`` (``birth_table``), an existing part once at
+    most: choice i is drawn with uniform r[i] where fixed[i] < 0, else is fixed[i]. Returns (choices, log q)."""
+    k = table.shape[1] - 2
+    free = np.ones(k + 2, dtype=np.bool_)
+    choices = np.empty(order.shape[0], dtype=np.int64)
+    log_q = 0.0
+    for i in range(order.shape[0]):
+        w = np.where(free, table[order[i]], -np.inf)
+        w -= logsumexp(w)
+        c = categorical(w, r[i]) if fixed[i] < 0 else fixed[i]
+        log_q += w[c]
+        if c < k:
+            free[c] = False
+        choices[i] = c
+    return choices, log_q
+
+
+@njit(cache=True)
+def gibbs_pred(xy, labels, cx, cy, theta, drop, n, sx, sxx, counts, nw):
+    """log p(u_o, omega_o | part) (5.15 x 5.16) of the objects xy (rows) under one part whose statistics
+    (n, sx, sxx, counts) include row ``drop`` (none when negative), which is taken out first (5.20)."""
+    u = cover_frame(xy, cx, cy, theta)
+    if drop >= 0:
+        ud = u[drop]
+        n, sx, sxx, counts = n - 1, sx - ud, sxx - np.outer(ud, ud), counts.copy()
+        counts[labels[drop]] -= 1
+    base = nw_log_ml(n, sx[0], sx[1], sxx[0, 0], sxx[0, 1], sxx[1, 1], nw)
+    out = np.empty(xy.shape[0])
+    for o in range(xy.shape[0]):
+        out[o] = _pred(u[o, 0], u[o, 1], labels[o], n, sx, sxx, counts, base, nw)
+    return out
+
+
+@njit(cache=True)
+def object_log_q(xy, cx, cy, var, log_norm):
+    """log sum_e N((cx, cy) | x_e, var I) over the rows of xy: the object mode of the birth proposal's pose."""
+    g = np.empty(xy.shape[0])
+    for e in range(xy.shape[0]):
+        g[e] = -0.5 * ((xy[e, 0] - cx) ** 2 + (xy[e, 1] - cy) ** 2) / var - log_norm
+    return logsumexp(g)
+
+
+@njit(cache=True)
+def match_log_q(pair_t, logpm, centre, theta, t, cx, cy, th, var, log_norm, kappa, log_vm_norm):
+    """log sum_{e, q of type t} p_m(q | e) N((cx, cy) | centre, var I) vonMises(th | theta, kappa) over the
+    matching mode's ``match`` arrays (5.22); -inf when type t has no pair."""
+    g = np.empty(logpm.shape[0] * logpm.shape[1])
+    m = 0
+    for e in range(logpm.shape[0]):
+        for q in range(logpm.shape[1]):
+            if pair_t[q] == t:
+                d2 = (cx - centre[e, q, 0]) ** 2 + (cy - centre[e, q, 1]) ** 2
+                g[m] = logpm[e, q] + (-0.5 * d2 / var - log_norm
+                                      + (kappa * (math.cos(th - theta[e, q]) - 1.0) - log_vm_norm))
+                m += 1
+    return logsumexp(g[:m]) if m else -np.inf
+
+
+@njit(cache=True)
+def _wrap(theta):
+    return (theta + math.pi) % (2 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def match(xy, labels, rows, k0, beta, sigma):
+    """The matching mode of the birth proposal (5.22) for noise objects xy (E >= 2 rows): every ordered pair
+    (a, b) of parts of one type against each object e and its nearest noise neighbour. ``rows``: one per part,
+    (type id, part id, n, sx (2), label counts (L)), a type's parts consecutive. Returns (pair type ids, part
+    ids a, b (Q,), log match probabilities normalised per object (E, Q), centres (E, Q, 2), angles (E, Q))."""
+    e_n, p_n, nl = xy.shape[0], rows.shape[0], rows.shape[1] - 5
+    nn, dist_x, angle_x = np.empty(e_n, dtype=np.int64), np.empty(e_n), np.empty(e_n)
+    cos_x, sin_x, mid_x = np.empty(e_n), np.empty(e_n), np.empty((e_n, 2))
+    for e in range(e_n):  # nearest noise neighbour (ties: lowest index) and the offset to it
+        best = np.inf
+        for f in range(e_n):
+            if f != e:
+                dist = math.sqrt((xy[e, 0] - xy[f, 0]) ** 2 + (xy[e, 1] - xy[f, 1]) ** 2)
+                if dist < best:
+                    best, nn[e] = dist, f
+        dx0, dx1 = xy[nn[e], 0] - xy[e, 0], xy[nn[e], 1] - xy[e, 1]
+        dist_x[e], angle_x[e] = math.sqrt(dx0 * dx0 + dx1 * dx1), math.atan2(dx1, dx0)
+        cos_x[e], sin_x[e] = math.cos(angle_x[e]), math.sin(angle_x[e])
+        mid_x[e, 0], mid_x[e, 1] = 0.5 * (xy[e, 0] + xy[nn[e], 0]), 0.5 * (xy[e, 1] + xy[nn[e], 1])
+    mu, logm = np.empty((p_n, 2)), np.empty((p_n, nl))  # predictive means and log label predictives (5.16)
+    ends = np.empty(p_n, dtype=np.int64)  # the end of each part's type's rows
+    q_n = 0
+    for a in range(p_n - 1, -1, -1):
+        n = rows[a, 2]
+        mu[a, 0], mu[a, 1] = rows[a, 3] / (k0 + n), rows[a, 4] / (k0 + n)
+        norm = math.log(n + nl * beta)
+        for lab in range(nl):
+            logm[a, lab] = math.log(rows[a, 5 + lab] + beta) - norm
+        ends[a] = ends[a + 1] if a + 1 < p_n and rows[a + 1, 0] == rows[a, 0] else a + 1
+    starts = np.empty(p_n, dtype=np.int64)
+    for a in range(p_n):
+        starts[a] = starts[a - 1] if a > 0 and rows[a - 1, 0] == rows[a, 0] else a
+        q_n += ends[a] - starts[a] - 1
+    pair_t, pa, pb = np.empty(q_n, np.int64), np.empty(q_n, np.int64), np.empty(q_n, np.int64)
+    logpm, centre, theta = np.empty((e_n, q_n)), np.empty((e_n, q_n, 2)), np.empty((e_n, q_n))
+    q = 0
+    for a in range(p_n):
+        for b in range(starts[a], ends[a]):
+            if a == b:
+                continue
+            pair_t[q], pa[q], pb[q] = int(rows[a, 0]), int(rows[a, 1]), int(rows[b, 1])
+            d0, d1 = mu[b, 0] - mu[a, 0], mu[b, 1] - mu[a, 1]
+            norm_mu, angle_mu = math.sqrt(d0 * d0 + d1 * d1), math.atan2(d1, d0)
+            cos_mu, sin_mu = math.cos(angle_mu), math.sin(angle_mu)
+            mid0, mid1 = 0.5 * (mu[a, 0] + mu[b, 0]), 0.5 * (mu[a, 1] + mu[b, 1])
+            for e in range(e_n):
+                resid = dist_x[e] - norm_mu
+                logpm[e, q] = -0.5 * (resid / sigma) ** 2 + logm[a, labels[e]] + logm[b, labels[nn[e]]]
+                theta[e, q] = _wrap(angle_x[e] - angle_mu)
+                c = cos_x[e] * cos_mu + sin_x[e] * sin_mu  # cos and sin of that angle (sum formulas)
+                s = sin_x[e] * cos_mu - cos_x[e] * sin_mu
+                centre[e, q, 0] = mid_x[e, 0] - (c * mid0 - s * mid1)
+                centre[e, q, 1] = mid_x[e, 1] - (s * mid0 + c * mid1)
+            q += 1
+    for e in range(e_n):
+        logpm[e] -= logsumexp(logpm[e])
+    return pair_t, pa, pb, logpm, centre, theta

@@ -1,0 +1,207 @@
+"""The compiled kernels of the exact scene sampler (inference/_scene_kernels.py) against their numpy references:
+models/scene.py and models/conjugate.py (5.15, 5.16, Appendix A.1) and the sampler's former numpy expressions."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import i0e
+from scipy.special import logsumexp as sp_logsumexp
+
+from spatialzoo.inference import _scene_kernels as K
+from spatialzoo.inference import scene as I
+from spatialzoo.models import conjugate
+from spatialzoo.models import scene as M
+
+CFG = M.SceneConfig()
+NW = I._nw(CFG)
+L = 5
+SIZES = (0, 1, 2, 7, 30, 4095, 4096, 5000)  # the gamma table of models/scene.py holds n < 4096
+
+
+def _part(rng, n):
+    """(n, sx, sxx, counts) of n points around a random mean with random labels."""
+    u = rng.normal(rng.normal(0, 0.1, 2), 0.03, size=(n, 2))
+    return float(n), u.sum(0), u.T @ u, np.bincount(rng.integers(L, size=n), minlength=L).astype(float)
+
+
+def _parts(rng, sizes=SIZES):
+    n, sx, sxx, counts = zip(*(_part(rng, m) for m in sizes))
+    return np.array(n), np.array(sx), np.array(sxx), np.array(counts)
+
+
+def test_nw_marginal_and_part_marginal_equal_the_numpy_and_jax_references():
+    rng = np.random.default_rng(0)
+    for m in SIZES:
+        n, sx, sxx, counts = _part(rng, m)
+        ref = float(M.nw_log_marginal_2d(n, sx, sxx, CFG))
+        jax_ref = float(conjugate.nw_log_marginal(CFG.nw, n, jnp.asarray(sx), jnp.asarray(sxx)))
+        got = K.nw_log_ml(n, sx[0], sx[1], sxx[0, 0], sxx[0, 1], sxx[1, 1], NW)
+        assert got == pytest.approx(ref, rel=1e-12, abs=1e-10)
+        assert got == pytest.approx(jax_ref, rel=1e-10, abs=1e-9)
+        lab = float(M.dirmult_log_marginal_np(counts, CFG.label_beta))
+        assert lab == pytest.approx(float(conjugate.dirmult_log_marginal(jnp.asarray(counts), CFG.label_beta)),
+                                    rel=1e-12, abs=1e-10)
+        assert I._part_log_ml(int(m), sx, sxx, counts, CFG) == pytest.approx(ref + lab, rel=1e-12, abs=1e-10)
+
+
+def _pred_reference(u, labels, n, sx, sxx, counts):
+    """log p(u_o, omega_o | part k) (5.15 x 5.16) as a ratio of numpy marginals, (objects, parts)."""
+    uu = u[:, None, :, None] * u[:, None, None, :]
+    return (M.nw_log_marginal_2d(n + 1, sx + u[:, None], sxx + uu, CFG) - M.nw_log_marginal_2d(n, sx, sxx, CFG)
+            + np.log(counts[:, labels].T + CFG.label_beta) - np.log(n + L * CFG.label_beta))
+
+
+def test_predictives_equal_ratios_of_numpy_marginals():
+    rng = np.random.default_rng(1)
+    n, sx, sxx, counts = _parts(rng)
+    u, labels = rng.normal(0, 0.1, size=(6, 2)), rng.integers(L, size=6)
+    ref = _pred_reference(u, labels, n, sx, sxx, counts)
+    assert np.isfinite(ref).all()
+    np.testing.assert_allclose(K.log_pred(u, labels, n, sx, sxx, counts, NW), ref, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(I._log_pred(I.Problem(None, CFG, (), ()), u, labels, n, sx, sxx, counts), ref,
+                               rtol=1e-12, atol=1e-10)
+    ref_new = M.nw_log_marginal_2d(np.ones(6), u, u[:, :, None] * u[:, None, :], CFG)
+    np.testing.assert_allclose(K.log_pred_new(u, NW), ref_new, rtol=1e-12, atol=1e-12)
+    k = 3  # Gibbs (5.20): part k plus the object of row 2, which the kernel takes out first
+    xy, pose = rng.normal(0, 0.3, size=(6, 2)), (0.1, -0.2, 2.0)
+    v = M.to_cover_frame(xy, pose)
+    ref = _pred_reference(v, labels, n[k : k + 1], sx[k : k + 1], sxx[k : k + 1], counts[k : k + 1])[:, 0]
+    got = K.gibbs_pred(xy, labels, *pose, 2, n[k] + 1, sx[k] + v[2], sxx[k] + np.outer(v[2], v[2]),
+                       counts[k] + np.eye(L)[labels[2]], NW)
+    assert np.isfinite(ref).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-10)
+
+
+def test_geometry_statistics_and_logsumexp_equal_numpy():
+    rng = np.random.default_rng(2)
+    xy, pose = rng.normal(0, 0.5, size=(7, 2)), (0.3, 0.1, -2.5)
+    np.testing.assert_allclose(K.cover_frame(xy, *pose), M.to_cover_frame(xy, pose), rtol=1e-14, atol=1e-15)
+    _, sx, sxx, counts = _part(rng, 4)
+    u = xy[0]
+    for sign in (1, -1):
+        got = K.stats_add(sx, sxx, counts, u, 2, sign)
+        for g, r in zip(got, (sx + sign * u, sxx + sign * np.outer(u, u), counts + sign * np.eye(L)[2])):
+            np.testing.assert_array_equal(g, r)
+    for x in (np.zeros(0), np.array([-np.inf, -np.inf]), np.array([-np.inf, 3.0]), rng.normal(0, 30, 40)):
+        assert K.logsumexp(x) == pytest.approx(sp_logsumexp(x) if len(x) else -np.inf, rel=1e-14)
+
+
+def test_categorical_inverts_the_cumulative_weights():
+    """Options of zero weight (first, middle, last) are never drawn, not even at r = 0 or r -> 1."""
+    rng = np.random.default_rng(3)
+    logw = np.r_[-np.inf, rng.normal(0, 2, 3), -np.inf, rng.normal(0, 2, 3), -np.inf]
+    cw = np.cumsum(np.exp(logw - logw.max()))
+    for r in np.r_[rng.random(200), 0.0, 1 - 1e-16]:
+        assert K.categorical(logw, r) == min(np.searchsorted(cw, r * cw[-1], side="right"), len(cw) - 1)
+    assert (K.categorical(logw, 0.0), K.categorical(logw, 1 - 1e-16)) == (1, 7)
+
+
+def _walk_reference(base, order, r, fixed):
+    """The former numpy loop of ``_associations``."""
+    free = np.ones(base.shape[1], dtype=bool)
+    choices, log_q = [], 0.0
+    for i, o in enumerate(order):
+        w = np.where(free, base[o], -np.inf)
+        w -= sp_logsumexp(w)
+        p = np.exp(w - w.max())
+        c = min(np.searchsorted(np.cumsum(p), r[i] * p.sum(), side="right"), len(w) - 1) if fixed[i] < 0 \
+            else fixed[i]
+        log_q += w[c]
+        free[c] = c >= base.shape[1] - 2
+        choices.append(c)
+    return choices, log_q
+
+
+def test_birth_table_and_association_walk_equal_numpy():
+    rng = np.random.default_rng(4)
+    n, sx, sxx, counts = _parts(rng, (1, 3, 4096, 6))
+    xy, labels, pose = rng.normal(0, 0.2, size=(5, 2)), rng.integers(L, size=5), (0.0, 0.0, 0.7)
+    xy[3] = -xy[1]  # a tie in distance to the pose: the lower row first
+    n_t, c_p, log_noise = 8.0, CFG.c_p, -1.3
+    log_new = math.log(c_p * CFG.alpha_p / (n_t + c_p))
+    base, order = K.birth_table(xy, labels, *pose, n, sx, sxx, counts, n_t, c_p, log_new, math.log(L),
+                                log_noise, NW)
+    u = M.to_cover_frame(xy, pose)
+    ref = np.column_stack([np.log(n / (n_t + c_p)) + _pred_reference(u, labels, n, sx, sxx, counts),
+                           log_new + (M.nw_log_marginal_2d(np.ones(5), u, u[:, :, None] * u[:, None, :], CFG)
+                                      - math.log(L)), np.full(5, log_noise)])
+    np.testing.assert_allclose(base, ref, rtol=1e-12, atol=1e-10)
+    np.testing.assert_array_equal(order, np.lexsort((np.arange(5), np.sum((xy - pose[:2]) ** 2, axis=1))))
+    r = rng.random(5)
+    for fixed in (np.full(5, -1), np.array([0, 4, 5, 0, 1])):  # sampled, then scored (part 0 twice: -inf)
+        choices, log_q = K.assoc_walk(base, order, r, fixed)
+        ref_choices, ref_q = _walk_reference(base, order, r, fixed)
+        assert choices.tolist() == ref_choices
+        assert log_q == pytest.approx(ref_q, rel=1e-12, abs=1e-12)
+
+
+def _match_reference(xy, labels, parts, sigma):
+    """The former numpy matching-mode arrays of ``_birth_context``; parts: [(type, ids, n, sx, counts)]."""
+    k0, beta = CFG.nw_kappa0, CFG.label_beta
+    pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b = [], [], [], [], [], [], []
+    for t, ids, n, sx, counts in parts:
+        mu = sx / (k0 + n)[:, None]
+        logm = np.log(counts + beta) - np.log(n + L * beta)[:, None]
+        a, b = np.nonzero(~np.eye(len(ids), dtype=bool))
+        for out, v in zip((pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b),
+                          (np.full(len(a), t), ids[a], ids[b], mu[a], mu[b], logm[a], logm[b])):
+            out.append(v)
+    pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b = map(np.concatenate, (pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b))
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    nn = np.argmin(dist, axis=1)
+    dx, dmu = xy[nn] - xy, mu_b - mu_a
+    resid = np.linalg.norm(dx, axis=1)[:, None] - np.linalg.norm(dmu, axis=1)[None]
+    logpm = -0.5 * (resid / sigma) ** 2 + lab_a[:, labels].T + lab_b[:, labels[nn]].T
+    logpm -= sp_logsumexp(logpm, axis=1, keepdims=True)
+    theta = I._wrap(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
+    mid_x, mid_mu = 0.5 * (xy + xy[nn]), 0.5 * (mu_a + mu_b)
+    c, sn = np.cos(theta), np.sin(theta)
+    centre = np.stack([mid_x[:, None, 0] - (c * mid_mu[None, :, 0] - sn * mid_mu[None, :, 1]),
+                       mid_x[:, None, 1] - (sn * mid_mu[None, :, 0] + c * mid_mu[None, :, 1])], axis=-1)
+    return pair_t, pa, pb, logpm, centre, theta
+
+
+def test_matching_mode_and_its_density_equal_numpy():
+    rng = np.random.default_rng(5)
+    parts = []
+    for t, sizes in ((4, (2, 5)), (0, (1, 3, 4096)), (7, (6, 2, 2, 9))):
+        n, sx, _, counts = _parts(rng, sizes)
+        parts.append((t, rng.permutation(10)[: len(sizes)], n, sx, counts))
+    xy, labels = rng.normal(0, 0.3, size=(6, 2)), rng.integers(L, size=6)
+    rows = np.concatenate([np.column_stack([np.full(len(ids), t), ids, n, sx, c]) for t, ids, n, sx, c in parts])
+    got = K.match(xy, labels, rows, CFG.nw_kappa0, CFG.label_beta, CFG.match_sigma)
+    ref = _match_reference(xy, labels, parts, CFG.match_sigma)
+    assert all(np.isfinite(r).all() for r in ref)
+    for g, r in zip(got, ref):
+        np.testing.assert_allclose(g, r, rtol=1e-12, atol=1e-12)
+    pair_t, _, _, logpm, centre, theta = got
+    cx, cy, th = 0.02, -0.1, 1.0
+    var, kappa = CFG.birth_match_sd**2, CFG.birth_match_kappa
+    for t in (4, 0, 7, 3):
+        sel = pair_t == t
+        d2 = np.sum((np.array([cx, cy]) - centre[:, sel]) ** 2, axis=-1)
+        g = (-0.5 * d2 / var - math.log(2 * math.pi * var)
+             + kappa * (np.cos(th - theta[:, sel]) - 1.0) - math.log(2 * math.pi * i0e(kappa)))
+        ref = sp_logsumexp(logpm[:, sel] + g) if sel.any() else -np.inf
+        got = K.match_log_q(pair_t, logpm, centre, theta, t, cx, cy, th, var, math.log(2 * math.pi * var), kappa,
+                            math.log(2 * math.pi * i0e(kappa)))
+        assert got == pytest.approx(ref, rel=1e-12, abs=1e-12)
+    var = CFG.birth_object_sd**2
+    g = -0.5 * np.sum((xy - [cx, cy]) ** 2, axis=1) / var - math.log(2 * math.pi * var)
+    assert K.object_log_q(xy, cx, cy, var, math.log(2 * math.pi * var)) == pytest.approx(sp_logsumexp(g),
+                                                                                         rel=1e-13)
+
+
+def test_scalar_structure_terms_equal_the_model():
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        n_inst = int(rng.integers(1, 40))
+        m = rng.integers(1, n_inst + 1, size=rng.integers(0, 6)).tolist()
+        assert I._ibp_term(n_inst, m, CFG.alpha_p, CFG.c_p) == pytest.approx(
+            M.ibp_structure_term(n_inst, m, CFG.alpha_p, CFG.c_p), rel=1e-12, abs=1e-10)
+        sizes = rng.integers(1, 30, size=rng.integers(0, 8)).tolist()
+        assert I._crp_term(sizes, CFG.alpha_t) == pytest.approx(M.crp_term(sizes, CFG.alpha_t), rel=1e-12,
+                                                                abs=1e-10)
