@@ -14,22 +14,30 @@ distance to its proposed centre (a deterministic order, so q_b is evaluated exac
 chosen objects and part pairs is summed in closed form).
 """
 
+import functools
 import json
 import math
+import multiprocessing
+import os
+import signal
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from queue import Empty
 from typing import NamedTuple
 
 import numpy as np
-from scipy.special import gammaln, i0e
+from scipy.special import i0e
 from tqdm.auto import tqdm
 
 from spatialzoo.data.scene import SceneData
+from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.models import scene as M
 
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
-MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new")
+MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
+         "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb")
 
 
 class Instance(NamedTuple):
@@ -57,7 +65,7 @@ class TypeState(NamedTuple):
     parts: dict  # part id -> Part (never mutated)
     next_part: int
     log_term: float
-    arrays: tuple  # ``_stack_parts``: the parts' statistics stacked for vectorized predictives
+    arrays: dict  # cache, filled on demand by ``_type_arrays`` and ``_match_rows``
 
 
 class State(NamedTuple):
@@ -90,19 +98,37 @@ def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Proble
 
 # --- building states ------------------------------------------------------------------------------------------
 
+def _nw(config: M.SceneConfig) -> tuple:
+    """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py)."""
+    v0 = float(config.nw_nu0)
+    return float(config.nw_kappa0), v0, float(config.nw_t0), float(config.label_beta), M._nw_gamma_table(v0)
+
+
 def _part_log_ml(n, sx, sxx, counts, config) -> float:
-    """Scalar log NW marginal (``M.nw_log_marginal_2d``) plus log Dirichlet-multinomial marginal of one part."""
-    k0, v0, t0, beta = config.nw_kappa0, config.nw_nu0, config.nw_t0, config.label_beta
-    kn = k0 + n
-    m0, m1 = sx[0] / kn, sx[1] / kn
-    a = sxx[0, 0] - kn * m0 * m0 + t0
-    b = sxx[0, 1] - kn * m0 * m1
-    d = sxx[1, 1] - kn * m1 * m1 + t0
-    nw = (-n * M.LOG_PI + M._nw_gamma_table(float(v0))[n] + v0 * math.log(t0) - 0.5 * (v0 + n) * math.log(a * d - b * b)
-          + math.log(k0) - math.log(kn))
-    lb = math.lgamma(beta)
-    lab = sum(math.lgamma(beta + c) - lb for c in counts.tolist() if c > 0)
-    return nw + math.lgamma(len(counts) * beta) - math.lgamma(len(counts) * beta + n) + lab
+    """log NW marginal (5.15) plus log Dirichlet-multinomial marginal (5.16) of one part's statistics."""
+    return K.part_log_ml(float(n), np.asarray(sx, dtype=float), np.asarray(sxx, dtype=float),
+                         np.asarray(counts, dtype=float), _nw(config))
+
+
+@functools.lru_cache(maxsize=4096)
+def _ibp_rate(n_instances: int, alpha_p: float, c_p: float) -> float:
+    return alpha_p * float(np.sum(c_p / (np.arange(n_instances, dtype=float) + c_p)))
+
+
+def _ibp_term(n_instances: int, part_counts, alpha_p: float, c_p: float) -> float:
+    """``M.ibp_structure_term`` (5.13, 5.14) in scalars: K log(c alpha) - alpha sum_i c / (i - 1 + c) (cached)
+    + sum_k log B(m_k, N - m_k + c)."""
+    lg, big = math.lgamma, math.lgamma(n_instances + c_p)
+    return (len(part_counts) * math.log(c_p * alpha_p) - _ibp_rate(n_instances, alpha_p, c_p)
+            + sum(lg(m) + lg(n_instances - m + c_p) - big for m in part_counts))
+
+
+def _crp_term(type_sizes, alpha_t: float) -> float:
+    """``M.crp_term`` (5.12) in scalars, for positive sizes."""
+    if not type_sizes:
+        return 0.0
+    return (len(type_sizes) * math.log(alpha_t) + sum(math.lgamma(n) for n in type_sizes) + math.lgamma(alpha_t)
+            - math.lgamma(alpha_t + sum(type_sizes)))
 
 
 def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
@@ -114,7 +140,7 @@ def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
     if off and not off.isdisjoint(noise):
         return -math.inf
     return (M.scene_log_factor(len(noise), len(instances), scene.area, problem.n_labels, problem.config)
-            - float(gammaln(scene.n_objects + 1)))
+            - math.lgamma(scene.n_objects + 1))
 
 
 class _Edit:
@@ -150,14 +176,12 @@ class _Edit:
             counts = np.zeros(self.p.n_labels)
         else:
             n, sx, sxx, counts = old.n, old.sx, old.sxx, old.counts
-        counts = counts.copy()
-        counts[label] += sign
-        parts[k] = Part(n + sign, sx + sign * u, sxx + sign * np.outer(u, u), counts, 0.0)
+        parts[k] = Part(n + sign, *K.stats_add(sx, sxx, counts, u, label, sign), 0.0)
         self.touched_parts.add((t, k))
 
     def _assoc(self, s, inst, k, i, sign):
         scene = self.p.data.scenes[s]
-        u = M.to_cover_frame(scene.xy[i], inst.pose)
+        u = K.cover_frame(scene.xy[i : i + 1], *inst.pose)[0]  # ``M.to_cover_frame``
         self._part_update(inst.type, k, u, scene.labels[i], sign)
         noise = self._scene(s)[1]
         if sign > 0:
@@ -212,10 +236,10 @@ class _Edit:
             if n_inst == 0:
                 types.pop(t, None)
                 continue
-            term = M.ibp_structure_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
+            term = _ibp_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
             term += sum(q.log_ml for q in parts.values())
-            types[t] = TypeState(n_inst, parts, next_part, term, _stack_parts(self.p, parts))
-        crp = M.crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
+            types[t] = TypeState(n_inst, parts, next_part, term, {})
+        crp = _crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
         total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
         return State(tuple(scenes), types, self.next_type, crp, total)
 
@@ -253,43 +277,43 @@ def structure_of(state: State) -> list:
 # --- predictive pieces --------------------------------------------------------------------------------------
 
 def _stack_parts(problem: Problem, parts: dict) -> tuple:
-    """(ids, n, sx, sxx, counts) of a type's parts, plus the matching-mode pieces (5.22) of its ordered part
-    pairs: (pair ids a, pair ids b, predictive means of a and b, log label predictives of a and b)."""
+    """(ids, n, sx, sxx, counts) of a type's parts, stacked (part = leading axis)."""
     if not parts:
-        return [], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, problem.n_labels)), None
-    cfg = problem.config
+        return [], np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, problem.n_labels))
     ids = list(parts)
     qs = [parts[k] for k in ids]
-    n = np.array([q.n for q in qs], dtype=float)
-    sx, counts = np.array([q.sx for q in qs]), np.array([q.counts for q in qs])
-    pairs = None
-    if len(ids) >= 2:
-        mu = sx / (cfg.nw_kappa0 + n)[:, None]
-        logm = np.log(counts + cfg.label_beta) - np.log(n + problem.n_labels * cfg.label_beta)[:, None]
-        a, b = np.nonzero(~np.eye(len(ids), dtype=bool))
-        pairs = (np.asarray(ids)[a], np.asarray(ids)[b], mu[a], mu[b], logm[a], logm[b])
-    return ids, n, sx, np.array([q.sxx for q in qs]), counts, pairs
+    return (ids, np.array([q.n for q in qs], dtype=float), np.array([q.sx for q in qs]),
+            np.array([q.sxx for q in qs]), np.array([q.counts for q in qs], dtype=float))
 
 
 def _type_arrays(problem: Problem, ts: TypeState | None):
-    return (_stack_parts(problem, {}) if ts is None else ts.arrays)[:5]
+    """``_stack_parts`` of a type (none: no parts), computed once per TypeState."""
+    if ts is None:
+        return _stack_parts(problem, {})
+    if "stack" not in ts.arrays:
+        ts.arrays["stack"] = _stack_parts(problem, ts.parts)
+    return ts.arrays["stack"]
+
+
+def _match_rows(problem: Problem, t, ts: TypeState) -> np.ndarray:
+    """``K.match``'s rows of type t: (t, part id, n, sx, counts) per part, computed once per TypeState."""
+    if "match" not in ts.arrays:
+        ids, n, sx, _, counts = _type_arrays(problem, ts)
+        ts.arrays["match"] = np.column_stack([np.full(len(ids), t), ids, n, sx, counts]).astype(float)
+    return ts.arrays["match"]
 
 
 def _log_pred(problem: Problem, u, labels, n, sx, sxx, counts):
     """log p(u_o, omega_o | part) for objects o (rows) and parts (columns): (5.15) x (5.16)."""
-    cfg = problem.config
-    u = np.asarray(u).reshape(-1, 1, 2)
-    uu = u[..., :, None] * u[..., None, :]
-    lp = M.nw_log_marginal_2d(n + 1, sx + u, sxx + uu, cfg) - M.nw_log_marginal_2d(n, sx, sxx, cfg)
-    nl = problem.n_labels
-    lab = counts[:, np.asarray(labels, dtype=np.int64)].T if len(n) else np.zeros((len(labels), 0))
-    return lp + np.log(lab + cfg.label_beta) - np.log(n + nl * cfg.label_beta)
+    u, n, sx, sxx, counts = (np.asarray(a, dtype=float) for a in (u, n, sx, sxx, counts))
+    return K.log_pred(u.reshape(-1, 2), np.asarray(labels, dtype=np.int64).reshape(-1), n, sx, sxx, counts,
+                      _nw(problem.config))
 
 
 def _log_pred_new(problem: Problem, u):
-    u = np.asarray(u).reshape(-1, 2)
-    return (M.nw_log_marginal_2d(np.ones(len(u)), u, u[:, :, None] * u[:, None, :], problem.config)
-            - math.log(problem.n_labels))
+    """log p(u_o, omega_o | a new part) (5.15, labels uniform)."""
+    u = np.asarray(u, dtype=float).reshape(-1, 2)
+    return K.log_pred_new(u, _nw(problem.config)) - math.log(problem.n_labels)
 
 
 def _log_noise_weight(problem: Problem, s: int) -> float:
@@ -298,28 +322,34 @@ def _log_noise_weight(problem: Problem, s: int) -> float:
 
 
 def logsumexp(x, axis=None, keepdims=False):
-    """log sum exp along ``axis`` (numpy; scipy's is slow on the tiny arrays used here); -inf when empty."""
+    """log sum exp along ``axis`` (compiled over all entries when axis is None); -inf when empty."""
     x = np.asarray(x, dtype=float)
+    if axis is None and not keepdims:
+        return K.logsumexp(x.ravel())
     if x.size == 0:
         return -math.inf if axis is None else np.full(np.delete(x.shape, axis), -np.inf)
     m = np.max(x, axis=axis, keepdims=True)
     m = np.where(np.isfinite(m), m, 0.0)
     out = np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)) + m
-    return out if keepdims else (float(out.reshape(())) if axis is None else np.squeeze(out, axis=axis))
+    return out if keepdims else np.squeeze(out, axis=axis)
 
 
 def _categorical(rng, logw) -> int:
     """Index drawn with probabilities proportional to exp(logw)."""
-    w = np.exp(np.asarray(logw) - np.max(logw))
-    return int(min(np.searchsorted(np.cumsum(w), rng.random() * w.sum(), side="right"), len(w) - 1))
+    return K.categorical(np.asarray(logw, dtype=float).ravel(), rng.random())
 
 
 def _wrap(theta):
     return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
+@functools.lru_cache(maxsize=64)
+def _log_vonmises_norm(kappa: float) -> float:
+    return math.log(2 * math.pi * i0e(kappa))
+
+
 def _log_vonmises(x, mu, kappa):
-    return kappa * (np.cos(x - mu) - 1.0) - math.log(2 * math.pi * i0e(kappa))
+    return kappa * (np.cos(x - mu) - 1.0) - _log_vonmises_norm(float(kappa))
 
 
 # --- the birth proposal q_b (Sec. 5.1.2.7) ------------------------------------------------------------------
@@ -342,36 +372,12 @@ def _birth_context(problem: Problem, state: State, s: int) -> _BirthContext:
     if len(noise) >= 1:
         weights["object"] = cfg.birth_w_object
     match = None
-    if len(noise) >= 2:
-        pair_t, pa, pb, mu_a, mu_b, lab_a, lab_b = [], [], [], [], [], [], []
-        for t, ts in state.types.items():
-            pairs = ts.arrays[5]
-            if pairs is None:
-                continue
-            pair_t.append(np.full(len(pairs[0]), t))
-            for out, part in zip((pa, pb, mu_a, mu_b, lab_a, lab_b), pairs):
-                out.append(part)
-        if pair_t:  # a list of arrays until concatenated
-            xy, labels = scene.xy[noise], scene.labels[noise]
-            dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-            np.fill_diagonal(dist, np.inf)
-            nn = np.argmin(dist, axis=1)  # nearest noise neighbour (ties: lowest index)
-            pair_t, pa, pb = np.concatenate(pair_t), np.concatenate(pa), np.concatenate(pb)
-            mu_a, mu_b = np.concatenate(mu_a), np.concatenate(mu_b)
-            lab_a, lab_b = np.concatenate(lab_a), np.concatenate(lab_b)
-            dx = xy[nn] - xy  # (E, 2)
-            dmu = mu_b - mu_a  # (Q, 2)
-            resid = np.linalg.norm(dx, axis=1)[:, None] - np.linalg.norm(dmu, axis=1)[None]
-            logpm = -0.5 * (resid / cfg.match_sigma) ** 2 + lab_a[:, labels].T + lab_b[:, labels[nn]].T
-            logpm -= logsumexp(logpm, axis=1, keepdims=True)
-            theta = _wrap(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
-            mid_x = 0.5 * (xy + xy[nn])  # (E, 2)
-            mid_mu = 0.5 * (mu_a + mu_b)  # (Q, 2)
-            c, sn = np.cos(theta), np.sin(theta)
-            centre = np.stack([mid_x[:, None, 0] - (c * mid_mu[None, :, 0] - sn * mid_mu[None, :, 1]),
-                               mid_x[:, None, 1] - (sn * mid_mu[None, :, 0] + c * mid_mu[None, :, 1])], axis=-1)
-            match = (pair_t, pa, pb, logpm, centre, theta)
-            weights["match"] = cfg.birth_w_match
+    rows = [_match_rows(problem, t, ts) for t, ts in state.types.items() if len(ts.parts) >= 2] \
+        if len(noise) >= 2 else []
+    if rows:  # the matching mode (5.22) over the ordered part pairs of each type
+        match = K.match(scene.xy[noise], scene.labels[noise], np.concatenate(rows), float(cfg.nw_kappa0),
+                        float(cfg.label_beta), float(cfg.match_sigma))
+        weights["match"] = cfg.birth_w_match
     z = sum(weights.values())
     return _BirthContext(noise, {k: math.log(v / z) for k, v in weights.items()}, crp_log, match)
 
@@ -383,19 +389,18 @@ def _pose_type_log_q(problem: Problem, s: int, ctx: _BirthContext, pose, t) -> f
     terms = []
     if t in ctx.crp_log and M.pose_on_table(pose, scene):
         terms.append(ctx.mode_logw["uniform"] + ctx.crp_log[t] - math.log(scene.area * 2 * math.pi))
+    cx, cy, th = map(float, pose)
     if "object" in ctx.mode_logw and t in ctx.crp_log:
-        d2 = np.sum((scene.xy[ctx.noise] - np.asarray(pose[:2])) ** 2, axis=1)
-        g = -0.5 * d2 / cfg.birth_object_sd**2 - math.log(2 * math.pi * cfg.birth_object_sd**2)
-        terms.append(ctx.mode_logw["object"] + ctx.crp_log[t] - math.log(2 * math.pi) + logsumexp(g)
+        var = cfg.birth_object_sd**2
+        lse = K.object_log_q(scene.xy[ctx.noise], cx, cy, var, math.log(2 * math.pi * var))
+        terms.append(ctx.mode_logw["object"] + ctx.crp_log[t] - math.log(2 * math.pi) + lse
                      - math.log(len(ctx.noise)))
-    if ctx.match is not None and t != NEW:
+    if ctx.match is not None and t != NEW and t in ctx.match[0]:
+        var, kappa = cfg.birth_match_sd**2, float(cfg.birth_match_kappa)
         pair_t, _, _, logpm, centre, theta = ctx.match
-        sel = pair_t == t
-        if sel.any():
-            d2 = np.sum((np.asarray(pose[:2]) - centre[:, sel]) ** 2, axis=-1)
-            g = (-0.5 * d2 / cfg.birth_match_sd**2 - math.log(2 * math.pi * cfg.birth_match_sd**2)
-                 + _log_vonmises(pose[2], theta[:, sel], cfg.birth_match_kappa))
-            terms.append(ctx.mode_logw["match"] + logsumexp(logpm[:, sel] + g) - math.log(len(ctx.noise)))
+        lse = K.match_log_q(pair_t, logpm, centre, theta, t, cx, cy, th, var, math.log(2 * math.pi * var), kappa,
+                            _log_vonmises_norm(kappa))
+        terms.append(ctx.mode_logw["match"] + lse - math.log(len(ctx.noise)))
     return float(logsumexp(terms)) if terms else -math.inf
 
 
@@ -429,38 +434,23 @@ def _associations(problem: Problem, state: State, s: int, ctx: _BirthContext, po
     Returns (parts tuple, log probability)."""
     cfg = problem.config
     scene = problem.data.scenes[s]
-    if len(ctx.noise) == 0:
+    e = len(ctx.noise)
+    if e == 0:
         return (), 0.0
-    xy = scene.xy[ctx.noise]
-    order = np.lexsort((ctx.noise, np.sum((xy - np.asarray(pose[:2])) ** 2, axis=1)))
-    u = M.to_cover_frame(xy, pose)
     ts = state.types.get(t)
     ids, n, sx, sxx, counts = _type_arrays(problem, ts)
     n_t = ts.n_instances if ts is not None else 0
-    base = np.empty((len(ctx.noise), len(ids) + 2))
-    if ids:
-        base[:, : len(ids)] = np.log(n / (n_t + cfg.c_p)) + _log_pred(problem, u, scene.labels[ctx.noise], n, sx,
-                                                                      sxx, counts)
-    base[:, len(ids)] = math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)) + _log_pred_new(problem, u)
-    base[:, len(ids) + 1] = _log_noise_weight(problem, s)
-    free = np.ones(len(ids) + 2, dtype=bool)
-    index = {k: a for a, k in enumerate(ids)}
-    parts, log_q = [], 0.0
-    for o in order:
-        w = np.where(free, base[o], -np.inf)
-        w -= logsumexp(w)
-        obj = int(ctx.noise[o])
-        if rng is not None:
-            choice = _categorical(rng, w)
-        else:
-            k = target.get(obj, None)
-            choice = len(ids) + 1 if k is None else (len(ids) if k == NEW else index[k])
-        log_q += w[choice]
-        if choice < len(ids):
-            free[choice] = False
-            parts.append((ids[choice], obj))
-        elif choice == len(ids):
-            parts.append((NEW, obj))
+    base, order = K.birth_table(scene.xy[ctx.noise], scene.labels[ctx.noise], *map(float, pose), n, sx, sxx, counts,
+                                float(n_t), float(cfg.c_p), math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)),
+                                math.log(problem.n_labels), _log_noise_weight(problem, s), _nw(cfg))
+    objs = ctx.noise[order].tolist()
+    if rng is not None:
+        r, fixed = rng.random(e), np.full(e, -1)  # the uniforms of the e draws in turn
+    else:
+        index = {k: a for a, k in enumerate(ids)} | {NEW: len(ids), None: len(ids) + 1}  # None: noise
+        r, fixed = np.zeros(e), np.array([index[target.get(obj)] for obj in objs], dtype=np.int64)
+    choices, log_q = K.assoc_walk(base, order, r, fixed)
+    parts = [(ids[c] if c < len(ids) else NEW, obj) for c, obj in zip(choices.tolist(), objs) if c <= len(ids)]
     return tuple(parts), float(log_q)
 
 
@@ -495,15 +485,62 @@ def propose_birth(rng, problem, state, s):
     return edit.finish(), -math.log(n_m + 1) - log_qb
 
 
-def propose_death(rng, problem, state, s):
-    """Death (5.17): remove a uniformly chosen instance; log ratio = log q_b(C_j) - log(1 / n_m)."""
+def propose_death(rng, problem, state, s, j=None):
+    """Death (5.17): remove instance j (uniformly chosen unless given); log ratio = log q_b(C_j) - log(1 / n_m)."""
     n_m = len(state.scenes[s].instances)
     if n_m == 0:
         return None
     edit = _Edit(problem, state)
-    inst = edit.detach(s, int(rng.integers(n_m)))
+    inst = edit.detach(s, int(rng.integers(n_m)) if j is None else j)
     new = edit.finish()
     return new, birth_log_q(problem, new, s, inst) + math.log(n_m)
+
+
+def propose_cover_split(rng, problem, state, s, j=None):
+    """Replace instance j (uniform unless given) by two fresh draws of q_b: C1 on the state without j, put at
+    j's position, then C2 on that state, put last. Its reverse is ``propose_cover_merge`` of the instance at j
+    with the last one. On ordered instance lists (the joint / n_m!, as birth and death treat them)
+
+        log r = log p(new) - log p(old) - log(n_m + 1) + log q_b(C_j | S0) - log q_b(C1 | S0) - log q_b(C2 | S1),
+
+    the choices of j (1 / n_m in both directions) cancelling. It splits an instance that covers two real
+    covers, which single births and deaths cannot do without a deep valley in between."""
+    n_m = len(state.scenes[s].instances)
+    if n_m == 0:
+        return None
+    j = int(rng.integers(n_m)) if j is None else j
+    edit = _Edit(problem, state)
+    old = edit.detach(s, j)
+    s0 = edit.finish()
+    c1, log_q1 = birth_sample(rng, problem, s0, s)
+    edit = _Edit(problem, s0)
+    edit.attach(s, c1, j)
+    s1 = edit.finish()
+    c2, log_q2 = birth_sample(rng, problem, s1, s)
+    edit = _Edit(problem, s1)
+    edit.attach(s, c2, n_m)
+    return edit.finish(), birth_log_q(problem, s0, s, old) - log_q1 - log_q2 - math.log(n_m + 1)
+
+
+def propose_cover_merge(rng, problem, state, s, j=None):
+    """Reverse of ``propose_cover_split``: replace the instance at j (uniform among all but the last unless
+    given) and the last one by one draw C of q_b on the state without both, put at j;
+    log r = log p(new) - log p(old) + log(n_m) + log q_b(C1 | S0) + log q_b(C2 | S1) - log q_b(C | S0)."""
+    n_m = len(state.scenes[s].instances)
+    if n_m < 2:
+        return None
+    j = int(rng.integers(n_m - 1)) if j is None else j
+    edit = _Edit(problem, state)
+    c2 = edit.detach(s, n_m - 1)
+    s1 = edit.finish()
+    edit = _Edit(problem, s1)
+    c1 = edit.detach(s, j)
+    s0 = edit.finish()
+    inst, log_q = birth_sample(rng, problem, s0, s)
+    edit = _Edit(problem, s0)
+    edit.attach(s, inst, j)
+    return (edit.finish(), birth_log_q(problem, s0, s, c1) + birth_log_q(problem, s1, s, c2) - log_q
+            + math.log(n_m))
 
 
 def propose_switch(rng, problem, state, s, j=None):
@@ -544,12 +581,7 @@ def _association_weights(problem, state, s, j, k):
     ts = state.types[inst.type]
     current = dict(inst.parts).get(k)
     part = ts.parts[k]
-    n, sx, sxx, counts = part.n, part.sx, part.sxx, part.counts
-    if current is not None:
-        u0 = M.to_cover_frame(scene.xy[current], inst.pose)
-        n, sx, sxx = n - 1, sx - u0, sxx - np.outer(u0, u0)
-        counts = counts.copy()
-        counts[scene.labels[current]] -= 1
+    n = part.n - (current is not None)
     free = sorted(state.scenes[s].noise | ({current} if current is not None else set()))
     others = ts.n_instances - 1
     logw = np.empty(len(free) + 1)
@@ -559,8 +591,9 @@ def _association_weights(problem, state, s, j, k):
         logw[1 + free.index(current)] = 0.0
         return [None] + free, logw, current
     if free:
-        u = M.to_cover_frame(scene.xy[free], inst.pose)
-        lp = _log_pred(problem, u, scene.labels[free], np.array([n], float), sx[None], sxx[None], counts[None])[:, 0]
+        drop = free.index(current) if current is not None else -1  # the part's statistics without it
+        lp = K.gibbs_pred(scene.xy[free], scene.labels[free], *map(float, inst.pose), drop, float(part.n), part.sx,
+                          part.sxx, part.counts, _nw(cfg))
         logw[1:] = -_log_noise_weight(problem, s) + math.log(n / (others - n + cfg.c_p)) + lp
     return [None] + free, logw, current
 
@@ -621,9 +654,21 @@ def accept(rng, state: State, proposal) -> tuple[State, bool]:
     return state, False
 
 
+MERGE_SPLIT_PER_INSTANCES = 10
+SWITCH_FRACTION = 0.25  # of the instances get a switch (5.18) each sweep; every one gets a re-typing
+
+
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
-    """One iteration: per movable scene two birth-or-death moves; per instance a switch, a shift, the Gibbs
-    association of every existing part and a new-part +/- move. ``counts`` accumulates [proposed, accepted] per move."""
+    """One iteration of every move, each fed to ``accept``. Per movable scene: two birth-or-death moves (5.17),
+    a cover split-or-merge and a shed-or-absorb (``scene_retype``). Per instance: a switch (5.18) for a
+    ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
+    proposal (``scene_pose``), the Gibbs association of every existing part (5.20) and a new-part +/- move
+    (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
+    part merge-or-split per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
+    move, as do "part_merge" and "part_split") and a frame move of every type (``scene_merge``).
+    ``counts`` accumulates [proposed, accepted] per move."""
+    from spatialzoo.inference import scene_merge, scene_pose, scene_retype  # they build on this module
+
     counts = {} if counts is None else counts
 
     def run(name, proposal):
@@ -642,12 +687,26 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
                     run("birth", propose_birth(rng, problem, state, s))
             elif "death" in moves:
                 run("death", propose_death(rng, problem, state, s))
+        if rng.random() < 0.5:
+            if "cover_split" in moves:
+                run("cover_split", propose_cover_split(rng, problem, state, s))
+        elif "cover_merge" in moves:
+            run("cover_merge", propose_cover_merge(rng, problem, state, s))
+        if rng.random() < 0.5:
+            if "shed" in moves:
+                run("shed", scene_retype.propose_shed(rng, problem, state, s))
+        elif "absorb" in moves:
+            run("absorb", scene_retype.propose_absorb(rng, problem, state, s))
         j = 0
         while j < len(state.scenes[s].instances):
-            if "switch" in moves:
+            if "switch" in moves and rng.random() < SWITCH_FRACTION:
                 run("switch", propose_switch(rng, problem, state, s, j))
+            if "retype" in moves:
+                run("retype", scene_retype.propose_retype(rng, problem, state, s, j))
             if "shift" in moves:
                 run("shift", propose_shift(rng, problem, state, s, j))
+            if "pose" in moves:
+                run("pose", scene_pose.propose_pose(rng, problem, state, s, j))
             if "assoc_existing" in moves:
                 t = state.scenes[s].instances[j].type
                 for k in list(state.types[t].parts):
@@ -658,21 +717,34 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             if "assoc_new" in moves:
                 run("assoc_new", propose_assoc_new(rng, problem, state, s, j))
             j += 1
+    if len(problem.movable) < len(problem.data.scenes):
+        return state  # the type-level moves would change the scenes held fixed
+    n_global = max(1, sum(len(sc.instances) for sc in state.scenes) // MERGE_SPLIT_PER_INSTANCES)
+    for _ in range(n_global):
+        if "merge" in moves or "split" in moves:
+            run(*scene_merge.propose_merge_split(rng, problem, state))
+        if "part_merge" in moves or "part_split" in moves:
+            run(*scene_merge.propose_part_merge_split(rng, problem, state))
+    if "type_frame" in moves:
+        for t in sorted(state.types):
+            run("type_frame", scene_merge.propose_type_frame(rng, problem, state, t))
     return state
 
 
 # --- summaries of a state -----------------------------------------------------------------------------------
 
 def summarize(state: State, problem: Problem) -> dict:
-    """Per-draw variables: n_covers (scene), n_types, n_parts, log_joint, cover_of and part_of (object).
+    """Per-draw variables: n_covers (scene), n_types, n_parts, log_joint, cover_of, part_of and type_of (object).
 
     cover_of: the instance's rank within its scene by its lowest object index (-1 for noise); part_of: a
-    (type, part) id numbered by first appearance over the objects in file order (-1 for noise)."""
-    cover, part_of = [], []
+    (type, part) id and type_of: the type id of the object's cover, both numbered by first appearance over the
+    objects in file order (-1 for noise), so that they do not depend on the sampler's arbitrary labels."""
+    objects = {"cover_of": [], "part_of": [], "type_of": []}
     keys: dict = {}
+    type_keys: dict = {}
     for s, sc in enumerate(state.scenes):
         n = problem.data.scenes[s].n_objects
-        cv, pt = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
+        cv, pt, ty = (np.full(n, -1, dtype=np.int64) for _ in range(3))
         ranked = sorted((inst for inst in sc.instances if inst.parts), key=lambda inst: min(i for _, i in inst.parts))
         lookup = {}
         for r, inst in enumerate(ranked):
@@ -681,15 +753,15 @@ def summarize(state: State, problem: Problem) -> dict:
                 lookup[i] = (inst.type, k)
         for i in sorted(lookup):
             pt[i] = keys.setdefault(lookup[i], len(keys))
-        cover.append(cv)
-        part_of.append(pt)
+            ty[i] = type_keys.setdefault(lookup[i][0], len(type_keys))
+        for name, values in zip(objects, (cv, pt, ty)):
+            objects[name].append(values)
     return {
         "n_covers": np.array([len(sc.instances) for sc in state.scenes], dtype=np.int64),
         "n_types": len(state.types),
         "n_parts": sum(len(ts.parts) for ts in state.types.values()),
         "log_joint": state.log_joint,
-        "cover_of": np.concatenate(cover) if cover else np.zeros(0, np.int64),
-        "part_of": np.concatenate(part_of) if part_of else np.zeros(0, np.int64),
+        **{name: np.concatenate(v) if v else np.zeros(0, np.int64) for name, v in objects.items()},
     }
 
 
@@ -701,47 +773,157 @@ class ChainResult(NamedTuple):
     final_states: list
     sampling_seconds: float
     interrupted: bool
+    kept: list | None = None  # per chain, ``keep(state, problem)`` of each kept draw (``run_chains``)
+
+
+class _Group(NamedTuple):
+    """Per chain of a group run by ``_run_group``: summaries, move counts and kept values of the kept draws, and
+    the final states."""
+
+    out: list
+    counts: list
+    kept: list
+    states: list
+    interrupted: bool
+
+
+def _run_group(problem, rngs, states, draws, warmup, keep, report, stop=None) -> _Group:
+    """Sweep the chains of ``rngs`` round-robin from ``states``, calling ``report(j, state, kept)`` after each
+    sweep of chain j. A KeyboardInterrupt, or ``stop`` set (checked between rounds), ends the run."""
+    states = list(states)
+    out, cnt, kept = ([[] for _ in states] for _ in range(3))
+    interrupted = False
+    try:
+        for it in range(warmup + draws):
+            if stop is not None and stop.is_set():
+                interrupted = True
+                break
+            for j, rng in enumerate(rngs):
+                counts: dict = {}
+                states[j] = sweep(rng, problem, states[j], counts)
+                if it >= warmup:
+                    out[j].append(summarize(states[j], problem))
+                    cnt[j].append(counts)
+                    if keep is not None:
+                        kept[j].append(keep(states[j], problem))
+                report(j, states[j], it >= warmup)
+    except KeyboardInterrupt:
+        interrupted = True
+    return _Group(out, cnt, kept, states, interrupted)
+
+
+_WORKER: dict = {}  # in a worker process: its progress queue and stop event (``_init_worker``)
+
+
+def _init_worker(queue, stop) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it sets ``stop``
+    _WORKER.update(queue=queue, stop=stop)
+
+
+def _worker_group(problem, ids, rngs, states, draws, warmup, keep) -> _Group:
+    def report(j, state, kept):
+        _WORKER["queue"].put((ids[j], state.log_joint, len(state.types), kept))
+
+    return _run_group(problem, rngs, states, draws, warmup, keep, report, _WORKER["stop"])
+
+
+def _follow(futures, queue, report) -> None:
+    """Pass the workers' progress messages to ``report`` until every future is done or one has failed."""
+    while True:
+        try:
+            report(*queue.get(timeout=0.1))
+        except Empty:
+            if all(f.done() for f in futures) or any(f.done() and f.exception() for f in futures):
+                return
+
+
+def _run_parallel(problem, rngs, states, draws, warmup, keep, workers, report) -> dict:
+    """{chain ids: _Group}: chain c runs in process c % ``workers``. The processes come from a forkserver that
+    preloads this module and the one of ``keep`` when it starts, on the first call (forking a process in which
+    jax may have started threads is unsafe; spawning re-imports everything per process). A KeyboardInterrupt
+    tells the workers to stop after their current round and collects what each finished."""
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        extra = [getattr(keep, "func", keep).__module__] if keep is not None else []
+        ctx.set_forkserver_preload(["__main__", __name__, *extra])
+    queue, stop = ctx.Queue(), ctx.Event()
+    futures: dict = {}
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue, stop)) as pool:
+        try:
+            for ids in (tuple(range(w, len(rngs), workers)) for w in range(workers)):
+                futures[ids] = pool.submit(_worker_group, problem, ids, [rngs[c] for c in ids],
+                                           [states[c] for c in ids], draws, warmup, keep)
+            _follow(futures.values(), queue, report)
+        except KeyboardInterrupt:
+            stop.set()
+            _follow(futures.values(), queue, report)
+        stop.set()  # a failed worker stops the others
+        groups = {ids: f.result() for ids, f in futures.items()}
+    while True:  # the last messages, flushed when the workers exited
+        try:
+            report(*queue.get_nowait())
+        except Empty:
+            return groups
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int, progress: bool = True,
-               init_states: list | None = None, on_sweep: Callable | None = None) -> ChainResult:
-    """Run ``chains`` chains round-robin (so an interrupt leaves them equally long), keeping ``draws`` sweeps
-    after ``warmup``. Starts from the all-noise state unless ``init_states`` (one per chain) are given. A
-    KeyboardInterrupt keeps every completed draw."""
+               init_states: list | None = None, on_sweep: Callable | None = None, workers: int | None = None,
+               keep: Callable | None = None) -> ChainResult:
+    """Run ``chains`` chains of ``warmup`` + ``draws`` sweeps, keeping the last ``draws``, from the all-noise
+    state unless ``init_states`` (one per chain) are given. Chain c draws from
+    ``SeedSequence(seed).spawn(chains)[c]``, so the draws do not depend on ``workers``, the number of processes
+    (default: one per chain, at most one per available core; a script using several needs the
+    ``if __name__ == "__main__":`` guard of multiprocessing); each process runs its chains round-robin.
+    ``on_sweep(chain, state)``, called after every sweep, runs all chains in this process. ``keep(state,
+    problem)`` (picklable) is evaluated on every kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps
+    every completed draw, cut to the shortest chain."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     rngs = [np.random.default_rng(ss) for ss in np.random.SeedSequence(seed).spawn(chains)]
     states = list(init_states) if init_states is not None else [empty_state(problem)] * chains
     if len(states) != chains:
         raise ValueError(f"init_states: expected {chains} states, got {len(states)}")
-    out = [[] for _ in range(chains)]
-    cnt = [[] for _ in range(chains)]
-    interrupted = False
+    workers = min(chains, workers or _cores())
+    bar = tqdm(total=(warmup + draws) * chains, disable=not progress, desc=f"scene exact ({workers} processes)",
+               unit="sweep")
+
+    def report(c, log_joint, n_types, kept):
+        bar.update(1)
+        if c == 0 and kept:
+            bar.set_postfix(log_joint=f"{log_joint:.1f}", types=n_types)
+
     start = time.perf_counter()
-    bar = tqdm(total=(warmup + draws) * chains, disable=not progress, desc="scene exact", unit="sweep")
     try:
-        for it in range(warmup + draws):
-            for c in range(chains):
-                counts: dict = {}
-                states[c] = sweep(rngs[c], problem, states[c], counts)
-                if it >= warmup:
-                    out[c].append(summarize(states[c], problem))
-                    cnt[c].append(counts)
+        if on_sweep is not None or workers == 1:
+            def serial(j, state, kept):
+                report(j, state.log_joint, len(state.types), kept)
                 if on_sweep is not None:
-                    on_sweep(c, states[c])
-                bar.update(1)
-            if it >= warmup:
-                bar.set_postfix(log_joint=f"{states[0].log_joint:.1f}", types=len(states[0].types))
-    except KeyboardInterrupt:
-        interrupted = True
+                    on_sweep(j, state)
+
+            groups = {tuple(range(chains)): _run_group(problem, rngs, states, draws, warmup, keep, serial)}
+        else:
+            groups = _run_parallel(problem, rngs, states, draws, warmup, keep, workers, report)
     finally:
         bar.close()
     seconds = time.perf_counter() - start
-    n = min(len(o) for o in out)
+    per_chain = {c: ([], [], [], states[c]) for c in range(chains)}  # chains an interrupt kept from starting
+    for ids, g in groups.items():
+        per_chain.update({c: (g.out[j], g.counts[j], g.kept[j], g.states[j]) for j, c in enumerate(ids)})
+    out, cnt, kept, finals = (list(x) for x in zip(*(per_chain[c] for c in range(chains))))
+    n = min(len(x) for x in out + cnt + (kept if keep is not None else []))
     if n == 0:
         raise KeyboardInterrupt("interrupted before the first kept draw")
     draws_out = {k: np.array([[d[k] for d in o[:n]] for o in out]) for k in out[0][0]}
     counts_out = {m: (np.array([[cc.get(m, [0, 0])[0] for cc in c[:n]] for c in cnt]),
                       np.array([[cc.get(m, [0, 0])[1] for cc in c[:n]] for c in cnt])) for m in MOVES}
-    return ChainResult(draws_out, counts_out, states, seconds, interrupted)
+    interrupted = any(g.interrupted for g in groups.values()) or sum(map(len, groups)) < chains
+    return ChainResult(draws_out, counts_out, finals, seconds, interrupted,
+                       [k[:n] for k in kept] if keep is not None else None)
 
 
 def save_states(path, problem: Problem, states: list) -> Path:

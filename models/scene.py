@@ -77,6 +77,9 @@ class SceneConfig:
     birth_w_uniform: float = 0.1
     birth_w_object: float = 0.45
     birth_w_match: float = 0.45
+    frame_sd_xy: float = 0.05  # type-frame move (inference/scene_merge.py)
+    frame_sd_theta: float = 0.15
+    split_frame_sd: float = 0.05  # a split's new frame: t ~ N(centre of the new type's objects, sd^2 I)
 
     def __post_init__(self):
         for f in fields(self):

@@ -1,0 +1,496 @@
+r"""Type-level moves of the exact scene sampler: merge / split of two cover types and the shift of a type's frame.
+
+The thesis' moves (5.17-5.21) change one instance at a time, so a type that the sampler created twice cannot
+become one: moving a single instance into the other copy must create that copy's missing parts and pays the
+CRP / IBP terms of 5.12-5.14 at once (12-16 nats on the default tables). Thesis Sec. 6.1.3 proposes the two
+global moves implemented here.
+
+Frame transforms
+----------------
+A type's parts live in its cover frame, u = R(theta)^T (x - c) (5.15). A transform g = (phi, t) maps type B's
+frame into type A's, u_A = R(phi) u_B + t; the object locations stay, so every instance of B gets the pose
+theta' = theta - phi, c' = c - R(theta') t (``_forward``), a bijection of the poses with unit Jacobian. The
+part statistics follow (sx' = R sx + n t, ...); ``_Edit`` recomputes them from the objects.
+
+Type frame (``propose_type_frame``, the first idea of Sec. 6.1.3): one type's frame moves by a Gaussian
+g = (phi, t), phi ~ N(0, frame_sd_theta^2), t ~ N(0, frame_sd_xy^2 I). The inverse (-phi, -R(-phi) t) has the
+same density, so the move is symmetric: log ratio 0. It moves all instances of a type together along the
+direction that single shifts (5.19) cannot take, since every instance is held by the others' parts.
+
+Merge / split (Sec. 6.1.3's second idea; sequentially allocated, Dahl 2003, Jain & Neal 2004)
+------------------------------------------------------------------------------------------------------
+Pick an ordered pair of distinct instances (i, j) uniformly among all instances, and a uniform order sigma of
+the other instances of their type(s). If t_i != t_j, *merge*: type B = t_j joins type A = t_i. If t_i = t_j,
+*split*: i's group keeps the type, j's group becomes a new type.
+
+Merge from the split state S: (1) a part matching m: B's parts, in a canonical order (by their first object),
+each choose a free part of A or none, with probability q_m(m | S) proportional to label agreement
+sum_l p_a(l) p_b(l) (5.16 predictives) and agreement of the parts' distances from their type's centroid;
+(2) g ~ q_g(g | S, m): phi ~ vonMises(phi_hat, kappa) around the weighted Procrustes rotation of B's matched
+part means onto A's (uniform when fewer than two matched parts fix it), t ~ N(t_hat(phi), sigma_t^2 I) with
+t_hat aligning the matched centroids; (3) B's instances get the transformed poses and matched parts join A's.
+
+Split from the merged state M: (1) i's instances seed group 0, j's group 1, and the other instances are
+allocated in the order sigma, each with probability q_a proportional to (group size) x (activation
+predictive of its parts) x (5.15-5.16 predictives of its objects under the group's parts so far); (2) g =
+(phi, t): phi ~ U(-pi, pi), t ~ N(c_1, split_frame_sd^2 I), c_1 the mean relative position (M's frame) of group
+1's objects; (3) group 1's instances get the inverse-transformed poses and a new type, each merged part
+splitting into the parts of the two groups.
+
+The reverse of a split with (i, j, sigma, g) is the merge with the same (i, j, sigma, g) and the matching
+that the split implies (a B part is matched with the A part it was split from), and conversely. The pair and
+sigma have the same probability in both directions, the pose map has unit Jacobian, so
+
+    log r_merge = log p(M) - log p(S) + log q_a(groups | M, sigma) + log q_s(g | M, groups)
+                  - log q_m(m | S) - log q_g(g | S, m),
+
+and log r_split = -log r_merge for the same pair of states. Both directions evaluate every density from the
+states at hand: S is built before q_m and q_g are scored, M before q_a and q_s. The moves need every scene to
+be movable (a parse holds the training scenes fixed; there they are not proposed).
+"""
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from spatialzoo.inference import scene as I
+from spatialzoo.models import scene as M
+
+MATCH_NONE_LOG_WEIGHT = math.log(0.1)  # log weight of leaving a B part unmatched (a label match has ~0.8)
+MATCH_RADIUS_SD = 0.05  # m: tolerance of the parts' distances from their type's centroid
+ACTIVATION_PSEUDO = 0.5  # pseudo-counts of the allocation's activation predictive
+
+
+def _forward(pose, g):
+    """Pose of an instance whose type's frame is mapped by g = (phi, t): u' = R(phi) u + t."""
+    phi, t = g
+    theta = float(I._wrap(pose[2] - phi))
+    c = np.asarray(pose[:2]) - M.rotation(theta) @ t
+    return (float(c[0]), float(c[1]), theta)
+
+
+def _backward(pose, g):
+    """Inverse of ``_forward``."""
+    phi, t = g
+    c = np.asarray(pose[:2]) + M.rotation(pose[2]) @ t
+    return (float(c[0]), float(c[1]), float(I._wrap(pose[2] + phi)))
+
+
+def _refs(state: I.State, types=None):
+    """(scene, position) of every instance (of ``types`` when given), in canonical order."""
+    return [(s, j) for s, sc in enumerate(state.scenes) for j, inst in enumerate(sc.instances)
+            if types is None or inst.type in types]
+
+
+# --- type frame ---------------------------------------------------------------------------------------------
+
+def propose_type_frame(rng, problem: I.Problem, state: I.State, t):
+    """Move the frame of type t by a symmetric Gaussian g (all its instances' poses move together)."""
+    cfg = problem.config
+    g = (float(rng.normal(0, cfg.frame_sd_theta)), rng.normal(0, cfg.frame_sd_xy, 2))
+    return _Renamer(problem, state, t).retype(_refs(state, {t}), lambda p: _forward(p, g), lambda k: k), 0.0
+
+
+# --- the pieces of the merge / split proposal -----------------------------------------------------------------
+
+def _objects(problem, state, ref):
+    """(part ids, relative positions (n, 2), labels) of the objects of the instance at ``ref``."""
+    s, j = ref
+    inst = state.scenes[s].instances[j]
+    scene = problem.data.scenes[s]
+    idx = np.array([i for _, i in inst.parts], dtype=np.int64)
+    u = M.to_cover_frame(scene.xy[idx], inst.pose).reshape(-1, 2)
+    return [k for k, _ in inst.parts], u, scene.labels[idx]
+
+
+def _allocation(problem, state, t, i, j, order, rng=None, target=None):
+    """Sequential allocation of type t's instances to group 0 (seeded by i) and 1 (seeded by j), in ``order``:
+    samples (rng) or scores ``target`` (ref -> group). Returns (ref -> group, log q_a)."""
+    ids = sorted(state.types[t].parts)
+    col = {k: c for c, k in enumerate(ids)}
+    n_p, n_l = len(ids), problem.n_labels
+    n, sx = np.zeros((2, n_p)), np.zeros((2, n_p, 2))
+    sxx, counts = np.zeros((2, n_p, 2, 2)), np.zeros((2, n_p, n_l))
+    size = np.zeros(2)
+    groups, log_q = {}, 0.0
+
+    def add(ref, g, obj):
+        ks, u, lab = obj
+        cols = [col[k] for k in ks]
+        n[g, cols] += 1
+        sx[g, cols] += u
+        sxx[g, cols] += u[:, :, None] * u[:, None, :]
+        counts[g, cols, lab] += 1
+        size[g] += 1
+        groups[ref] = g
+
+    add(i, 0, _objects(problem, state, i))
+    add(j, 1, _objects(problem, state, j))
+    for ref in order:
+        obj = _objects(problem, state, ref)
+        cols = [col[k] for k in obj[0]]
+        used = np.zeros(n_p, dtype=bool)
+        used[cols] = True
+        logw = np.log(size)
+        for g in (0, 1):
+            act = (n[g] + ACTIVATION_PSEUDO) / (size[g] + 2 * ACTIVATION_PSEUDO)
+            logw[g] += np.log(act[used]).sum() + np.log1p(-act[~used]).sum()
+            if cols:
+                lp = I._log_pred(problem, obj[1], obj[2], n[g], sx[g], sxx[g], counts[g])
+                logw[g] += lp[np.arange(len(cols)), cols].sum()
+        logw -= I.logsumexp(logw)
+        g = I._categorical(rng, logw) if rng is not None else target[ref]
+        log_q += logw[g]
+        add(ref, g, obj)
+    return groups, float(log_q)
+
+
+def _part_first_object(state, t):
+    """Part id -> its first object (scene, object index), a canonical order of a type's parts."""
+    first = {}
+    for s, sc in enumerate(state.scenes):
+        for inst in sc.instances:
+            if inst.type == t:
+                for k, i in inst.parts:
+                    first[k] = min(first.get(k, (s, i)), (s, i))
+    return first
+
+
+def _part_summary(problem, ts: I.TypeState):
+    """Part id -> (mean relative position, label predictive (5.16), count), and the type's centroid."""
+    cfg = problem.config
+    out = {k: (q.sx / q.n, (q.counts + cfg.label_beta) / (q.n + problem.n_labels * cfg.label_beta), q.n)
+           for k, q in ts.parts.items()}
+    total = sum(q.n for q in ts.parts.values())
+    centroid = sum(q.sx for q in ts.parts.values()) / total if total else np.zeros(2)
+    return out, centroid
+
+
+def _matching(problem, state, ta, tb, rng=None, target=None):
+    """B's parts (first object order) each choose a free part of A or none: samples (rng) or scores ``target``
+    (B part -> A part or None). Returns (B part -> A part or None, log q_m)."""
+    a_sum, a_cen = _part_summary(problem, state.types[ta])
+    b_sum, b_cen = _part_summary(problem, state.types[tb])
+    first = _part_first_object(state, tb)
+    free = sorted(a_sum)
+    radius_a = {a: float(np.linalg.norm(a_sum[a][0] - a_cen)) for a in free}
+    matching, log_q = {}, 0.0
+    for b in sorted(b_sum, key=first.get):
+        mu_b, lab_b, _ = b_sum[b]
+        r_b = float(np.linalg.norm(mu_b - b_cen))
+        options = [None] + free
+        logw = np.array([MATCH_NONE_LOG_WEIGHT] + [
+            math.log(float(a_sum[a][1] @ lab_b)) - 0.5 * ((radius_a[a] - r_b) / MATCH_RADIUS_SD) ** 2
+            for a in free])
+        logw -= I.logsumexp(logw)
+        c = I._categorical(rng, logw) if rng is not None else options.index(target[b])
+        log_q += logw[c]
+        matching[b] = options[c]
+        if options[c] is not None:
+            free.remove(options[c])
+    return matching, float(log_q)
+
+
+class _FrameFit(NamedTuple):
+    """q_g(g | S, m): phi ~ vonMises(phi_hat, kappa) (uniform when phi_hat is None), t ~ N(a - R(phi) b, sd^2 I)."""
+
+    phi_hat: float | None
+    kappa: float
+    a: np.ndarray
+    b: np.ndarray
+    sd: float
+
+
+def _frame_fit(problem, state, ta, tb, matching) -> _FrameFit:
+    """Weighted Procrustes fit of B's matched part means onto A's, with scales from the parts' spreads."""
+    cfg = problem.config
+    pairs = [(a, b) for b, a in matching.items() if a is not None]
+    types_a, types_b = state.types[ta].parts, state.types[tb].parts
+    if not pairs:
+        _, a_cen = _part_summary(problem, state.types[ta])
+        _, b_cen = _part_summary(problem, state.types[tb])
+        return _FrameFit(None, 0.0, a_cen, b_cen, cfg.split_frame_sd)
+    pa = np.array([types_a[a].sx / types_a[a].n for a, _ in pairs])
+    pb = np.array([types_b[b].sx / types_b[b].n for _, b in pairs])
+    na = np.array([types_a[a].n for a, _ in pairs], dtype=float)
+    nb = np.array([types_b[b].n for _, b in pairs], dtype=float)
+    w = na * nb / (na + nb)
+    a_bar, b_bar = w @ pa / w.sum(), w @ pb / w.sum()
+    spread = [(np.trace(q.sxx) - q.sx @ q.sx / q.n + 2 * cfg.nw_t0) / (2 * (q.n + 1))
+              for q in [types_a[a] for a, _ in pairs] + [types_b[b] for _, b in pairs]]
+    sd = float(np.clip(math.sqrt(np.mean(spread) * (1 / na.sum() + 1 / nb.sum())), 0.002, cfg.split_frame_sd))
+    db, da = pb - b_bar, pa - a_bar
+    rms = math.sqrt(float(w @ np.sum(db**2, axis=1)) / w.sum())
+    if len(pairs) < 2 or rms < 0.01:
+        return _FrameFit(None, 0.0, a_bar, b_bar, sd)
+    phi_hat = math.atan2(float(w @ (db[:, 0] * da[:, 1] - db[:, 1] * da[:, 0])),
+                         float(w @ (db[:, 0] * da[:, 0] + db[:, 1] * da[:, 1])))
+    phi_sd = min(max(sd / rms, 0.005), 1.0)
+    return _FrameFit(phi_hat, 1.0 / phi_sd**2, a_bar, b_bar, sd)
+
+
+def _frame_draw(rng, fit: _FrameFit):
+    phi = rng.uniform(-math.pi, math.pi) if fit.phi_hat is None else I._wrap(rng.vonmises(fit.phi_hat, fit.kappa))
+    t = fit.a - M.rotation(phi) @ fit.b + rng.normal(0, fit.sd, 2)
+    return float(phi), t
+
+
+def _frame_log_q(fit: _FrameFit, g) -> float:
+    phi, t = g
+    log_phi = (-math.log(2 * math.pi) if fit.phi_hat is None
+               else float(I._log_vonmises(phi, fit.phi_hat, fit.kappa)))
+    d = t - (fit.a - M.rotation(phi) @ fit.b)
+    return log_phi - 0.5 * float(d @ d) / fit.sd**2 - math.log(2 * math.pi * fit.sd**2)
+
+
+def _group_centre(problem, state, refs) -> np.ndarray:
+    """Mean relative position of the objects of ``refs`` (zero when they have none)."""
+    u = [_objects(problem, state, r)[1] for r in refs]
+    u = np.concatenate(u) if u else np.zeros((0, 2))
+    return u.mean(axis=0) if len(u) else np.zeros(2)
+
+
+def _split_frame_log_q(problem, merged, group1, g) -> float:
+    """log q_s(g | M, groups): phi uniform, t ~ N(c_1, split_frame_sd^2 I)."""
+    sd = problem.config.split_frame_sd
+    d = g[1] - _group_centre(problem, merged, group1)
+    return -math.log(2 * math.pi) - 0.5 * float(d @ d) / sd**2 - math.log(2 * math.pi * sd**2)
+
+
+# --- the moves ------------------------------------------------------------------------------------------------
+
+class MergeSplit(NamedTuple):
+    """The random choices of one merge / split proposal: the ordered pair, the allocation order, the frame."""
+
+    i: tuple
+    j: tuple
+    order: list
+
+
+def _choose(rng, state) -> MergeSplit | None:
+    refs = _refs(state)
+    if len(refs) < 2:
+        return None
+    a = int(rng.integers(len(refs)))
+    b = int(rng.integers(len(refs) - 1))
+    i, j = refs[a], refs[b + (b >= a)]
+    types = {state.scenes[s].instances[p].type for s, p in (i, j)}
+    others = [r for r in _refs(state, types) if r not in (i, j)]
+    return MergeSplit(i, j, [others[k] for k in rng.permutation(len(others))])
+
+
+def _type_of(state, ref):
+    return state.scenes[ref[0]].instances[ref[1]].type
+
+
+class Move(NamedTuple):
+    """A merge or split: the new state, log q of the forward choices, log q of the reverse move's choices, the
+    frame g and what the reverse move must choose (the groups for a split, the matching for a merge)."""
+
+    state: I.State
+    log_fwd: float
+    log_rev: float
+    g: tuple
+    reverse: dict
+
+
+def merge(rng, problem, split_state, choice: MergeSplit, matching=None, g=None) -> Move:
+    """Merge type t_j into t_i, sampling the matching and the frame unless given."""
+    ta, tb = _type_of(split_state, choice.i), _type_of(split_state, choice.j)
+    if matching is None:
+        matching, log_m = _matching(problem, split_state, ta, tb, rng=rng)
+    else:
+        _, log_m = _matching(problem, split_state, ta, tb, target=matching)
+    fit = _frame_fit(problem, split_state, ta, tb, matching)
+    g = _frame_draw(rng, fit) if g is None else g
+    log_g = _frame_log_q(fit, g)
+    group1 = _refs(split_state, {tb})
+    edit = _Renamer(problem, split_state, ta)
+    rename = {b: (a if a is not None else edit.new_part()) for b, a in sorted(matching.items())}
+    merged = edit.retype(group1, lambda p: _forward(p, g), rename.get)
+    target = {r: int(r in group1) for r in choice.order}
+    _, log_a = _allocation(problem, merged, ta, choice.i, choice.j, choice.order, target=target)
+    groups = target | {choice.i: 0, choice.j: 1}
+    return Move(merged, log_m + log_g, log_a + _split_frame_log_q(problem, merged, group1, g), g, groups)
+
+
+def split(rng, problem, merged_state, choice: MergeSplit, groups=None, g=None) -> Move:
+    """Split type t_i = t_j, sampling the allocation and the frame unless given."""
+    t = _type_of(merged_state, choice.i)
+    if groups is None:
+        groups, log_a = _allocation(problem, merged_state, t, choice.i, choice.j, choice.order, rng=rng)
+    else:
+        groups, log_a = _allocation(problem, merged_state, t, choice.i, choice.j, choice.order, target=groups)
+    group1 = [r for r in _refs(merged_state, {t}) if groups[r] == 1]
+    if g is None:
+        c1 = _group_centre(problem, merged_state, group1)
+        g = (float(rng.uniform(-math.pi, math.pi)), c1 + rng.normal(0, problem.config.split_frame_sd, 2))
+    log_s = _split_frame_log_q(problem, merged_state, group1, g)
+    tb = merged_state.next_type
+    edit = _Renamer(problem, merged_state, tb, new_type=True)
+    rename = {k: edit.new_part() for k in sorted({k for s, p in group1
+                                                   for k, _ in merged_state.scenes[s].instances[p].parts})}
+    state = edit.retype(group1, lambda p: _backward(p, g), rename.get)
+    matching = {b: (k if k in state.types[t].parts else None) for k, b in rename.items()}
+    _, log_m = _matching(problem, state, t, tb, target=matching)
+    log_g = _frame_log_q(_frame_fit(problem, state, t, tb, matching), g)
+    return Move(state, log_a + log_s, log_m + log_g, g, matching)
+
+
+class _Renamer:
+    """Moves instances into one type, allocating that type's new part ids (and the type id when new)."""
+
+    def __init__(self, problem, state, t, new_type=False):
+        self.problem, self.state, self.t = problem, state, t
+        self.edit = I._Edit(problem, state)
+        if new_type:
+            self.edit.next_type += 1
+        self.ty = self.edit._type(t)
+
+    def new_part(self) -> int:
+        k = self.ty[2]
+        self.ty[2] += 1
+        return k
+
+    def retype(self, refs, pose_map, part_map) -> I.State:
+        for s, j in refs:
+            inst = self.state.scenes[s].instances[j]
+            self.edit.detach(s, j)
+            parts = tuple((part_map(k), i) for k, i in inst.parts)
+            self.edit.attach(s, I.Instance(pose_map(inst.pose), self.t, parts), j)
+        return self.edit.finish()
+
+
+def propose_merge_split(rng, problem: I.Problem, state: I.State):
+    """One merge or split proposal: ("merge" or "split", (new state, log proposal ratio)), or (None, None) when
+    fewer than two instances exist or some scene is held fixed."""
+    if len(problem.movable) != len(problem.data.scenes):
+        return None, None
+    choice = _choose(rng, state)
+    if choice is None:
+        return None, None
+    kind, move = ("merge", merge) if _type_of(state, choice.i) != _type_of(state, choice.j) else ("split", split)
+    m = move(rng, problem, state, choice)
+    return kind, (m.state, m.log_rev - m.log_fwd)
+
+
+# --- merge / split of two parts of one type ---------------------------------------------------------------------
+
+def _members(problem, state, t):
+    """Every association of type t as (scene, position, part, object, u, label), in canonical order."""
+    out = []
+    for s, sc in enumerate(state.scenes):
+        scene = problem.data.scenes[s]
+        for j, inst in enumerate(sc.instances):
+            if inst.type == t:
+                for k, i in inst.parts:
+                    out.append((s, j, k, i, M.to_cover_frame(scene.xy[i], inst.pose), int(scene.labels[i])))
+    return out
+
+
+def _key(m):
+    """A member's identity that survives renaming its part: (scene, position, object)."""
+    return m[0], m[1], m[3]
+
+
+def _part_allocation(problem, a, b, order, rng=None, target=None):
+    """Sequential allocation of a part's members to group 0 (seeded by member a) and 1 (by b), in ``order``,
+    each with probability proportional to (group size) x its 5.15-5.16 predictive under the group: samples (rng)
+    or scores ``target`` (member key -> group). Returns (member key -> group, log q)."""
+    n, sx = np.zeros(2), np.zeros((2, 2))
+    sxx, counts = np.zeros((2, 2, 2)), np.zeros((2, problem.n_labels))
+    groups, log_q = {}, 0.0
+
+    def add(m, g):
+        u = m[4]
+        n[g] += 1
+        sx[g] += u
+        sxx[g] += np.outer(u, u)
+        counts[g, m[5]] += 1
+        groups[_key(m)] = g
+
+    add(a, 0)
+    add(b, 1)
+    for m in order:
+        logw = np.log(n) + I._log_pred(problem, m[4][None], [m[5]], n, sx, sxx, counts)[0]
+        logw -= I.logsumexp(logw)
+        g = I._categorical(rng, logw) if rng is not None else target[_key(m)]
+        log_q += logw[g]
+        add(m, g)
+    return groups, float(log_q)
+
+
+def _part_selection(n_parts, n_a, n_b):
+    """log q of choosing a merge of two given parts with n_a and n_b members (and a member of each) out of
+    n_parts parts, and of choosing the reverse split of the merged part (and the same two members)."""
+    n = n_a + n_b
+    merge = math.log(0.5) - math.log(n_parts * (n_parts - 1) * n_a * n_b)
+    split = math.log(0.5) - math.log((n_parts - 1) * n * (n - 1))
+    return merge, split
+
+
+def part_merge(problem, state, t, a, b, order) -> Move:
+    """Merge b's part into a's (``order``: the other members of both parts); None where an instance uses both."""
+    ka, kb = a[2], b[2]
+    members = order + [a, b]
+    if {m[:2] for m in members if m[2] == ka} & {m[:2] for m in members if m[2] == kb}:
+        return None
+    target = {_key(m): int(m[2] == kb) for m in order}
+    groups, log_q = _part_allocation(problem, a, b, order, target=target)
+    moved = sorted(m[:2] for m in members if m[2] == kb)
+    new = _Renamer(problem, state, t).retype(moved, lambda p: p, lambda k: ka if k == kb else k)
+    sel_merge, sel_split = _part_selection(len(state.types[t].parts), len(moved), len(order) + 2 - len(moved))
+    return Move(new, sel_merge, sel_split + log_q, None, groups)
+
+
+def part_split(rng, problem, state, t, a, b, order, groups=None) -> Move:
+    """Split the part shared by members a and b, allocating ``order`` (sampled unless ``groups`` is given)."""
+    groups, log_q = _part_allocation(problem, a, b, order, rng=rng if groups is None else None, target=groups)
+    edit = _Renamer(problem, state, t)
+    k_new = edit.new_part()
+    moved = sorted(m[:2] for m in order + [b] if groups[_key(m)] == 1)
+    new = edit.retype(moved, lambda p: p, lambda k: k_new if k == a[2] else k)
+    sel_merge, sel_split = _part_selection(len(state.types[t].parts) + 1, len(order) + 2 - len(moved), len(moved))
+    return Move(new, sel_split + log_q, sel_merge, None, {})
+
+
+def propose_part_merge_split(rng, problem: I.Problem, state: I.State):
+    """Merge or split of parts within one type (the object-level analogue of the type moves; poses unchanged).
+
+    A uniform type t; then with probability 1/2 a merge: an ordered pair of its P parts (k_a, k_b) and a
+    uniform member a of k_a and b of k_b (not proposed where an instance uses both parts); else a split: a
+    uniform part and an ordered pair (a, b) of its n members, a seeding group 0 (it keeps the part), b group 1
+    (a new part), the other members allocated in a uniform order by ``_part_allocation``. With P the parts
+    before a merge and n = n_a + n_b the merged part's members,
+
+        log r_merge = log p(merged) - log p(split) + log q(groups | merged)
+                      + log(P (P - 1) n_a n_b) - log((P - 1) n (n - 1)),
+
+    and log r_split is its reverse (``_part_selection``)."""
+    if not state.types:
+        return None, None
+    types = sorted(state.types)
+    t = types[int(rng.integers(len(types)))]
+    parts = sorted(state.types[t].parts)
+    members = _members(problem, state, t)
+    if rng.random() < 0.5:
+        if len(parts) < 2:
+            return None, None
+        x, y = int(rng.integers(len(parts))), int(rng.integers(len(parts) - 1))
+        ka, kb = parts[x], parts[y + (y >= x)]
+        in_a, in_b = [m for m in members if m[2] == ka], [m for m in members if m[2] == kb]
+        a, b = in_a[int(rng.integers(len(in_a)))], in_b[int(rng.integers(len(in_b)))]
+        kind, move = "part_merge", part_merge
+    else:
+        k = parts[int(rng.integers(len(parts)))] if parts else None
+        inside = [m for m in members if m[2] == k]
+        if len(inside) < 2:
+            return None, None
+        x, y = int(rng.integers(len(inside))), int(rng.integers(len(inside) - 1))
+        a, b = inside[x], inside[y + (y >= x)]
+        kind, move = "part_split", (lambda *args: part_split(rng, *args))
+    others = [m for m in members if m[2] in (a[2], b[2]) and m is not a and m is not b]
+    order = [others[p] for p in rng.permutation(len(others))]
+    m = move(problem, state, t, a, b, order)
+    return kind, (None if m is None else (m.state, m.log_rev - m.log_fwd))

@@ -1,0 +1,237 @@
+r"""Data-driven proposals for a given set of objects: re-typing an instance, and shedding part of it as a new
+instance (issue 10, items 2 and 3; thesis Sec. 5.1.2 moves, Sec. 6.1.3 outlook).
+
+``_typed`` proposes an instance that owns exactly the objects D of a scene, from the state without them:
+(1) a type t among the existing types and a new one, with probability proportional to its CRP weight (5.12)
+times how well its parts' labels (5.16 predictives) explain D's labels; (2) an association of every object of
+D (in index order) with a free part of t or a new part, proportional to the part's activation (5.13), label
+predictive and the agreement of the object's distances to the objects already placed with the distances of
+their parts' means; (3) a pose from the Laplace fit of ``scene_pose`` onto the predictives (5.15) of the chosen
+parts (new parts: the prior predictive), the angle uniform when the fit does not fix it. Every step is scored
+exactly by running it with a target instead of a random generator.
+
+Moves (each returns (new state, log proposal ratio) for the shared ``accept``):
+
+* ``propose_retype`` (item 2): instance j is replaced by a draw of ``_typed`` for its own objects on the state
+  without j; its reverse is the same move, so log r = log p(new) - log p(old) + log q(old) - log q(new).
+* ``propose_shed`` / ``propose_absorb`` (a composite instance that covers two real covers): a uniform instance
+  j (1 / n_m) and a uniform seed object o of its m objects choose D(o) = {objects of j nearer to o than to j's
+  centre} (a proper subset holding o); D leaves j and becomes the new last instance C ~ ``_typed``. The
+  reverse absorbs the last instance's objects into the instance at a uniform position j < n_m - 1, each object
+  joining a free part of j's type or a new part (``_absorb``) at j's unchanged pose. With k_D the seeds of j
+  whose D(o) is D, on ordered instance lists (the joint / n_m!)
+
+      log r_shed = log p(new) - log p(old) - log(n_m + 1) + log q_absorb(d_D | S0) - log(k_D / m) - log q(C | S0).
+"""
+
+import math
+
+import numpy as np
+
+from spatialzoo.inference import scene as I
+from spatialzoo.inference import scene_pose as P
+from spatialzoo.models import scene as M
+
+GEOMETRY_SD = 0.03  # m: tolerance of the distances between objects against those between their parts' means
+_NO_PART = -2  # in a target: an object of D that the target leaves unassociated (impossible for _typed)
+
+
+def _label_probs(problem, part: I.Part) -> np.ndarray:
+    cfg = problem.config
+    return (part.counts + cfg.label_beta) / (part.n + problem.n_labels * cfg.label_beta)
+
+
+def _predictive_gaussian(problem, part: I.Part | None):
+    """Mean and precision of the Gaussian matching the 5.15 predictive of a part (None: a new part)."""
+    cfg = problem.config
+    n, sx, sxx = (0, np.zeros(2), np.zeros((2, 2))) if part is None else (part.n, part.sx, part.sxx)
+    kn, vn = cfg.nw_kappa0 + n, cfg.nw_nu0 + n
+    mu = sx / kn
+    t_n = cfg.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
+    df = vn - 1
+    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
+    return mu, np.linalg.inv(cov)
+
+
+def _typed(problem, state, s, objects, rng=None, target=None):
+    """q(type, association, pose | objects) on ``state`` (which holds them as noise). Samples (rng) or scores
+    ``target`` = (type id or NEW, {object: part id or NEW}, pose). Returns (Instance with NEW markers, log q)."""
+    cfg = problem.config
+    scene = problem.data.scenes[s]
+    labels = scene.labels[objects]
+    types = sorted(state.types)
+    total = sum(ts.n_instances for ts in state.types.values())
+    logw = []
+    for t in types:
+        ts = state.types[t]
+        best = np.max([_label_probs(problem, q) for q in ts.parts.values()], axis=0) if ts.parts else None
+        fit = np.log(best[labels]).sum() if best is not None else -len(objects) * math.log(problem.n_labels)
+        logw.append(math.log(ts.n_instances) + fit)
+    logw.append(math.log(cfg.alpha_t) - len(objects) * math.log(problem.n_labels))
+    logw = np.array(logw) - math.log(cfg.alpha_t + total)
+    logw -= I.logsumexp(logw)
+    options = types + [I.NEW]
+    c = I._categorical(rng, logw) if rng is not None else options.index(target[0])
+    log_q, t = float(logw[c]), options[c]
+    ts = state.types.get(t)
+    n_t = ts.n_instances if ts is not None else 0
+    free = sorted(ts.parts) if ts is not None else []
+    placed, parts = [], []
+    for o, lab in zip(objects, labels):
+        w = [math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)) - math.log(problem.n_labels)]
+        for k in free:
+            q = ts.parts[k]
+            geo = sum(-0.5 * ((np.linalg.norm(scene.xy[o] - scene.xy[o2]) - np.linalg.norm(q.sx / q.n - m2))
+                              / GEOMETRY_SD) ** 2 for o2, m2 in placed)
+            w.append(math.log(q.n / (n_t + cfg.c_p)) + math.log(_label_probs(problem, q)[lab]) + geo)
+        w = np.array(w) - I.logsumexp(w)
+        opts = [I.NEW] + free
+        c = I._categorical(rng, w) if rng is not None else opts.index(target[1][o])
+        log_q += float(w[c])
+        k = opts[c]
+        parts.append((k, o))
+        if k != I.NEW:
+            free.remove(k)
+            placed.append((o, ts.parts[k].sx / ts.parts[k].n))
+    gauss = [_predictive_gaussian(problem, ts.parts[k] if k != I.NEW else None) for k, _ in parts]
+    x = scene.xy[objects]
+    mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])
+    theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else target[2][2]
+    lap = P._Laplace(x, mu, prec, theta)  # without a fitted angle: theta uniform, the centre given theta
+    pose = lap.draw(rng, theta) if rng is not None else target[2]
+    log_q += lap.log_q(pose) - (0.0 if lap.full else math.log(2 * math.pi))
+    return I.Instance(tuple(pose), t, tuple(parts)), log_q
+
+
+def _target(state, inst: I.Instance):
+    """``_typed``'s target for an instance removed from ``state``: ids absent from the state count as new."""
+    ts = state.types.get(inst.type)
+    t = inst.type if ts is not None else I.NEW
+    parts = {i: (k if ts is not None and k in ts.parts else I.NEW) for k, i in inst.parts}
+    return t, parts, inst.pose
+
+
+def _objects_of(inst: I.Instance):
+    return sorted(i for _, i in inst.parts)
+
+
+def propose_retype(rng, problem: I.Problem, state: I.State, s: int, j: int):
+    """Replace instance j by a ``_typed`` draw for its own objects (None for an instance without objects)."""
+    inst = state.scenes[s].instances[j]
+    objects = _objects_of(inst)
+    if not objects:
+        return None
+    edit = I._Edit(problem, state)
+    edit.detach(s, j)
+    mid = edit.finish()
+    new, log_new = _typed(problem, mid, s, objects, rng=rng)
+    _, log_old = _typed(problem, mid, s, objects, target=_target(mid, inst))
+    edit = I._Edit(problem, mid)
+    edit.attach(s, new, j)
+    return edit.finish(), log_old - log_new
+
+
+def _absorb(problem, state, s, j, objects, rng=None, target=None):
+    """Associations of ``objects`` (noise in ``state``) with free parts of instance j's type or new parts, at j's
+    pose: each in index order, proportional to activation (5.13) x location and label predictives (5.15, 5.16).
+    Samples (rng) or scores ``target`` (object -> part id or NEW). Returns (object -> part, log q)."""
+    cfg = problem.config
+    scene = problem.data.scenes[s]
+    inst = state.scenes[s].instances[j]
+    ts = state.types[inst.type]
+    others = ts.n_instances - 1
+    free = sorted(set(ts.parts) - {k for k, _ in inst.parts})
+    ids, n, sx, sxx, counts = I._type_arrays(problem, ts)
+    col = {k: c for c, k in enumerate(ids)}
+    u = M.to_cover_frame(scene.xy[objects], inst.pose).reshape(-1, 2)
+    lab = scene.labels[objects]
+    lp = I._log_pred(problem, u, lab, n, sx, sxx, counts) if ids else np.zeros((len(objects), 0))
+    lp_new = I._log_pred_new(problem, u) + math.log(cfg.c_p * cfg.alpha_p / (others + cfg.c_p))
+    out, log_q = {}, 0.0
+    for r, o in enumerate(objects):
+        w = np.array([lp_new[r]] + [lp[r, col[k]] + math.log(n[col[k]] / (others + cfg.c_p)) for k in free])
+        w -= I.logsumexp(w)
+        opts = [I.NEW] + free
+        c = I._categorical(rng, w) if rng is not None else opts.index(target[o])
+        log_q += float(w[c])
+        out[o] = opts[c]
+        if opts[c] != I.NEW:
+            free.remove(opts[c])
+    return out, log_q
+
+
+def _shed_set(problem, s, inst: I.Instance, seed: int) -> frozenset:
+    """D(seed): the objects of ``inst`` nearer to the seed object than to the instance's centre."""
+    xy = problem.data.scenes[s].xy
+    c = np.asarray(inst.pose[:2])
+    return frozenset(i for _, i in inst.parts
+                     if np.sum((xy[i] - xy[seed]) ** 2) < np.sum((xy[i] - c) ** 2))
+
+
+def _shed_log_choice(problem, s, inst: I.Instance, objects) -> float:
+    """log of (seeds o of ``inst`` with D(o) = objects) / m: the probability of choosing this D."""
+    target = frozenset(objects)
+    hits = sum(o in target and _shed_set(problem, s, inst, o) == target for _, o in inst.parts)
+    return math.log(hits / len(inst.parts)) if hits else -math.inf
+
+
+def _without(problem, state, s, j, objects):
+    """The state with ``objects`` released from instance j (kept at its position, pose and type)."""
+    inst = state.scenes[s].instances[j]
+    edit = I._Edit(problem, state)
+    edit.detach(s, j)
+    edit.attach(s, inst._replace(parts=tuple((k, i) for k, i in inst.parts if i not in objects)), j)
+    return edit.finish()
+
+
+def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
+    """Shed D(o) from a uniform instance as a new last instance (see the module docstring)."""
+    insts = state.scenes[s].instances
+    n_m = len(insts)
+    if n_m == 0:
+        return None
+    j = int(rng.integers(n_m))
+    inst = insts[j]
+    if len(inst.parts) < 2:
+        return None
+    seed = inst.parts[int(rng.integers(len(inst.parts)))][1]
+    shed = _shed_set(problem, s, inst, seed)
+    if seed not in shed or len(shed) == len(inst.parts):
+        return None
+    objects = sorted(shed)
+    s0 = _without(problem, state, s, j, shed)
+    new, log_q = _typed(problem, s0, s, objects, rng=rng)
+    ts = s0.types[inst.type]
+    back = {i: (k if k in ts.parts else I.NEW) for k, i in inst.parts if i in shed}
+    _, log_absorb = _absorb(problem, s0, s, j, objects, target=back)
+    edit = I._Edit(problem, s0)
+    edit.attach(s, new, n_m)
+    return (edit.finish(), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
+            - math.log(n_m + 1))
+
+
+def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
+    """Absorb the last instance's objects into the instance at a uniform earlier position (reverse of
+    ``propose_shed``); log r = log p(new) - log p(old) + log n_m + log(k_D / m) + log q(C | S0) - log q_absorb."""
+    insts = state.scenes[s].instances
+    n_m = len(insts)
+    if n_m < 2:
+        return None
+    j = int(rng.integers(n_m - 1))
+    last, inst = insts[-1], insts[j]
+    objects = _objects_of(last)
+    if not objects or not inst.parts:
+        return None
+    edit = I._Edit(problem, state)
+    edit.detach(s, n_m - 1)
+    s0 = edit.finish()
+    parts, log_absorb = _absorb(problem, s0, s, j, objects, rng=rng)
+    joined = inst._replace(parts=inst.parts + tuple((k, o) for o, k in parts.items()))
+    log_choice = _shed_log_choice(problem, s, joined, objects)
+    if not np.isfinite(log_choice):
+        return None  # the shed could not propose this D from the joined instance
+    _, log_q = _typed(problem, s0, s, objects, target=_target(s0, last))
+    edit = I._Edit(problem, s0)
+    edit.detach(s, j)
+    edit.attach(s, joined, j)
+    return edit.finish(), log_choice + log_q - log_absorb + math.log(n_m)
