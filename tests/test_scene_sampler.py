@@ -1,10 +1,12 @@
-"""Per-move checks of the exact scene sampler: bookkeeping, exact enumeration, birth density, birth / death."""
+"""Per-move checks of the exact scene sampler: bookkeeping, exact enumeration, birth density, the birth / death
+ratios, shift invariance."""
 
 import itertools
 import math
 
 import numpy as np
 import pytest
+from scipy import stats
 from test_scene_helpers import association_problem, empty_scene_exact, enumerate_associations, roles_of
 
 from spatialzoo.data import scene as sd
@@ -166,22 +168,105 @@ def test_birth_death_reach_the_exact_distribution_of_empty_instances():
     assert mean_emp == pytest.approx(mean_ref, abs=0.12)
 
 
-def test_death_then_birth_ratio_is_reversible(trained):
-    """log R_death of removing j equals minus log R_birth of proposing j back (5.17)."""
+def _assert_same_instances(a, b):
+    assert [(i.pose, i.type, i.parts) for i in a] == [(i.pose, i.type, i.parts) for i in b]
+
+
+def test_death_ratio_is_the_reverse_birth_density(trained):
+    """propose_death's returned log ratio for instance j is log q_b(C_j | state without j) + log n_m (5.17): the
+    reverse birth proposes C_j with density q_b and puts it back at position j with probability 1 / n_m.
+    Every instance of every scene; the reverse of the returned ratio is checked by the birth test below."""
     problem, state, _ = trained
-    s = max(range(len(problem.data.scenes)), key=lambda s: len(state.scenes[s].instances))
-    n_m = len(state.scenes[s].instances)
-    for j in range(n_m):
-        edit = I._Edit(problem, state)
-        inst = edit.detach(s, j)
-        after = edit.finish()
-        log_death = after.log_joint - state.log_joint + I.birth_log_q(problem, after, s, inst) + math.log(n_m)
-        edit = I._Edit(problem, after)
-        edit.attach(s, inst, j)
-        back = edit.finish()
-        log_birth = back.log_joint - after.log_joint - math.log(n_m) - I.birth_log_q(problem, after, s, inst)
-        assert back.log_joint == pytest.approx(state.log_joint, abs=1e-8)
-        assert log_birth == pytest.approx(-log_death, abs=1e-8)
+    rng = np.random.default_rng(7)
+    assert max(len(sc.instances) for sc in state.scenes) >= 2, "log n_m must be nonzero somewhere"
+    for s, sc in enumerate(state.scenes):
+        n_m = len(sc.instances)
+        assert (I.propose_death(rng, problem, state, s) is None) == (n_m == 0)
+        for j in range(n_m):
+            edit = I._Edit(problem, state)
+            inst = edit.detach(s, j)
+            after = edit.finish()
+            new, log_death = I.propose_death(rng, problem, state, s, j)
+            _assert_same_instances(new.scenes[s].instances, after.scenes[s].instances)
+            assert new.log_joint == pytest.approx(after.log_joint, abs=1e-9)
+            log_qb = I.birth_log_q(problem, after, s, inst)
+            assert np.isfinite(log_qb)
+            assert log_death == pytest.approx(log_qb + math.log(n_m), abs=1e-9)
+            edit = I._Edit(problem, after)  # putting C_j back at j restores the state and its joint
+            edit.attach(s, inst, j)
+            back = edit.finish()
+            _assert_same_instances(back.scenes[s].instances, sc.instances)
+            assert back.log_joint == pytest.approx(state.log_joint, abs=1e-8)
+
+
+def _born(before, after):
+    """(position, instance) of the one instance ``after`` has in addition to ``before`` (same order otherwise)."""
+    for p, inst in enumerate(after):
+        if tuple(after[:p]) + tuple(after[p + 1:]) == tuple(before):
+            return p, inst
+    raise AssertionError("not a single insertion")
+
+
+def test_birth_ratio_is_the_reverse_death(trained):
+    """propose_birth's returned log ratio is -log(n_m + 1) - log q_b(C) (the reverse death picks one of n_m + 1),
+    and propose_death of the born instance, from the returned state, returns exactly minus it and restores the
+    state. Births from scenes with instances (so that log(n_m + 1) is nonzero), with and without free objects."""
+    problem, trained_state, _ = trained
+    rng = np.random.default_rng(8)
+    checked = 0
+    for state in (trained_state, _freed(problem, trained_state)):
+        for s in range(len(problem.data.scenes)):
+            n_m = len(state.scenes[s].instances)
+            if n_m == 0:
+                continue
+            for _ in range(6):
+                new, log_birth = I.propose_birth(rng, problem, state, s)
+                p, born = _born(state.scenes[s].instances, new.scenes[s].instances)
+                expected = -math.log(n_m + 1) - I.birth_log_q(problem, state, s, born)
+                assert np.isfinite(expected)
+                assert log_birth == pytest.approx(expected, abs=1e-9)
+                back, log_death = I.propose_death(rng, problem, new, s, p)
+                _assert_same_instances(back.scenes[s].instances, state.scenes[s].instances)
+                assert back.log_joint == pytest.approx(state.log_joint, abs=1e-8)
+                assert log_death == pytest.approx(-log_birth, abs=1e-9)
+                checked += 1
+    assert checked >= 20
+
+
+def test_shift_alone_keeps_the_pose_uniform():
+    """Two instances without parts on a table without objects: their poses are a posteriori independent and
+    uniform on the table x [-pi, pi], so shift moves alone (a symmetric random walk, off-table proposals
+    rejected, angle wrapped) must keep exact uniform draws uniform. Independent chains start from uniform
+    draws; their end poses are tested against the uniform (Kolmogorov-Smirnov, each coordinate, and z-scores
+    of the first two moments). A biased or asymmetric walk piles the poses on one side."""
+    w, d = 0.3, 0.2
+    data = SceneData(("a",), (Scene("empty", w, d, np.zeros((0, 2)), np.zeros(0, dtype=np.int64)),))
+    cfg = M.SceneConfig(shift_sd_theta=0.5)  # a broader angle step: many chains cross +-pi
+    problem = I.make_problem(data, cfg)
+    rng = np.random.default_rng(9)
+    n_chains, n_sweeps = 600, 40
+    start, end, counts = [], [], {}
+    for _ in range(n_chains):
+        poses = [(rng.uniform(-w / 2, w / 2), rng.uniform(-d / 2, d / 2), rng.uniform(-math.pi, math.pi))
+                 for _ in range(2)]
+        state = I.state_from_structure(problem, [[{"pose": p, "type": 0, "parts": {}} for p in poses]])
+        for _ in range(n_sweeps):
+            state = I.sweep(rng, problem, state, counts, moves=("shift",))
+        start.extend(poses)
+        end.extend(inst.pose for inst in state.scenes[0].instances)
+    start, end = np.array(start), np.array(end)
+    proposed, accepted = counts["shift"]
+    assert proposed == 2 * n_chains * n_sweeps
+    assert 0.6 < accepted / proposed < 0.98  # the walk moves, and off-table proposals are rejected
+    moved = np.abs(end[:, 0] - start[:, 0])
+    assert np.median(moved) > 2 * cfg.shift_sd_xy  # far enough from the start for the test to mean something
+    n = len(end)
+    for col, half in ((0, w / 2), (1, d / 2), (2, math.pi)):
+        x = end[:, col] / half  # uniform on [-1, 1]: mean 0, variance 1 / 3
+        assert np.all(np.abs(x) <= 1)
+        assert stats.kstest(x, stats.uniform(-1, 2).cdf).pvalue > 1e-4, f"coordinate {col} not uniform"
+        assert abs(x.mean()) / math.sqrt(1 / 3 / n) < 4, f"coordinate {col}: mean {x.mean():.3f}"
+        assert abs(np.mean(x**2) - 1 / 3) / math.sqrt(4 / 45 / n) < 4, f"coordinate {col}: E x^2 {np.mean(x**2):.3f}"
 
 
 def test_chains_are_reproducible_and_resume(tmp_path):
