@@ -19,13 +19,20 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
+    _add_workers_flag(parser)
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
 
 
+def _add_workers_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes running the chains (default: one per chain, at most one per core); "
+                             "used by the scene model's exact sampler, ignored by the others")
+
+
 def _settings(args) -> zoo.RunSettings:
     return zoo.RunSettings(chains=args.chains, draws=args.draws, warmup=args.warmup, seed=args.seed,
-                           progress=args.progress)
+                           progress=args.progress, workers=args.workers)
 
 
 def _cmd_list(args, models) -> int:
@@ -52,7 +59,7 @@ def _cmd_compare(args, models) -> int:
 
 def _cmd_demo(args, models) -> int:
     chosen = {name: models[name] for name in args.models} if args.models else models
-    index = runner.demo(args.out, chosen)
+    index = runner.demo(args.out, chosen, args.workers)
     print(f"report: {index.resolve()}")
     return 0
 
@@ -74,6 +81,7 @@ def build_parser(models) -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="compare every model on its embedded data and write a report")
     demo.add_argument("--out", type=Path, default=Path("report"))
     demo.add_argument("--models", nargs="*", choices=list(models), help="only these models")
+    _add_workers_flag(demo)
     demo.set_defaults(func=_cmd_demo)
 
     for model in models.values():

@@ -117,9 +117,11 @@ def markdown_table(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def demo(out: Path, models: Mapping[str, ZooModel]) -> Path:
-    """``compare`` every model on its embedded data with its demo settings, those marked ``demo_first`` first;
-    write ``out/index.md``."""
+def demo(out: Path, models: Mapping[str, ZooModel], workers: int | None = None) -> Path:
+    """``compare`` every model on its embedded data with its demo settings (``workers`` replacing theirs when
+    given), those marked ``demo_first`` first; write ``out/index.md``."""
+    settings = {name: dataclasses.replace(m.demo_settings, **({} if workers is None else {"workers": workers}))
+                for name, m in models.items()}  # validates ``workers`` before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sections = ["# spatialzoo demo report", "",
@@ -127,9 +129,9 @@ def demo(out: Path, models: Mapping[str, ZooModel]) -> Path:
                 "embedded default data, compared with arviz."), ""]
     for name, model in sorted(models.items(), key=lambda item: not item[1].demo_first):
         print(f"== {name}: {model.summary}", flush=True)
-        table = compare(model, model.demo_settings, out / name)
+        s = settings[name]
+        table = compare(model, s, out / name)
         print(table.to_string(index=False), flush=True)
-        s = model.demo_settings
         sections += [f"## {name}", "", model.summary, "",
                      f"Settings: {s.chains} chains, {s.draws} draws, {s.warmup} warm-up, seed {s.seed}.", "",
                      markdown_table(table), ""]

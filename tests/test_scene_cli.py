@@ -35,7 +35,9 @@ def test_fit_writes_the_posterior_variables(fitted):
     post = idata.posterior
     n_obj = sum(len(s["objects"]) for s in raw["scenes"])
     assert post["n_covers"].dims == ("chain", "draw", "scene") and post["n_covers"].shape == (2, 4, 3)
-    assert post["cover_of"].shape == (2, 4, n_obj) and post["part_of"].shape == (2, 4, n_obj)
+    for var in ("cover_of", "part_of", "type_of"):
+        assert post[var].dims == ("chain", "draw", "object") and post[var].shape == (2, 4, n_obj)
+    np.testing.assert_array_equal(post["type_of"].values < 0, post["cover_of"].values < 0)
     np.testing.assert_array_equal(post["total_covers"].values, post["n_covers"].values.sum(-1))
     for var in ("n_types", "n_parts", "log_joint", "total_covers"):
         assert post[var].dims == ("chain", "draw")
@@ -47,7 +49,7 @@ def test_fit_writes_the_posterior_variables(fitted):
     assert json.loads((out / "run.json").read_text())["model"] == "scene"
 
 
-def test_parse_and_complete(fitted, tmp_path):
+def test_parse_and_complete(fitted, tmp_path, capsys):
     out = fitted[1]
     test, _ = _subset(tmp_path, "test", 2)
     inc, inc_raw = _subset(tmp_path, "incomplete", 2)
@@ -58,13 +60,18 @@ def test_parse_and_complete(fitted, tmp_path):
     assert parsed.posterior["n_covers"].shape == (2, 2, 2)
     n_obj = sum(len(s["objects"]) for s in json.loads(test.read_text())["scenes"])
     assert parsed.posterior["cover_of"].shape[-1] == n_obj
-    rc = cli.main(["complete", "scene", "--train", str(out), "--data", str(inc), "--draws", "2", "--warmup", "1",
+    rc = cli.main(["complete", "scene", "--train", str(out), "--data", str(inc), "--draws", "3", "--warmup", "1",
                    "--no-progress", "--out", str(tmp_path / "complete")])
     assert rc == 0
-    entries = json.loads((tmp_path / "complete" / "completion.json").read_text())["entries"]
+    written = json.loads((tmp_path / "complete" / "completion.json").read_text())
+    assert "posterior probability" in written["about"] and "posterior probability" in capsys.readouterr().out
+    entries = written["entries"]
     assert (tmp_path / "complete" / "scene_completion.png").exists()
+    assert entries and {e["chain"] for e in entries} <= {0, 1}
     for e in entries:
-        assert 0 <= e["p_missing"] <= 1 and abs(sum(e["label_probabilities"].values()) - 1) < 1e-9
+        # averaged over the 3 kept draws: at most the fraction of draws that predict the object
+        assert 0 < e["p_missing"] <= e["draws"] <= 1 and e["draws"] in (1 / 3, 2 / 3, 1)
+        assert abs(sum(e["label_probabilities"].values()) - 1) < 1e-9
         assert np.all(np.linalg.eigvalsh(np.array(e["cov"])) > 0)
         assert e["scene"] in {s["id"] for s in inc_raw["scenes"]}
 

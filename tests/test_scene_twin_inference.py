@@ -254,7 +254,7 @@ def test_run_twin_end_to_end_and_deterministic():
     res, entries = T.complete_twin(SceneData(data.labels, data.scenes[:1]), SceneData(data.labels, data.scenes[1:]),
                                    CONFIG, **kw)
     again = T.run_twin(data, CONFIG, **kw)
-    assert set(res.draws) == {"n_covers", "n_types", "n_parts", "log_joint", "cover_of", "part_of"}
+    assert set(res.draws) == {"n_covers", "n_types", "n_parts", "log_joint", "cover_of", "part_of", "type_of"}
     for k in res.draws:
         np.testing.assert_array_equal(res.draws[k], again.draws[k])
     assert res.draws["n_covers"].shape == (2, 3, 2) and res.draws["cover_of"].shape == (2, 3, data.n_objects)

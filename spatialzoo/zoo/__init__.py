@@ -17,13 +17,16 @@ import arviz as az
 
 @dataclass(frozen=True)
 class RunSettings:
-    """Settings shared by every sampler: ``spatialzoo fit``'s --chains, --draws, --warmup, --seed."""
+    """Settings shared by every sampler: ``spatialzoo fit``'s --chains, --draws, --warmup, --seed, --workers
+    (processes running the chains; None: one per chain, at most one per core; samplers that run their chains in
+    one process ignore it)."""
 
     chains: int = 4
     draws: int = 1000
     warmup: int = 500
     seed: int = 0
     progress: bool = True
+    workers: int | None = None
 
     def __post_init__(self):
         for name in ("chains", "draws"):
@@ -33,6 +36,9 @@ class RunSettings:
             raise ValueError(f"warmup must be a non-negative integer, got {self.warmup!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int)
+                                         or self.workers < 1):
+            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
 
 
 @dataclass(frozen=True)

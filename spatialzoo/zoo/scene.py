@@ -1,6 +1,7 @@
 """Zoo adapter of the Chapter 5 scene model: ``fit scene --sampler exact`` plus the ``parse``, ``complete`` and
 ``resume`` verbs, and the figures in the style of thesis Figs. 5.5-5.7 and 5.9."""
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -18,7 +19,9 @@ from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.inference import scene as I
+from spatialzoo.inference import scene_completion as SC
 from spatialzoo.inference import scene_twin as T
+from spatialzoo.inference.scene_completion import completion, posterior_completion  # noqa: F401 (the zoo API)
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings, ZooModel
 from spatialzoo.zoo import scene_compare as C
@@ -34,7 +37,7 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
     covers = d["n_covers"][..., first_scene:].astype(float)
     posterior = {"n_covers": covers, "total_covers": covers.sum(-1), "n_types": d["n_types"].astype(float),
                  "n_parts": d["n_parts"].astype(float), "log_joint": d["log_joint"],
-                 "cover_of": d["cover_of"][..., first_object:], "part_of": d["part_of"][..., first_object:]}
+                 **{v: d[v][..., first_object:] for v in ("cover_of", "part_of", "type_of")}}
     stats = {"lp": d["log_joint"]}
     for move, (proposed, accepted) in res.counts.items():
         stats[f"proposed_{move}"] = proposed
@@ -51,8 +54,8 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
     attrs = {"sampling_seconds": float(res.sampling_seconds), "interrupted": int(res.interrupted),
              RUN_ATTR: json.dumps(run), "labels": json.dumps(list(data.labels))}
     attrs.update(extra or {})
-    dims = {"n_covers": ["scene"], "cover_of": ["object"], "part_of": ["object"], "x": ["object"],
-            "y": ["object"], "label": ["object"], "scene_of": ["object"]}
+    dims = {"n_covers": ["scene"], **{v: ["object"] for v in ("cover_of", "part_of", "type_of", "x", "y", "label",
+                                                               "scene_of")}}
     coords = {"scene": [s.id for s in scenes], "object": np.arange(len(xy))}
     return arviz_bridge.to_inference_data(posterior, sample_stats=stats, observed_data=observed, dims=dims,
                                           coords=coords, attrs=attrs)
@@ -67,7 +70,8 @@ def fit(sampler: str, data: SceneData, config: M.SceneConfig, settings: RunSetti
         return _to_idata(res, data, config, extra={"compile_seconds": float(res.compile_seconds),
                                                    "warmup_seconds": float(res.warmup_seconds)})
     problem = I.make_problem(data, config)
-    res = I.run_chains(problem, settings.chains, settings.draws, settings.warmup, settings.seed, settings.progress)
+    res = I.run_chains(problem, settings.chains, settings.draws, settings.warmup, settings.seed, settings.progress,
+                       workers=settings.workers)
     return _to_idata(res, data, config)
 
 
@@ -83,9 +87,11 @@ def _structure(raw):
 
 
 def parse(train_idata: az.InferenceData, new: SceneData, draws: int, warmup: int, seed: int,
-          progress: bool = True):
+          progress: bool = True, workers: int | None = None, complete: bool = False):
     """Parse new scenes with the learned types: every chain's final training state is held fixed and only the
-    new scenes are sampled. Returns (InferenceData over the new scenes, combined problem, ChainResult)."""
+    new scenes are sampled (``workers``: see ``inference.scene.run_chains``). With ``complete``, the
+    ``completion`` entries of every kept draw are kept too, for ``posterior_completion``. Returns (InferenceData
+    over the new scenes, combined problem, ChainResult)."""
     run = run_of(train_idata)
     train = sd.validate(run["data"])
     if tuple(train.labels) != tuple(new.labels):
@@ -96,43 +102,11 @@ def parse(train_idata: az.InferenceData, new: SceneData, draws: int, warmup: int
     n_train = len(train.scenes)
     problem = I.make_problem(combined, config, movable=range(n_train, len(combined.scenes)))
     inits = [I.state_from_structure(problem, _structure(st) + [[] for _ in new.scenes]) for st in run["states"]]
-    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits)
+    keep = functools.partial(SC.draw_completion, first_scene=n_train) if complete else None
+    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits, workers=workers,
+                       keep=keep)
     idata = _to_idata(res, combined, config, first_scene=n_train, first_object=train.n_objects)
     return idata, problem, res
-
-
-def completion(problem: I.Problem, states, first_scene: int) -> list[dict]:
-    """For every instance of the new scenes and every part of its type it does not use: the probability that
-    the part's object is missing (its activation probability 5.13), its label predictive (5.16) and the mean and
-    covariance in scene coordinates of its location predictive (5.15 transformed by the instance pose)."""
-    cfg = problem.config
-    labels = problem.data.labels
-    out = []
-    for chain, state in enumerate(states):
-        for s in range(first_scene, len(problem.data.scenes)):
-            ranked = sorted(state.scenes[s].instances, key=lambda i: min([o for _, o in i.parts], default=1 << 30))
-            for rank, inst in enumerate(ranked):
-                ts = state.types[inst.type]
-                used = dict(inst.parts)
-                for k, part in ts.parts.items():
-                    if k in used:
-                        continue
-                    kn, vn = cfg.nw_kappa0 + part.n, cfg.nw_nu0 + part.n
-                    mu = part.sx / kn
-                    t_n = cfg.nw_t0 * np.eye(2) + part.sxx - kn * np.outer(mu, mu)
-                    df = vn - 1
-                    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else math.inf)
-                    r = M.rotation(inst.pose[2])
-                    probs = (part.counts + cfg.label_beta) / (part.n + len(labels) * cfg.label_beta)
-                    out.append({
-                        "scene": problem.data.scenes[s].id, "chain": chain, "instance": rank,
-                        "type": int(inst.type), "part": int(k),
-                        "p_missing": float(part.n / (ts.n_instances - 1 + cfg.c_p)),
-                        "label_probabilities": {lab: float(p) for lab, p in zip(labels, probs)},
-                        "mean": M.to_scene_frame(mu[None], inst.pose)[0].tolist(),
-                        "cov": (r @ cov @ r.T).tolist(),
-                    })
-    return out
 
 
 # --- figures --------------------------------------------------------------------------------------------------
@@ -287,21 +261,22 @@ _LAST: list = []  # the latest comparison with its inputs: ``plot`` and ``descri
 def _completion_scores(idatas, data: SceneData, config) -> dict:
     """Plates recovered (``scene_compare.plates_recovered``) on the default incomplete set per sampler, when the
     run's data are the default training set (else None): the exact sampler parses the incomplete scenes with each
-    chain's learned types held fixed, the twin runs ``complete_twin``; both with the run's chains, for twice the
-    run's number of draws. Completion reads only each chain's final state, so one draw is kept (the twin converts
-    every kept draw to an exact structure, which costs time)."""
+    chain's learned types held fixed, for twice the run's number of draws, and averages completion over the second
+    half (``posterior_completion``); the twin runs ``complete_twin`` with the run's chains for as many sweeps and
+    completes from each chain's final draw (it converts every kept draw to an exact structure, which costs time,
+    so one draw is kept)."""
     if C.default_truth(data) is None:
         return {name: None for name in idatas}
     new = sd.load(default_path("scene_incomplete.json"))
     truth = sd.load_truth(default_path("scene_incomplete.json"))
     scores = {}
     for name, idata in idatas.items():
-        warmup = 2 * idata.posterior.sizes["draw"] - 1
+        draws = idata.posterior.sizes["draw"]
         if name == "exact":
-            _, problem, res = parse(idata, new, 1, warmup, COMPLETION_SEED, progress=False)
-            entries = completion(problem, res.final_states, len(data.scenes))
+            _, _, res = parse(idata, new, draws, draws, COMPLETION_SEED, progress=False, complete=True)
+            entries = posterior_completion(res)
         elif name == "numpyro":
-            _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], 1, warmup,
+            _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], 1, 2 * draws - 1,
                                          COMPLETION_SEED, progress=False)
         else:
             scores[name] = None
@@ -331,9 +306,15 @@ def _load_train(run_dir) -> az.InferenceData:
     return az.from_netcdf(str(path))
 
 
-def _parse_args(args):
+def _check_run_args(args) -> None:
     if args.draws < 1 or args.warmup < 0 or args.seed < 0:
         raise ValueError("draws must be >= 1, warmup and seed >= 0")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {args.workers!r}")
+
+
+def _parse_args(args):
+    _check_run_args(args)
     new = sd.load(args.data)
     train = _load_train(args.train)
     return train, new
@@ -341,7 +322,7 @@ def _parse_args(args):
 
 def _cmd_parse(args, models) -> int:
     train, new = _parse_args(args)
-    idata, _, _ = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
+    idata, _, _ = parse(train, new, args.draws, args.warmup, args.seed, args.progress, args.workers)
     out = Path(args.out)
     arviz_bridge.save(idata, out / "exact.nc")
     plot({"exact": idata}, None, None, out)
@@ -351,23 +332,27 @@ def _cmd_parse(args, models) -> int:
 
 def _cmd_complete(args, models) -> int:
     train, new = _parse_args(args)
-    idata, problem, res = parse(train, new, args.draws, args.warmup, args.seed, args.progress)
+    idata, problem, res = parse(train, new, args.draws, args.warmup, args.seed, args.progress, args.workers,
+                                complete=True)
     first = len(problem.data.scenes) - len(new.scenes)
-    entries = completion(problem, res.final_states, first)
+    entries = posterior_completion(res)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     arviz_bridge.save(idata, out / "exact.nc")
-    (out / "completion.json").write_text(json.dumps({"entries": entries}, indent=1))
+    (out / "completion.json").write_text(json.dumps({"about": SC.ABOUT, "entries": entries}, indent=1))
     best = max(range(len(res.final_states)), key=lambda c: res.final_states[c].log_joint)
     shown = list(range(first, min(first + 6, len(problem.data.scenes))))
     plot_scenes(problem, res.final_states[best], shown, out / "scene_completion.png",
                 "completed scenes (best chain; red: predicted missing objects)",
                 [e for e in entries if e["chain"] == best])
-    print(f"wrote {out / 'completion.json'} ({len(entries)} part predictions) and {out / 'scene_completion.png'}")
+    likely = sum(e["p_missing"] >= 0.5 for e in entries)
+    print(f"wrote {out / 'completion.json'} ({len(entries)} predicted missing objects over {len(res.kept)} chains, "
+          f"{likely} with p_missing >= 0.5) and {out / 'scene_completion.png'}\n{SC.ABOUT}")
     return 0
 
 
-def resume(idata: az.InferenceData, draws: int, warmup: int, seed: int, progress: bool = True):
+def resume(idata: az.InferenceData, draws: int, warmup: int, seed: int, progress: bool = True,
+           workers: int | None = None):
     """Continue the chains of a fit (or parse) from their saved final states, on the same data; the scenes a
     parse held fixed stay fixed."""
     run = run_of(idata)
@@ -376,15 +361,14 @@ def resume(idata: az.InferenceData, draws: int, warmup: int, seed: int, progress
     first = run["first_scene"]
     problem = I.make_problem(data, config, movable=range(first, len(data.scenes)))
     inits = [I.state_from_structure(problem, _structure(st)) for st in run["states"]]
-    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits)
+    res = I.run_chains(problem, len(inits), draws, warmup, seed, progress, init_states=inits, workers=workers)
     n_first = sum(sc.n_objects for sc in data.scenes[:first])
     return _to_idata(res, data, config, first_scene=first, first_object=n_first)
 
 
 def _cmd_resume(args, models) -> int:
-    if args.draws < 1 or args.warmup < 0 or args.seed < 0:
-        raise ValueError("draws must be >= 1, warmup and seed >= 0")
-    idata = resume(_load_train(args.train), args.draws, args.warmup, args.seed, args.progress)
+    _check_run_args(args)
+    idata = resume(_load_train(args.train), args.draws, args.warmup, args.seed, args.progress, args.workers)
     out = Path(args.out)
     arviz_bridge.save(idata, out / "exact.nc")
     print(f"resumed {idata.posterior.sizes['chain']} chains for {args.draws} draws; wrote {out / 'exact.nc'}")
@@ -405,6 +389,8 @@ def add_commands(subparsers) -> None:
         p.add_argument("--draws", type=int, default=100)
         p.add_argument("--warmup", type=int, default=50)
         p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--workers", type=int, default=None,
+                       help="processes running the chains (default: one per chain, at most one per core)")
         p.add_argument("--no-progress", dest="progress", action="store_false")
         p.set_defaults(func=func)
 

@@ -1,0 +1,139 @@
+"""Chains of the exact scene sampler in parallel processes (same seed, same draws for any number of workers),
+the --workers refusals, the canonical type_of variable, and completion averaged over the kept draws."""
+
+import functools
+
+import numpy as np
+import pytest
+
+from spatialzoo import cli
+from spatialzoo.data import scene as sd
+from spatialzoo.data.scene import SceneData
+from spatialzoo.inference import scene as I
+from spatialzoo.inference import scene_completion as SC
+from spatialzoo.models import scene as M
+from spatialzoo.zoo import RunSettings
+from spatialzoo.zoo import scene as Z
+from spatialzoo.zoo import scene_compare as C
+
+
+@pytest.fixture(scope="module")
+def problem():
+    full = sd.load(None)
+    return I.make_problem(SceneData(full.labels, full.scenes[:2]), M.SceneConfig())
+
+
+def _assert_same(a: I.ChainResult, b: I.ChainResult):
+    assert set(a.draws) == set(b.draws)
+    for k in a.draws:
+        np.testing.assert_array_equal(a.draws[k], b.draws[k], err_msg=k)
+    for m in a.counts:
+        for x, y in zip(a.counts[m], b.counts[m]):
+            np.testing.assert_array_equal(x, y, err_msg=m)
+    assert [s.log_joint for s in a.final_states] == [s.log_joint for s in b.final_states]
+
+
+def test_the_draws_do_not_depend_on_the_number_of_workers(problem):
+    serial = I.run_chains(problem, 3, 3, 1, seed=11, progress=False, workers=1)
+    parallel = I.run_chains(problem, 3, 3, 1, seed=11, progress=False, workers=2)  # chains 0 and 2 share a process
+    _assert_same(serial, parallel)
+    assert not parallel.interrupted
+    # resuming from the final states (pickled to the workers) too
+    more = [I.run_chains(problem, 3, 2, 0, seed=12, progress=False, workers=w, init_states=serial.final_states)
+            for w in (1, 3)]
+    _assert_same(*more)
+
+
+def test_keep_collects_a_value_per_kept_draw_in_every_process(problem):
+    keep = functools.partial(SC.draw_completion, first_scene=1)
+    a, b = (I.run_chains(problem, 2, 3, 4, seed=3, progress=False, workers=w, keep=keep) for w in (1, 2))
+    assert a.kept == b.kept and [len(k) for k in a.kept] == [3, 3]
+    entries = [e for k in a.kept for d in k for e in d]
+    assert entries and {e["scene"] for e in entries} == {problem.data.scenes[1].id}
+
+
+@pytest.mark.parametrize("value", [0, -1, 1.5, True])
+def test_run_chains_refuses_bad_workers(problem, value):
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        I.run_chains(problem, 2, 1, 0, seed=0, progress=False, workers=value)
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        RunSettings(workers=value)
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "x"])
+@pytest.mark.parametrize("verb", ["fit", "parse", "complete", "resume"])
+def test_cli_refuses_bad_workers_and_writes_nothing(tmp_path, capsys, verb, value):
+    out = tmp_path / "out"
+    args = {"fit": ["fit", "scene", "--sampler", "exact"],
+            "parse": ["parse", "scene", "--train", str(tmp_path), "--data", "unused.json"],
+            "complete": ["complete", "scene", "--train", str(tmp_path), "--data", "unused.json"],
+            "resume": ["resume", "scene", "--train", str(tmp_path)]}[verb]
+    argv = args + ["--workers", value, "--no-progress", "--out", str(out)]
+    if value == "x":
+        with pytest.raises(SystemExit) as exit_:
+            cli.main(argv)
+        assert exit_.value.code == 2
+        assert "--workers: invalid int value: 'x'" in capsys.readouterr().err
+    else:
+        assert cli.main(argv) == 2
+        assert f"error: workers must be a positive integer, got {value}" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_type_of_numbers_the_types_by_first_appearance_over_the_objects(problem):
+    pose = [0.0, 0.0, 0.0]
+    # the first instance listed (type "a", sampler id 0) owns later objects than the second (type "b", id 1)
+    structure = [[{"pose": pose, "type": "a", "parts": {0: 3, 1: 4}}, {"pose": pose, "type": "b", "parts": {0: 0}}],
+                 [{"pose": pose, "type": "a", "parts": {0: 1}}]]
+    state = I.state_from_structure(problem, structure)
+    assert [inst.type for inst in state.scenes[0].instances] == [0, 1]
+    out = I.summarize(state, problem)
+    n0 = problem.data.scenes[0].n_objects
+    type_of = out["type_of"]
+    assert list(type_of[:5]) == [0, -1, -1, 1, 1] and np.all(type_of[5:n0] == -1)
+    assert type_of[n0 + 1] == 1 and np.sum(type_of[n0:] >= 0) == 1
+    np.testing.assert_array_equal(type_of < 0, out["cover_of"] < 0)
+
+
+def test_type_of_in_the_draws_is_canonical(problem):
+    res = I.run_chains(problem, 2, 4, 2, seed=1, progress=False, workers=1)
+    type_of, cover_of = res.draws["type_of"], res.draws["cover_of"]
+    np.testing.assert_array_equal(type_of < 0, cover_of < 0)
+    for draw in type_of.reshape(-1, type_of.shape[-1]):
+        seen = draw[draw >= 0]
+        firsts = seen[np.sort(np.unique(seen, return_index=True)[1])]
+        assert list(firsts) == list(range(len(firsts)))
+
+
+def _entry(scene, x, p, plate=0.9, cov=0.01):
+    return {"scene": scene, "chain": 0, "instance": 0, "type": 0, "part": 0, "p_missing": p,
+            "label_probabilities": {"plate": plate, "cup": 1 - plate}, "mean": [x, 0.0],
+            "cov": [[cov, 0.0], [0.0, cov]]}
+
+
+def test_posterior_completion_averages_over_the_kept_draws():
+    kept = [[[_entry("a", 0.50, 0.8), _entry("a", -0.5, 0.9)],  # draw 0
+             [_entry("a", 0.52, 0.7)],  # draw 1
+             [],  # draw 2: no cover predicts a missing object
+             [_entry("a", 0.50, 0.6), _entry("a", 0.51, 0.5), _entry("a", 0.55, 0.6, plate=0.1)]]]  # draw 3
+    res = I.ChainResult({}, {}, [], 0.0, False, kept)
+    entries = Z.posterior_completion(res)
+    assert [e["chain"] for e in entries] == [0, 0, 0] and {e["scene"] for e in entries} == {"a"}
+    near, far, cup = entries  # in decreasing p_missing
+    # draw 3 has two plates there: missing with probability 1 - (1 - 0.6)(1 - 0.5)
+    assert near["p_missing"] == pytest.approx((0.8 + 0.7 + 0 + 0.8) / 4)
+    assert near["draws"] == 0.75
+    w = np.array([0.8, 0.7, 0.6, 0.5]) / 2.6
+    x = np.array([0.50, 0.52, 0.50, 0.51])
+    assert near["mean"][0] == pytest.approx(w @ x)
+    assert near["label_probabilities"]["plate"] == pytest.approx(0.9)
+    np.testing.assert_allclose(near["cov"], np.diag([0.01 + w @ (x - w @ x) ** 2, 0.01]))  # the mixture's
+    assert far["p_missing"] == pytest.approx(0.9 / 4) and far["mean"] == [-0.5, 0.0]
+    assert cup["p_missing"] == pytest.approx(0.6 / 4) and cup["label_probabilities"]["cup"] == pytest.approx(0.9)
+    truth = {"scenes": [{"id": "a", "removed": [{"x": 0.5, "y": 0.0, "label": "plate"}]}]}
+    assert C.plates_recovered(entries, truth) == 1.0
+    fewer = Z.posterior_completion(res._replace(kept=[kept[0][:3] + [[]]]))
+    assert fewer[0]["p_missing"] == pytest.approx((0.8 + 0.7) / 4)
+    assert C.plates_recovered(fewer, truth) == 0.0
+    with pytest.raises(ValueError, match="complete=True"):
+        Z.posterior_completion(res._replace(kept=None))
