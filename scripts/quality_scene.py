@@ -1,15 +1,32 @@
-"""Quality of the exact scene sampler against the held-out truth of the shipped data sets.
+"""Quality of the exact scene sampler against held-out truth: the shipped data sets or a second generator's.
 
 Fits the training set, parses the test set and completes the incomplete set with the learned types, then reports:
-adjusted Rand index (sklearn) of cover_of against the true covers (noise and clutter as singletons), per draw and
-scene, averaged; the posterior of the number of types; and the fraction of removed plates recovered (a predicted
-missing object with p_missing >= 0.5 labelled plate with probability >= 0.5 within 10 cm of the true place).
 
-    .venv/bin/python scripts/quality_scene.py --chains 2 --draws 100 --warmup 200 --out quality_scene
+* the posterior of the number of types, and of the number of *major* types: types holding at least
+  ``--major-fraction`` (10 %) of the cover instances that own objects, counted per draw from the posterior
+  variables ``cover_of`` and ``type_of`` (the type id of an object's cover, -1 for noise); where the run has no
+  ``type_of``, from the final state of every chain stored in the run (``zoo.scene.run_of(idata)["states"]``, one
+  state per chain, so a much thinner posterior; the report says which source it used);
+* cover ARI on the training tables (``scene_compare.mean_ari``: sklearn's adjusted Rand index of ``cover_of``
+  against the true covers, noise and clutter as singletons, per draw and scene, averaged) and on the test tables;
+* completion: the fraction of removed objects of ``--recover-label`` (default: plate) recovered, i.e. a predicted
+  missing object with p_missing >= 0.5 and that label with probability >= 0.5 within 10 cm of the true place,
+  per chain, averaged over chains (``scene_compare.plates_recovered`` too, where every scene lost one object).
+
+``--generator default`` uses the shipped data/default scene_{train,test,incomplete}.json (two cover types);
+``--generator alt`` writes the second generator's sets (scripts/alt_scene_generator.py: three cover types, round
+and long tables) into OUT/alt_data from ``--alt-seed`` and uses them. The targets printed at the end: the true
+number of types as major types (2 default, 3 alt), cover ARI >= 0.9 on the training tables, removed plates
+recovered (>= ``--target-recovered``).
+
+    .venv/bin/python scripts/quality_scene.py --generator alt --chains 2 --draws 100 --warmup 200 --out quality_alt
 """
 
 import argparse
+import dataclasses
+import inspect
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -22,44 +39,184 @@ from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
 from spatialzoo.zoo.scene_compare import mean_ari, plates_recovered
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import alt_scene_generator as alt
+
+RADIUS = 0.10
+
+
+# --- major types ----------------------------------------------------------------------------------------------
+
+def major_count(type_sizes, fraction: float) -> int:
+    """Number of types holding at least ``fraction`` of the instances (``type_sizes``: instances per type)."""
+    sizes = np.asarray(list(type_sizes), dtype=float)
+    total = sizes.sum()
+    return int(np.sum(sizes >= fraction * total)) if total > 0 else 0
+
+
+def major_types_from_draws(cover_of, type_of, scene_of, fraction: float) -> np.ndarray:
+    """Major types per draw, (chain, draw), from cover_of / type_of (chain, draw, object) and scene_of (object):
+    an instance is a (scene, cover rank) pair owning objects; its type is the type_of of its objects."""
+    cover_of, type_of = np.asarray(cover_of), np.asarray(type_of)
+    scene_of = np.asarray(scene_of).astype(np.int64)
+    out = np.zeros(cover_of.shape[:2], dtype=np.int64)
+    for c in range(cover_of.shape[0]):
+        for d in range(cover_of.shape[1]):
+            cv, tp = cover_of[c, d].astype(np.int64), type_of[c, d].astype(np.int64)
+            keep = cv >= 0
+            keys = scene_of[keep] * (cv.max() + 2) + cv[keep]
+            _, first = np.unique(keys, return_index=True)
+            _, sizes = np.unique(tp[keep][first], return_counts=True)
+            out[c, d] = major_count(sizes, fraction)
+    return out
+
+
+def major_types_from_structures(structures, fraction: float) -> list[int]:
+    """Major types of each stored chain state (per scene lists of {"pose", "type", "parts"}); instances that own
+    no object are not counted (as in ``major_types_from_draws``)."""
+    out = []
+    for st in structures:
+        sizes: dict = {}
+        for sc in st:
+            for inst in sc:
+                if inst["parts"]:
+                    sizes[inst["type"]] = sizes.get(inst["type"], 0) + 1
+        out.append(major_count(sizes.values(), fraction))
+    return out
+
+
+def major_types(idata, fraction: float) -> tuple[np.ndarray, str]:
+    """(major types per draw or per chain, source) of a fit: ``type_of`` draws where the run has them."""
+    post = idata.posterior
+    if "type_of" in post:
+        vals = major_types_from_draws(post["cover_of"].values, post["type_of"].values,
+                                      idata.observed_data["scene_of"].values, fraction)
+        return vals, "type_of draws"
+    return np.array(major_types_from_structures(Z.run_of(idata)["states"], fraction)), \
+        "final states (one per chain; the run has no type_of)"
+
+
+def posterior_counts(values) -> dict:
+    vals, counts = np.unique(np.asarray(values).ravel(), return_counts=True)
+    return {int(v): int(c) for v, c in zip(vals, counts)}
+
+
+# --- completion -----------------------------------------------------------------------------------------------
+
+def removed_recovered(entries, truth: dict, label: str = "plate", radius: float = RADIUS) -> dict:
+    """Per chain, the fraction of the removed objects with ``label`` (truth ``removed`` lists) recovered by a
+    completion entry of their scene with p_missing >= 0.5, ``label`` probability >= 0.5 and mean within
+    ``radius`` of the true place; the mean over chains and the per-chain fractions."""
+    removed = [(tr["id"], r) for tr in truth["scenes"] for r in tr.get("removed", []) if r["label"] == label]
+    chains = sorted({e["chain"] for e in entries})
+    per_chain = []
+    for c in chains:
+        mine = [e for e in entries if e["chain"] == c and e["p_missing"] >= 0.5
+                and e["label_probabilities"].get(label, 0.0) >= 0.5]
+        hits = sum(any(e["scene"] == sid and np.hypot(e["mean"][0] - r["x"], e["mean"][1] - r["y"]) <= radius
+                       for e in mine) for sid, r in removed)
+        per_chain.append(hits / len(removed) if removed else float("nan"))
+    return {"mean": float(np.mean(per_chain)) if per_chain else float("nan"), "per_chain": per_chain,
+            "n_removed": len(removed), "label": label}
+
+
+# --- main -----------------------------------------------------------------------------------------------------
+
+def data_paths(generator: str, out: Path, alt_seed: int) -> dict:
+    if generator == "default":
+        return {name: default_path(f"scene_{name}.json") for name in ("train", "test", "incomplete")}
+    return alt.write_sets(out / "alt_data", alt_seed)
+
+
+def true_types(truth: dict) -> int:
+    return len({o["type"] for sc in truth["scenes"] for o in sc["objects"] if o["cover"] is not None})
+
+
+def settings(args) -> RunSettings:
+    kw = {"progress": not args.no_progress}
+    if args.workers is not None:
+        if "workers" in {f.name for f in dataclasses.fields(RunSettings)}:
+            kw["workers"] = args.workers
+        else:
+            print(f"note: RunSettings has no `workers` yet; --workers {args.workers} ignored", flush=True)
+    return RunSettings(args.chains, args.draws, args.warmup, args.seed, **kw)
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--generator", choices=("default", "alt"), default="default")
+    ap.add_argument("--alt-seed", type=int, default=alt.DEFAULT_SEED)
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--draws", type=int, default=100)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--parse-draws", type=int, default=30)
     ap.add_argument("--parse-warmup", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="processes for the chains of fit and parse, where the code supports it (default: its own)")
+    ap.add_argument("--major-fraction", type=float, default=0.10)
+    ap.add_argument("--recover-label", default="plate")
+    ap.add_argument("--target-ari", type=float, default=0.9)
+    ap.add_argument("--target-recovered", type=float, default=0.8)
+    ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--out", type=Path, default=Path("quality_scene"))
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {}
-    train = sd.load(None)
+    paths = data_paths(args.generator, args.out, args.alt_seed)
+    report = {"generator": args.generator, "data": {k: str(v) for k, v in paths.items()}}
+    train = sd.load(paths["train"])
+    train_truth = sd.load_truth(paths["train"])
     t0 = time.perf_counter()
-    idata = Z.fit("exact", train, Z.M.SceneConfig(), RunSettings(args.chains, args.draws, args.warmup, args.seed))
+    idata = Z.fit("exact", train, Z.M.SceneConfig(), settings(args))
     arviz_bridge.save(idata, args.out / "train.nc")
     report["train_seconds"] = time.perf_counter() - t0
-    types = idata.posterior["n_types"].values.ravel()
-    vals, counts = np.unique(types, return_counts=True)
-    report["n_types_posterior"] = {int(v): int(c) for v, c in zip(vals, counts)}
-    report["n_types_mode"] = int(vals[np.argmax(counts)])
-    report["train_ari"] = mean_ari(idata.posterior["cover_of"].values, train,
-                                   sd.load_truth(default_path("scene_train.json")))
+    report["n_types_posterior"] = posterior_counts(idata.posterior["n_types"].values)
+    majors, source = major_types(idata, args.major_fraction)
+    report["major_types_posterior"] = posterior_counts(majors)
+    counts = report["major_types_posterior"]
+    report["major_types_mode"] = max(counts, key=counts.get)
+    report["major_types_source"] = source
+    report["true_types"] = true_types(train_truth)
+    report["train_ari"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth)
     Z.plot({"exact": idata}, None, None, args.out)
     for name in ("test", "incomplete"):
-        data = sd.load(default_path(f"scene_{name}.json"))
-        truth = sd.load_truth(default_path(f"scene_{name}.json"))
-        parsed, problem, res = Z.parse(idata, data, args.parse_draws, args.parse_warmup, args.seed + 1)
+        t1 = time.perf_counter()
+        data = sd.load(paths[name])
+        truth = sd.load_truth(paths[name])
+        extra = {"workers": args.workers} if args.workers is not None and \
+            "workers" in inspect.signature(Z.parse).parameters else {}
+        parsed, problem, res = Z.parse(idata, data, args.parse_draws, args.parse_warmup, args.seed + 1,
+                                       not args.no_progress, **extra)
         report[f"{name}_ari"] = mean_ari(parsed.posterior["cover_of"].values, data, truth)
         if name == "incomplete":
             first = len(problem.data.scenes) - len(data.scenes)
             entries = Z.completion(problem, res.final_states, first)
             (args.out / "completion.json").write_text(json.dumps({"entries": entries}))
-            report["plates_recovered"] = plates_recovered(entries, truth)
+            report["recovered"] = removed_recovered(entries, truth, args.recover_label)
+            if all(len(tr["removed"]) == 1 and tr["removed"][0]["label"] == "plate" for tr in truth["scenes"]):
+                report["plates_recovered"] = plates_recovered(entries, truth)
+        report[f"{name}_seconds"] = time.perf_counter() - t1
+    p_target = counts.get(report["true_types"], 0) / sum(counts.values())
+    report["targets"] = {
+        "major_types": {"target": report["true_types"], "mode": report["major_types_mode"],
+                        "posterior_probability": p_target, "met": report["major_types_mode"] == report["true_types"]},
+        "train_ari": {"target": f">= {args.target_ari}", "value": report["train_ari"],
+                      "met": report["train_ari"] >= args.target_ari},
+        "recovered": {"target": f">= {args.target_recovered} of removed {args.recover_label}s",
+                      "value": report["recovered"]["mean"], "met": report["recovered"]["mean"] >= args.target_recovered},
+    }
     report["settings"] = vars(args) | {"out": str(args.out)}
     (args.out / "quality.json").write_text(json.dumps(report, indent=1))
     print(json.dumps(report, indent=1))
+    print(f"\n== targets ({args.generator} generator) ==")
+    t = report["targets"]
+    print(f"major types: mode {t['major_types']['mode']} (P = {p_target:.2f} at {report['true_types']}), target "
+          f"{report['true_types']}: {'MET' if t['major_types']['met'] else 'MISSED'}   [{source}]")
+    print(f"cover ARI train {report['train_ari']:.3f} (test {report['test_ari']:.3f}), target >= {args.target_ari}: "
+          f"{'MET' if t['train_ari']['met'] else 'MISSED'}")
+    print(f"removed {args.recover_label}s recovered {report['recovered']['mean']:.2f} of "
+          f"{report['recovered']['n_removed']}, target >= {args.target_recovered}: "
+          f"{'MET' if t['recovered']['met'] else 'MISSED'}")
 
 
 if __name__ == "__main__":
