@@ -274,3 +274,45 @@ def match(xy, labels, rows, k0, beta, sigma):
     for e in range(e_n):
         logpm[e] -= logsumexp(logpm[e])
     return pair_t, pa, pb, logpm, centre, theta
+
+
+@njit(cache=True)
+def laplace_fit(x, mu, prec, iterations):
+    """Mode and Gauss-Newton Hessian of sum_i r_i^T P_i r_i / 2, r_i = R(theta)^T (x_i - c) - mu_i, started at
+    the weighted Procrustes fit (weights tr P_i) of R(theta) mu_i + c onto x_i (``inference.scene_pose``)."""
+    m = x.shape[0]
+    w = np.empty(m)
+    for i in range(m):
+        w[i] = prec[i, 0, 0] + prec[i, 1, 1]
+    ws = w.sum()
+    xb0, xb1, mb0, mb1 = 0.0, 0.0, 0.0, 0.0
+    for i in range(m):
+        xb0 += w[i] * x[i, 0] / ws
+        xb1 += w[i] * x[i, 1] / ws
+        mb0 += w[i] * mu[i, 0] / ws
+        mb1 += w[i] * mu[i, 1] / ws
+    cross, dot = 0.0, 0.0
+    for i in range(m):
+        dm0, dm1, dx0, dx1 = mu[i, 0] - mb0, mu[i, 1] - mb1, x[i, 0] - xb0, x[i, 1] - xb1
+        cross += w[i] * (dm0 * dx1 - dm1 * dx0)
+        dot += w[i] * (dm0 * dx0 + dm1 * dx1)
+    th = math.atan2(cross, dot)
+    p = np.array([xb0 - (math.cos(th) * mb0 - math.sin(th) * mb1), xb1 - (math.sin(th) * mb0 + math.cos(th) * mb1), th])
+    hess = np.zeros((3, 3))
+    for it in range(iterations + 1):
+        c, s = math.cos(p[2]), math.sin(p[2])
+        hess[:, :] = 0.0
+        grad = np.zeros(3)
+        for i in range(m):
+            d0, d1 = x[i, 0] - p[0], x[i, 1] - p[1]
+            r0 = c * d0 + s * d1 - mu[i, 0]
+            r1 = -s * d0 + c * d1 - mu[i, 1]
+            jac = np.array([[-c, -s, -s * d0 + c * d1], [s, -c, -c * d0 - s * d1]])
+            pr = prec[i]
+            pj = pr @ jac
+            hess += jac.T @ pj
+            grad += pj[0] * r0 + pj[1] * r1
+        if it == iterations:
+            break
+        p = p - np.linalg.solve(hess, grad)
+    return p, hess

@@ -8,7 +8,7 @@ a product of the 5.15 predictives (multivariate t, Appendix A.7) of the relative
 (x_i - c). The shift move (5.19) explores it by a random walk whose steps are either too wide (most are
 rejected) or too short (many sweeps to cross it). This move replaces each predictive by the Gaussian of the
 same mean and covariance, finds the mode of their product (a weighted Procrustes start, then Gauss-Newton) and
-proposes from the Laplace approximation N(mode, INFLATE^2 H^-1), the angle wrapped (its density summed over
+proposes from the Laplace approximation (``_scene_kernels.laplace_fit``) N(mode, INFLATE^2 H^-1), the angle wrapped (its density summed over
 the wraps). The proposal depends only on the objects and the other instances' parts, which the move does not
 change, so it is an independence proposal: log ratio = log q(T_old) - log q(T_new).
 
@@ -20,10 +20,12 @@ import math
 
 import numpy as np
 
+from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 
 INFLATE = 1.5
+GAUSS_NEWTON_STEPS = 3
 MAX_THETA_SD = 0.5
 _WRAPS = 2 * math.pi * np.arange(-2, 3)
 
@@ -51,39 +53,6 @@ def _targets(problem, state, s, j):
     return np.array(xs), np.array(mus), np.array(precs)
 
 
-def _rt(theta):
-    """R(theta)^T and its derivative in theta."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, s], [-s, c]]), np.array([[-s, c], [-c, -s]])
-
-
-def _gauss_newton(x, mu, prec, pose, iterations=5):
-    """Mode and Hessian of sum_i r_i^T P_i r_i / 2, r_i = R(theta)^T (x_i - c) - mu_i, from ``pose``."""
-    p = np.array(pose, dtype=float)
-    for _ in range(iterations + 1):
-        rt, drt = _rt(p[2])
-        d = x - p[:2]
-        r = d @ rt.T - mu
-        jac = np.concatenate([np.broadcast_to(-rt, (len(x), 2, 2)), (d @ drt.T)[:, :, None]], axis=2)
-        pj = prec @ jac
-        hess = np.einsum("nai,naj->ij", jac, pj)
-        grad = np.einsum("nai,na->i", pj, r)
-        if _ == iterations:
-            return p, hess
-        p = p - np.linalg.solve(hess, grad)
-
-
-def _procrustes(x, mu, prec):
-    """Pose (c, theta) with R(theta) mu_i + c closest to x_i in the weights tr(P_i) (closed form)."""
-    w = np.trace(prec, axis1=1, axis2=2)
-    xb, mb = w @ x / w.sum(), w @ mu / w.sum()
-    dx, dm = x - xb, mu - mb
-    theta = math.atan2(float(w @ (dm[:, 0] * dx[:, 1] - dm[:, 1] * dx[:, 0])),
-                       float(w @ (dm[:, 0] * dx[:, 0] + dm[:, 1] * dx[:, 1])))
-    c = xb - M.rotation(theta) @ mb
-    return (c[0], c[1], theta)
-
-
 class _Laplace:
     """The proposal for one instance: full (c, theta) Gaussian, or the centre's Gaussian given the angle."""
 
@@ -91,7 +60,8 @@ class _Laplace:
         self.full = False
         if len(x) >= 2:
             try:
-                mode, hess = _gauss_newton(x, mu, prec, _procrustes(x, mu, prec))
+                mode, hess = K.laplace_fit(np.ascontiguousarray(x, float), np.ascontiguousarray(mu, float),
+                                           np.ascontiguousarray(prec, float), GAUSS_NEWTON_STEPS)
                 cov = np.linalg.inv(hess)
             except np.linalg.LinAlgError:
                 cov = None

@@ -36,11 +36,6 @@ GEOMETRY_SD = 0.03  # m: tolerance of the distances between objects against thos
 _NO_PART = -2  # in a target: an object of D that the target leaves unassociated (impossible for _typed)
 
 
-def _label_probs(problem, part: I.Part) -> np.ndarray:
-    cfg = problem.config
-    return (part.counts + cfg.label_beta) / (part.n + problem.n_labels * cfg.label_beta)
-
-
 def _predictive_gaussian(problem, part: I.Part | None):
     """Mean and precision of the Gaussian matching the 5.15 predictive of a part (None: a new part)."""
     cfg = problem.config
@@ -64,8 +59,12 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw = []
     for t in types:
         ts = state.types[t]
-        best = np.max([_label_probs(problem, q) for q in ts.parts.values()], axis=0) if ts.parts else None
-        fit = np.log(best[labels]).sum() if best is not None else -len(objects) * math.log(problem.n_labels)
+        _, n, _, _, counts = I._type_arrays(problem, ts)
+        if len(n):
+            best = np.max((counts + cfg.label_beta) / (n + problem.n_labels * cfg.label_beta)[:, None], axis=0)
+            fit = float(np.log(best[labels]).sum())
+        else:
+            fit = -len(objects) * math.log(problem.n_labels)
         logw.append(math.log(ts.n_instances) + fit)
     logw.append(math.log(cfg.alpha_t) - len(objects) * math.log(problem.n_labels))
     logw = np.array(logw) - math.log(cfg.alpha_t + total)
@@ -75,24 +74,33 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     log_q, t = float(logw[c]), options[c]
     ts = state.types.get(t)
     n_t = ts.n_instances if ts is not None else 0
-    free = sorted(ts.parts) if ts is not None else []
-    placed, parts = [], []
-    for o, lab in zip(objects, labels):
-        w = [math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)) - math.log(problem.n_labels)]
-        for k in free:
-            q = ts.parts[k]
-            geo = sum(-0.5 * ((np.linalg.norm(scene.xy[o] - scene.xy[o2]) - np.linalg.norm(q.sx / q.n - m2))
-                              / GEOMETRY_SD) ** 2 for o2, m2 in placed)
-            w.append(math.log(q.n / (n_t + cfg.c_p)) + math.log(_label_probs(problem, q)[lab]) + geo)
-        w = np.array(w) - I.logsumexp(w)
-        opts = [I.NEW] + free
-        c = I._categorical(rng, w) if rng is not None else opts.index(target[1][o])
+    ids, n, sx, _, counts = I._type_arrays(problem, ts) if ts is not None else ([], np.zeros(0), None, None, None)
+    free = np.ones(len(ids), dtype=bool)
+    if len(ids):
+        means = sx / n[:, None]
+        base = np.log(n / (n_t + cfg.c_p))[None] + np.log(
+            (counts[:, labels].T + cfg.label_beta) / (n + problem.n_labels * cfg.label_beta)[None])
+    log_new = math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)) - math.log(problem.n_labels)
+    placed, parts = [], []  # (object, part column) of the objects placed in existing parts
+    for r, o in enumerate(objects):
+        w = np.full(len(ids) + 1, -np.inf)
+        w[0] = log_new
+        if len(ids):
+            geo = np.zeros(len(ids))
+            for o2, c2 in placed:
+                d_obj = math.hypot(*(scene.xy[o] - scene.xy[o2]))
+                geo -= 0.5 * ((d_obj - np.linalg.norm(means - means[c2], axis=1)) / GEOMETRY_SD) ** 2
+            w[1:] = np.where(free, base[r] + geo, -np.inf)
+        w -= I.logsumexp(w)
+        if rng is not None:
+            c = I._categorical(rng, w)
+        else:
+            c = 0 if target[1][o] == I.NEW else 1 + ids.index(target[1][o])
         log_q += float(w[c])
-        k = opts[c]
-        parts.append((k, o))
-        if k != I.NEW:
-            free.remove(k)
-            placed.append((o, ts.parts[k].sx / ts.parts[k].n))
+        parts.append((I.NEW if c == 0 else ids[c - 1], o))
+        if c > 0:
+            free[c - 1] = False
+            placed.append((o, c - 1))
     gauss = [_predictive_gaussian(problem, ts.parts[k] if k != I.NEW else None) for k, _ in parts]
     x = scene.xy[objects]
     mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])

@@ -205,3 +205,51 @@ def test_scalar_structure_terms_equal_the_model():
         sizes = rng.integers(1, 30, size=rng.integers(0, 8)).tolist()
         assert I._crp_term(sizes, CFG.alpha_t) == pytest.approx(M.crp_term(sizes, CFG.alpha_t), rel=1e-12,
                                                                 abs=1e-10)
+
+
+# --- the Laplace fit of the pose proposal (inference/scene_pose.py) against a numpy reference ---------------
+
+def _rt(theta):
+    """R(theta)^T and its derivative in theta."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, s], [-s, c]]), np.array([[-s, c], [-c, -s]])
+
+
+def _gauss_newton(x, mu, prec, pose, iterations=3):
+    """Mode and Hessian of sum_i r_i^T P_i r_i / 2, r_i = R(theta)^T (x_i - c) - mu_i, from ``pose``."""
+    p = np.array(pose, dtype=float)
+    for _ in range(iterations + 1):
+        rt, drt = _rt(p[2])
+        d = x - p[:2]
+        r = d @ rt.T - mu
+        jac = np.concatenate([np.broadcast_to(-rt, (len(x), 2, 2)), (d @ drt.T)[:, :, None]], axis=2)
+        pj = prec @ jac
+        hess = np.einsum("nai,naj->ij", jac, pj)
+        grad = np.einsum("nai,na->i", pj, r)
+        if _ == iterations:
+            return p, hess
+        p = p - np.linalg.solve(hess, grad)
+
+
+def _procrustes(x, mu, prec):
+    """Pose (c, theta) with R(theta) mu_i + c closest to x_i in the weights tr(P_i) (closed form)."""
+    w = np.trace(prec, axis1=1, axis2=2)
+    xb, mb = w @ x / w.sum(), w @ mu / w.sum()
+    dx, dm = x - xb, mu - mb
+    theta = math.atan2(float(w @ (dm[:, 0] * dx[:, 1] - dm[:, 1] * dx[:, 0])),
+                       float(w @ (dm[:, 0] * dx[:, 0] + dm[:, 1] * dx[:, 1])))
+    c = xb - np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]]) @ mb
+    return (c[0], c[1], theta)
+
+
+def test_laplace_fit_equals_the_numpy_reference():
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        m = int(rng.integers(2, 6))
+        x, mu = rng.normal(0, 0.2, (m, 2)), rng.normal(0, 0.1, (m, 2))
+        a = rng.normal(0, 1, (m, 2, 2))
+        prec = 1000 * (np.einsum("nij,nkj->nik", a, a) + 0.5 * np.eye(2))
+        mode, hess = K.laplace_fit(x, mu, prec, 3)
+        ref_mode, ref_hess = _gauss_newton(x, mu, prec, _procrustes(x, mu, prec), iterations=3)
+        np.testing.assert_allclose(mode, ref_mode, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(hess, ref_hess, rtol=1e-10)
