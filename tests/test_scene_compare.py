@@ -209,3 +209,14 @@ def test_compare_scene_on_the_default_data_completes_both(tmp_path):
                      "--out", str(out)]) == 0
     samplers, _ = _compare_files(out)
     assert samplers.ari.between(-1, 1).all() and samplers.plates_recovered.between(0, 1).all()
+
+
+def test_convergence_verdict_says_loudly_which_sampler_has_not_converged():
+    table = pd.DataFrame({"sampler": ["exact", "exact", "numpyro", "numpyro", "numpyro"],
+                          "variable": ["log_joint", "n_types", "log_joint", "n_types", "n_covers[s0]"],
+                          "r_hat": [1.01, 1.02, 1.01, 1.3, 9.0]})
+    text = C.convergence_verdict(table)
+    assert "exact: chains agree" in text
+    assert "**numpyro: NOT CONVERGED**" in text and "n_types 1.30" in text and "n_covers" not in text
+    table.loc[0, "r_hat"] = float("nan")  # an R-hat arviz cannot compute is no evidence of agreement
+    assert "**exact: NOT CONVERGED**" in C.convergence_verdict(table)

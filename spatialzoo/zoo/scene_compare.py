@@ -302,5 +302,24 @@ def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, ha
             "recovered: completion of the default incomplete set (n/a: the data are not the default training set, "
             "or the sampler has no completion)." if has_truth else
             "ARI and plates recovered: n/a (the data are not the default training set, whose truth is known).")
-    return "\n\n".join(["### Exact sampler vs numpyro twin", _markdown(samplers), note, _markdown(glob),
-                        "Covers per scene:", scene_markdown(variables), paragraph])
+    return "\n\n".join(["### Exact sampler vs numpyro twin", convergence_verdict(glob), _markdown(samplers), note,
+                        _markdown(glob), "Covers per scene:", scene_markdown(variables), paragraph])
+
+
+RHAT_LIMIT = 1.05
+
+
+def convergence_verdict(variables: pd.DataFrame) -> str:
+    """One line per sampler: whether its chains agree (rank R-hat below RHAT_LIMIT on every global variable of
+    ``variable_table``); chains that do not must not be compared, and the line says so in capitals."""
+    lines = []
+    for sampler, rows in variables.groupby("sampler", sort=False):
+        rows = rows[~rows["variable"].str.startswith("n_covers[")]
+        bad = {v: r for v, r in zip(rows["variable"], rows["r_hat"]) if not r < RHAT_LIMIT}
+        if bad:
+            worst = ", ".join(f"{v} {r:.2f}" for v, r in bad.items())
+            lines.append(f"**{sampler}: NOT CONVERGED** (rank R-hat >= {RHAT_LIMIT}: {worst}); its numbers below "
+                         "describe where its chains happen to be, not the posterior: run longer before comparing.")
+        else:
+            lines.append(f"{sampler}: chains agree (rank R-hat < {RHAT_LIMIT} on {', '.join(rows['variable'])}).")
+    return "\n\n".join(lines)
