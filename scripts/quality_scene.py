@@ -24,7 +24,6 @@ recovered (>= ``--target-recovered``).
 
 import argparse
 import dataclasses
-import inspect
 import json
 import sys
 import time
@@ -183,14 +182,11 @@ def main():
         t1 = time.perf_counter()
         data = sd.load(paths[name])
         truth = sd.load_truth(paths[name])
-        extra = {"workers": args.workers} if args.workers is not None and \
-            "workers" in inspect.signature(Z.parse).parameters else {}
-        parsed, problem, res = Z.parse(idata, data, args.parse_draws, args.parse_warmup, args.seed + 1,
-                                       not args.no_progress, **extra)
+        parsed, _, res = Z.parse(idata, data, args.parse_draws, args.parse_warmup, args.seed + 1,
+                                       not args.no_progress, workers=args.workers, complete=name == "incomplete")
         report[f"{name}_ari"] = mean_ari(parsed.posterior["cover_of"].values, data, truth)
         if name == "incomplete":
-            first = len(problem.data.scenes) - len(data.scenes)
-            entries = Z.completion(problem, res.final_states, first)
+            entries = Z.posterior_completion(res)  # averaged over the kept draws
             (args.out / "completion.json").write_text(json.dumps({"entries": entries}))
             report["recovered"] = removed_recovered(entries, truth, args.recover_label)
             if all(len(tr["removed"]) == 1 and tr["removed"][0]["label"] == "plate" for tr in truth["scenes"]):
