@@ -496,6 +496,20 @@ def propose_death(rng, problem, state, s, j=None):
     return new, birth_log_q(problem, new, s, inst) + math.log(n_m)
 
 
+def _detached(problem, state, s, j):
+    """(instance j of scene s, the state without it)."""
+    edit = _Edit(problem, state)
+    inst = edit.detach(s, j)
+    return inst, edit.finish()
+
+
+def _attached(problem, state, s, inst, j):
+    """The state with ``inst`` inserted at position j of scene s (NEW markers get fresh ids)."""
+    edit = _Edit(problem, state)
+    edit.attach(s, inst, j)
+    return edit.finish()
+
+
 def propose_cover_split(rng, problem, state, s, j=None):
     """Replace instance j (uniform unless given) by two fresh draws of q_b: C1 on the state without j, put at
     j's position, then C2 on that state, put last. Its reverse is ``propose_cover_merge`` of the instance at j
@@ -509,17 +523,12 @@ def propose_cover_split(rng, problem, state, s, j=None):
     if n_m == 0:
         return None
     j = int(rng.integers(n_m)) if j is None else j
-    edit = _Edit(problem, state)
-    old = edit.detach(s, j)
-    s0 = edit.finish()
+    old, s0 = _detached(problem, state, s, j)
     c1, log_q1 = birth_sample(rng, problem, s0, s)
-    edit = _Edit(problem, s0)
-    edit.attach(s, c1, j)
-    s1 = edit.finish()
+    s1 = _attached(problem, s0, s, c1, j)
     c2, log_q2 = birth_sample(rng, problem, s1, s)
-    edit = _Edit(problem, s1)
-    edit.attach(s, c2, n_m)
-    return edit.finish(), birth_log_q(problem, s0, s, old) - log_q1 - log_q2 - math.log(n_m + 1)
+    new = _attached(problem, s1, s, c2, n_m)
+    return new, birth_log_q(problem, s0, s, old) - log_q1 - log_q2 - math.log(n_m + 1)
 
 
 def propose_cover_merge(rng, problem, state, s, j=None):
@@ -530,17 +539,11 @@ def propose_cover_merge(rng, problem, state, s, j=None):
     if n_m < 2:
         return None
     j = int(rng.integers(n_m - 1)) if j is None else j
-    edit = _Edit(problem, state)
-    c2 = edit.detach(s, n_m - 1)
-    s1 = edit.finish()
-    edit = _Edit(problem, s1)
-    c1 = edit.detach(s, j)
-    s0 = edit.finish()
+    c2, s1 = _detached(problem, state, s, n_m - 1)
+    c1, s0 = _detached(problem, s1, s, j)
     inst, log_q = birth_sample(rng, problem, s0, s)
-    edit = _Edit(problem, s0)
-    edit.attach(s, inst, j)
-    return (edit.finish(), birth_log_q(problem, s0, s, c1) + birth_log_q(problem, s1, s, c2) - log_q
-            + math.log(n_m))
+    new = _attached(problem, s0, s, inst, j)
+    return new, birth_log_q(problem, s0, s, c1) + birth_log_q(problem, s1, s, c2) - log_q + math.log(n_m)
 
 
 def propose_switch(rng, problem, state, s, j=None):

@@ -129,14 +129,10 @@ def propose_retype(rng, problem: I.Problem, state: I.State, s: int, j: int):
     objects = _objects_of(inst)
     if not objects:
         return None
-    edit = I._Edit(problem, state)
-    edit.detach(s, j)
-    mid = edit.finish()
+    _, mid = I._detached(problem, state, s, j)
     new, log_new = _typed(problem, mid, s, objects, rng=rng)
     _, log_old = _typed(problem, mid, s, objects, target=_target(mid, inst))
-    edit = I._Edit(problem, mid)
-    edit.attach(s, new, j)
-    return edit.finish(), log_old - log_new
+    return I._attached(problem, mid, s, new, j), log_old - log_new
 
 
 def _absorb(problem, state, s, j, objects, rng=None, target=None):
@@ -212,9 +208,7 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
     ts = s0.types[inst.type]
     back = {i: (k if k in ts.parts else I.NEW) for k, i in inst.parts if i in shed}
     _, log_absorb = _absorb(problem, s0, s, j, objects, target=back)
-    edit = I._Edit(problem, s0)
-    edit.attach(s, new, n_m)
-    return (edit.finish(), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
+    return (I._attached(problem, s0, s, new, n_m), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
             - math.log(n_m + 1))
 
 
@@ -230,9 +224,7 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     objects = _objects_of(last)
     if not objects or not inst.parts:
         return None
-    edit = I._Edit(problem, state)
-    edit.detach(s, n_m - 1)
-    s0 = edit.finish()
+    _, s0 = I._detached(problem, state, s, n_m - 1)
     parts, log_absorb = _absorb(problem, s0, s, j, objects, rng=rng)
     joined = inst._replace(parts=inst.parts + tuple((k, o) for o, k in parts.items()))
     log_choice = _shed_log_choice(problem, s, joined, objects)

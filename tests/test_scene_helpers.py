@@ -82,3 +82,17 @@ def empty_scene_exact(area, cfg, n_max=9):
             table[key] = table.get(key, 0.0) + math.exp(lp)
     z = sum(table.values())
     return {k: v / z for k, v in table.items()}
+
+
+def trained_state(n_scenes: int, sweeps: int, moves=None):
+    """(problem, state) of the first ``n_scenes`` default scenes after ``sweeps`` sweeps from all-noise (seed 0)."""
+    from spatialzoo.data import scene as sd
+    from spatialzoo.inference import scene as I
+
+    full = sd.load(None)
+    problem = I.make_problem(SceneData(full.labels, full.scenes[:n_scenes]), M.SceneConfig())
+    rng = np.random.default_rng(0)
+    state = I.empty_state(problem)
+    for _ in range(sweeps):
+        state = I.sweep(rng, problem, state, moves=I.MOVES if moves is None else moves)
+    return problem, state

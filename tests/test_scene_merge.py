@@ -5,9 +5,8 @@ import math
 
 import numpy as np
 import pytest
-from test_scene_helpers import empty_scene_exact
+from test_scene_helpers import empty_scene_exact, trained_state
 
-from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_merge as G
@@ -17,13 +16,7 @@ from spatialzoo.models import scene as M
 @pytest.fixture(scope="module")
 def trained():
     """Six default scenes after some sweeps without the type moves: several types of several instances."""
-    full = sd.load(None)
-    data = SceneData(full.labels, full.scenes[:6])
-    problem = I.make_problem(data, M.SceneConfig())
-    rng = np.random.default_rng(0)
-    state = I.empty_state(problem)
-    for _ in range(12):
-        state = I.sweep(rng, problem, state, moves=I.MOVES[:6])
+    problem, state = trained_state(6, 12, moves=I.MOVES[:6])
     assert len(state.types) >= 3
     return problem, state
 
@@ -130,27 +123,32 @@ def test_type_frame_keeps_every_relative_position(trained):
         np.testing.assert_allclose(G._backward(G._forward(a, g), g), a, atol=1e-12)
 
 
-def test_empty_instances_reach_the_exact_distribution_with_the_type_moves():
-    """A table without objects: birth / death / switch with merge / split and frame moves must give the exact
-    joint law of the numbers of instances and of types (5.9, 5.12); the type moves alone change the types."""
+def _check_empty_scene_law(moves, seed, accepted):
+    """A table without objects: ``moves`` must give the exact joint law of the numbers of instances and of
+    types (5.9, 5.12), each move in ``accepted`` being accepted more than 200 times in 8000 sweeps."""
     cfg = M.SceneConfig(alpha_c=2.0, alpha_t=1.5, alpha_p=0.5, c_p=1.0)
     data = SceneData(("a",), (Scene("empty", 1.0, 1.0, np.zeros((0, 2)), np.zeros(0, dtype=np.int64)),))
     exact = empty_scene_exact(1.0, cfg)
     problem = I.make_problem(data, cfg)
     state = I.empty_state(problem)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     n, visits, counts = 8000, {}, {}
     for _ in range(n):
-        state = I.sweep(rng, problem, state, counts, moves=("birth", "death", "merge", "split", "type_frame"))
+        state = I.sweep(rng, problem, state, counts, moves=moves)
         key = (len(state.scenes[0].instances), len(state.types))
         visits[key] = visits.get(key, 0) + 1
-    assert counts["merge"][1] > 200 and counts["split"][1] > 200
+    assert all(counts[m][1] > 200 for m in accepted)
     keys = sorted(set(exact) | set(visits))
     emp = np.array([visits.get(k, 0) / n for k in keys])
     ref = np.array([exact.get(k, 0.0) for k in keys])
     assert 0.5 * np.abs(emp - ref).sum() < 0.04
     for k in sorted(exact, key=exact.get, reverse=True)[:5]:
         assert abs(visits.get(k, 0) / n - exact[k]) < 4 * math.sqrt(exact[k] * (1 - exact[k]) / n) * 2.5
+
+
+def test_empty_instances_reach_the_exact_distribution_with_the_type_moves():
+    """Birth / death with merge / split and frame moves (the type moves alone change the types here)."""
+    _check_empty_scene_law(("birth", "death", "merge", "split", "type_frame"), 5, ("merge", "split"))
 
 
 def test_type_moves_are_not_proposed_while_scenes_are_held_fixed(trained):
@@ -258,26 +256,7 @@ def test_part_moves_reach_the_exact_distribution_of_part_partitions():
 
 
 def test_cover_split_and_merge_reach_the_exact_distribution_of_empty_instances():
-    """A table without objects: birth / death with the cover split / merge must keep the exact joint law of
-    the numbers of instances and of types."""
-    cfg = M.SceneConfig(alpha_c=2.0, alpha_t=1.5, alpha_p=0.5, c_p=1.0)
-    data = SceneData(("a",), (Scene("empty", 1.0, 1.0, np.zeros((0, 2)), np.zeros(0, dtype=np.int64)),))
-    exact = empty_scene_exact(1.0, cfg)
-    problem = I.make_problem(data, cfg)
-    state = I.empty_state(problem)
-    rng = np.random.default_rng(8)
-    n, visits, counts = 8000, {}, {}
-    for _ in range(n):
-        state = I.sweep(rng, problem, state, counts, moves=("birth", "death", "cover_split", "cover_merge"))
-        key = (len(state.scenes[0].instances), len(state.types))
-        visits[key] = visits.get(key, 0) + 1
-    assert counts["cover_split"][1] > 300 and counts["cover_merge"][1] > 300
-    keys = sorted(set(exact) | set(visits))
-    emp = np.array([visits.get(k, 0) / n for k in keys])
-    ref = np.array([exact.get(k, 0.0) for k in keys])
-    assert 0.5 * np.abs(emp - ref).sum() < 0.04
-    for k in sorted(exact, key=exact.get, reverse=True)[:5]:
-        assert abs(visits.get(k, 0) / n - exact[k]) < 4 * math.sqrt(exact[k] * (1 - exact[k]) / n) * 2.5
+    _check_empty_scene_law(("birth", "death", "cover_split", "cover_merge"), 8, ("cover_split", "cover_merge"))
 
 
 def test_cover_split_ratio_is_minus_the_merge_ratio_back(trained):

@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from test_scene_helpers import trained_state
 
-from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_pose as P
@@ -15,14 +15,7 @@ from spatialzoo.models import scene as M
 
 @pytest.fixture(scope="module")
 def trained():
-    full = sd.load(None)
-    data = SceneData(full.labels, full.scenes[:5])
-    problem = I.make_problem(data, M.SceneConfig())
-    rng = np.random.default_rng(0)
-    state = I.empty_state(problem)
-    for _ in range(15):
-        state = I.sweep(rng, problem, state)
-    return problem, state
+    return trained_state(5, 15)
 
 
 def _instances(state):
