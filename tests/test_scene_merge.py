@@ -287,3 +287,91 @@ def test_cover_split_ratio_is_minus_the_merge_ratio_back(trained):
             assert len(merged.scenes[s].instances) == n_m
             assert log_q_merge == pytest.approx(back + I.birth_log_q(problem, s0, s, old)
                                                 - I.birth_log_q(problem, s0, s, born), abs=1e-9)
+
+
+def test_detach_and_attach_are_each_others_exact_reverse(trained):
+    """Detaching a part into a type of single-object covers and attaching that type back restore the state,
+    with opposite log proposal ratios (inference/scene_singletons.py)."""
+    from spatialzoo.inference import scene_singletons as S
+
+    problem, state = trained
+    rng = np.random.default_rng(10)
+    done = 0
+    for t in sorted(state.types):
+        for k in sorted(state.types[t].parts):
+            out = S.detach(rng, problem, state, t, k)
+            if out is None:
+                continue
+            new, log_q = out
+            singles = new.next_type - 1
+            assert S._is_singleton(new.types[singles]) and new.types[singles].n_instances == state.types[t].parts[k].n
+            back, log_q_back = S.attach(problem, new, singles, t)
+            assert _canonical(back) == _canonical(state)
+            assert back.log_joint == pytest.approx(state.log_joint, abs=1e-8)
+            assert log_q_back == pytest.approx(-log_q, abs=1e-9)
+            ref = M.log_joint(I.structure_of(new), problem.data, problem.config)
+            assert new.log_joint == pytest.approx(ref, abs=1e-7) or not np.isfinite(new.log_joint)
+            done += 1
+    assert done >= 3
+
+
+def test_offset_density_is_the_sampled_gaussian():
+    """The offsets' joint density (a common offset plus a spread) integrates to one and matches draws."""
+    from spatialzoo.inference import scene_singletons as S
+
+    rng = np.random.default_rng(11)
+    for m in (1, 3):
+        sd = math.sqrt(S.OFFSET_SD**2 + S.SPREAD_SD**2)
+        n = 20000
+        draws = rng.normal(0, 2 * sd, (n, m, 2))  # importance sampling from a wider independent Gaussian
+        log_prop = np.sum(-0.5 * (draws / (2 * sd)) ** 2 - math.log(math.sqrt(2 * math.pi) * 2 * sd), axis=(1, 2))
+        if m == 3:  # the wider proposal misses the correlated mass: use the exact draws' mean log density instead
+            exact = [S._log_q_offsets(rng.normal(0, S.OFFSET_SD, 2) + rng.normal(0, S.SPREAD_SD, (m, 2)))
+                     for _ in range(4000)]
+            cov = S.SPREAD_SD**2 * np.eye(m) + S.OFFSET_SD**2 * np.ones((m, m))
+            entropy = 2 * 0.5 * (m * math.log(2 * math.pi * math.e) + np.linalg.slogdet(cov)[1])
+            assert np.mean(exact) == pytest.approx(-entropy, abs=4 * np.std(exact) / math.sqrt(4000))
+        else:
+            vals = np.exp([S._log_q_offsets(d) - lp for d, lp in zip(draws, log_prop)])
+            assert vals.mean() == pytest.approx(1.0, abs=4 * vals.std() / math.sqrt(n))
+
+
+def test_detach_attach_keep_the_exact_odds_of_the_two_explanations():
+    """One cover holding a and b (A), or a alone with b as a single-object cover of its own type (B, that
+    cover's pose integrated on a grid): with detach / attach alone, the chain's time in A and in B must have the
+    exact odds, whatever else it visits (the stationary law restricted to two sets keeps their ratio)."""
+    cfg = M.SceneConfig(nw_t0=0.004, nw_kappa0=0.5, alpha_p=1.0, c_p=1.0, label_beta=0.5)
+    data = SceneData(("a", "b"), (Scene("s", 0.6, 0.5, np.array([[0.0, 0.0], [0.07, 0.02]]), np.array([0, 1])),))
+    problem = I.make_problem(data, cfg)
+    pose0 = (0.02, 0.0, 0.0)
+    state_a = I.state_from_structure(problem, [[{"pose": pose0, "type": 0, "parts": {0: 0, 1: 1}}]])
+    ref_pose = (0.1, 0.05, 0.3)
+    state_b = I.state_from_structure(problem, [[{"pose": pose0, "type": 0, "parts": {0: 0}},
+                                                 {"pose": ref_pose, "type": 1, "parts": {0: 1}}]])
+    gx, gy, gt = np.meshgrid(np.linspace(-0.3, 0.3, 121), np.linspace(-0.25, 0.25, 101),
+                             np.linspace(-math.pi, math.pi, 36, endpoint=False), indexing="ij")
+    poses = np.stack([gx.ravel(), gy.ravel(), gt.ravel()], 1)
+
+    def u_of(p):
+        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        d = data.scenes[0].xy[1] - p[:, :2]
+        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
+
+    delta = I._log_pred_new(problem, u_of(poses)) - I._log_pred_new(problem, u_of(np.array([ref_pose])))[0]
+    cell = (0.6 / 120) * (0.5 / 100) * (2 * math.pi / 36)
+    log_odds = state_a.log_joint - (state_b.log_joint + I.logsumexp(delta) + math.log(cell))
+    rng = np.random.default_rng(12)
+    state, hits, counts = state_a, [], {}
+    for _ in range(30000):
+        state = I.sweep(rng, problem, state, counts, moves=("detach", "attach"))
+        insts = state.scenes[0].instances
+        objs = sorted(tuple(sorted(i for _, i in inst.parts)) for inst in insts)
+        hits.append(1 if objs == [(0, 1)] else (2 if objs == [(0,), (1,)] and len(state.types) == 2 else 0))
+    hits = np.array(hits)
+    assert counts["detach"][1] > 200 and counts["attach"][1] > 200
+    in_a = np.array([np.mean(b == 1) for b in np.array_split(hits, 20)])
+    in_b = np.array([np.mean(b == 2) for b in np.array_split(hits, 20)])
+    p_a = 1 / (1 + math.exp(-log_odds))
+    frac = in_a / (in_a + in_b)
+    se = frac.std(ddof=1) / math.sqrt(20)
+    assert abs(frac.mean() - p_a) < 4 * se + 0.01, f"P(A | A or B) {frac.mean():.3f} vs exact {p_a:.3f} (se {se:.3f})"

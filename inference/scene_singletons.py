@@ -1,0 +1,129 @@
+r"""A part of a type <-> a type of single-object covers (clutter explained two ways).
+
+A clutter object (a vase beside cereal bowls) is explained either as a part of a big type, one object per
+instance, or as its own cover of a type whose covers hold one object each. Both have similar posterior mass,
+but moving one object at a time between them passes through a valley, so chains keep the explanation they
+found first (issue 10: total_covers R-hat 1.8 with every other statistic close to agreement).
+
+*Detach* (``propose_detach``): a uniform type t of the K types and a uniform part k of its P_t parts; each of
+the m objects of k leaves its instance and becomes a new cover of one new type t' with one part, inserted at a
+uniform position of its scene. Each new cover's angle is uniform and its centre c = x - R(theta) delta, with
+the offsets delta_1..m jointly Gaussian around a common offset (delta = dbar + e, dbar ~ N(0, OFFSET_SD^2 I),
+e ~ N(0, SPREAD_SD^2 I)), a unit-Jacobian map. It is proposed only where every object's instance is the
+instance of t nearest to it in its scene, because that is where *attach* puts it back.
+
+*Attach* (``propose_attach``): a uniform type t' of the K' types, if all its covers hold one object of its one
+part, and a uniform other type t; every cover of t' is removed and its object joins, as one new part of t, the
+nearest instance of t in its scene (not proposed where a scene has none, or two objects share one).
+
+On ordered instance lists (the joint / prod n_s!) the uniform insertions cancel the list factor, so
+
+    log r_detach = log p(new) - log p(old) - log(K + 1) - log K + log K + log P_t + m log(2 pi) - log q(delta)
+
+and log r_attach is its reverse, with the K, P_t and delta of the detached state.
+"""
+
+import math
+
+import numpy as np
+
+from spatialzoo.inference import scene as I
+from spatialzoo.models import scene as M
+
+OFFSET_SD = 0.05  # m: the common offset of the objects from their new covers' centres
+SPREAD_SD = 0.01  # m: the offsets' spread around it
+
+
+def _log_q_offsets(deltas: np.ndarray) -> float:
+    """log density of (m, 2) offsets: per coordinate N(0, SPREAD_SD^2 I + OFFSET_SD^2 11^T)."""
+    m = len(deltas)
+    a, b = SPREAD_SD**2, OFFSET_SD**2
+    sq, total = np.sum(deltas**2, axis=0), np.sum(deltas, axis=0)
+    quad = (sq - b / (a + m * b) * total**2) / a
+    return float(-0.5 * np.sum(quad) - (m * math.log(2 * math.pi) + (m - 1) * math.log(a) + math.log(a + m * b)))
+
+
+def _nearest(problem, state, s, t, i):
+    """Position of the instance of type t in scene s whose centre is nearest to object i (None: no instance)."""
+    x = problem.data.scenes[s].xy[i]
+    best = [(float(np.sum((np.asarray(inst.pose[:2]) - x) ** 2)), j)
+            for j, inst in enumerate(state.scenes[s].instances) if inst.type == t]
+    return min(best)[1] if best else None
+
+
+def _is_singleton(ts: I.TypeState) -> bool:
+    return len(ts.parts) == 1 and next(iter(ts.parts.values())).n == ts.n_instances
+
+
+def detach(rng, problem, state, t, k):
+    """Detach part k of type t (see the module docstring): (new state, log proposal ratio) or None."""
+    members = sorted((s, j, i) for s, sc in enumerate(state.scenes) for j, inst in enumerate(sc.instances)
+                     if inst.type == t for kk, i in inst.parts if kk == k)
+    if any(_nearest(problem, state, s, t, i) != j for s, j, i in members):
+        return None
+    n_types, n_parts, m = len(state.types), len(state.types[t].parts), len(members)
+    deltas = rng.normal(0, OFFSET_SD, 2) + rng.normal(0, SPREAD_SD, (m, 2))
+    thetas = rng.uniform(-math.pi, math.pi, m)
+    edit = I._Edit(problem, state)
+    for s, j, _ in members:
+        inst = state.scenes[s].instances[j]
+        edit.detach(s, j)
+        edit.attach(s, inst._replace(parts=tuple(p for p in inst.parts if p[0] != k)), j)
+    new_type = edit.next_type
+    edit.next_type += 1
+    edit._type(new_type)[2] = 1  # its one part is part 0
+    for (s, _, i), d, th in zip(members, deltas, thetas):
+        c = problem.data.scenes[s].xy[i] - M.rotation(th) @ d
+        edit.attach(s, I.Instance((float(c[0]), float(c[1]), float(th)), new_type, ((0, i),)),
+                    int(rng.integers(len(edit._scene(s)[0]) + 1)))
+    log_rev = -math.log(n_types + 1) - math.log(n_types)
+    log_fwd = -math.log(n_types) - math.log(n_parts) - m * math.log(2 * math.pi) + _log_q_offsets(deltas)
+    return edit.finish(), log_rev - log_fwd
+
+
+def attach(problem, state, singles, t):
+    """Attach the covers of the single-object type ``singles`` to type t: (new state, log ratio) or None."""
+    covers = sorted((s, j, inst.parts[0][1], inst) for s, sc in enumerate(state.scenes)
+                    for j, inst in enumerate(sc.instances) if inst.type == singles)
+    targets = [(s, _nearest(problem, state, s, t, i)) for s, _, i, _ in covers]
+    if any(j is None for _, j in targets) or len(set(targets)) < len(targets):
+        return None
+    deltas = np.array([M.to_cover_frame(problem.data.scenes[s].xy[i], inst.pose) for s, _, i, inst in covers])
+    n_types, n_parts, m = len(state.types), len(state.types[t].parts), len(covers)
+    edit = I._Edit(problem, state)
+    for s, j, _, _ in sorted(covers, reverse=True):
+        edit.detach(s, j)
+    ty = edit._type(t)
+    k_new = ty[2]
+    ty[2] += 1
+    for (s, _, i, _), (_, j) in zip(covers, targets):
+        shift = sum(1 for s2, j2, _, _ in covers if s2 == s and j2 < j)
+        inst = state.scenes[s].instances[j]
+        edit.detach(s, j - shift)
+        edit.attach(s, inst._replace(parts=inst.parts + ((k_new, i),)), j - shift)
+    log_fwd = -math.log(n_types) - math.log(n_types - 1)
+    log_rev = (-math.log(n_types - 1) - math.log(n_parts + 1) - m * math.log(2 * math.pi)
+               + _log_q_offsets(deltas))
+    return edit.finish(), log_rev - log_fwd
+
+
+def propose_detach_attach(rng, problem: I.Problem, state: I.State):
+    """With probability 1/2 a detach of a uniform part of a uniform type, else an attach of a uniform type to
+    a uniform other type: (move name, (new state, log ratio) or None)."""
+    types = sorted(state.types)
+    if rng.random() < 0.5:
+        if not types:
+            return None, None
+        t = types[int(rng.integers(len(types)))]
+        parts = sorted(state.types[t].parts)
+        if not parts:
+            return "detach", None
+        return "detach", detach(rng, problem, state, t, parts[int(rng.integers(len(parts)))])
+    if len(types) < 2:
+        return None, None
+    singles = types[int(rng.integers(len(types)))]
+    others = [t for t in types if t != singles]
+    t = others[int(rng.integers(len(others)))]
+    if not _is_singleton(state.types[singles]):
+        return "attach", None
+    return "attach", attach(problem, state, singles, t)
