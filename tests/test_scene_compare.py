@@ -220,3 +220,13 @@ def test_convergence_verdict_says_loudly_which_sampler_has_not_converged():
     assert "**numpyro: NOT CONVERGED**" in text and "n_types 1.30" in text and "n_covers" not in text
     table.loc[0, "r_hat"] = float("nan")  # an R-hat arviz cannot compute is no evidence of agreement
     assert "**exact: NOT CONVERGED**" in C.convergence_verdict(table)
+
+
+def test_plates_recovered_skips_scenes_without_a_removed_plate():
+    """A truth scene with nothing (or no plate) removed counts for nothing, instead of raising IndexError."""
+    truth = {"scenes": [{"id": "a", "removed": [{"x": 0.5, "y": 0.0, "label": "plate"}]},
+                        {"id": "b", "removed": []},
+                        {"id": "c", "removed": [{"x": 0.0, "y": 0.0, "label": "cup"}]}]}
+    hit = {"chain": 0, "scene": "a", "p_missing": 0.9, "mean": [0.5, 0.02], "label_probabilities": {"plate": 0.9}}
+    assert C.plates_recovered([hit], truth) == 1.0
+    assert np.isnan(C.plates_recovered([hit], {"scenes": [{"id": "b", "removed": []}]}))

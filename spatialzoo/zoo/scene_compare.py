@@ -59,19 +59,19 @@ def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict) -> float:
 
 
 def plates_recovered(entries, truth) -> float:
-    """Per chain, the fraction of incomplete scenes whose removed plate is predicted (an entry of
-    ``zoo.scene.completion`` with p_missing >= 0.5, plate probability >= 0.5, within 10 cm of the true place);
-    averaged over chains."""
+    """Per chain, the fraction of the removed plates (every ``removed`` entry labelled plate, over the scenes of
+    ``truth``; a scene without one counts for nothing) that is predicted: an entry of the completion with
+    p_missing >= 0.5, plate probability >= 0.5, within 10 cm of the true place. Averaged over chains; NaN when
+    nothing is removed or nothing predicted."""
+    removed = [(tr["id"], r) for tr in truth["scenes"] for r in tr.get("removed", []) if r.get("label") == "plate"]
     chains = sorted({e["chain"] for e in entries})
     fractions = []
     for c in chains:
-        hits = 0
-        for tr in truth["scenes"]:
-            rem = tr["removed"][0]
-            hits += any(e["chain"] == c and e["scene"] == tr["id"] and e["p_missing"] >= 0.5
-                        and e["label_probabilities"].get("plate", 0) >= 0.5
-                        and np.hypot(e["mean"][0] - rem["x"], e["mean"][1] - rem["y"]) <= 0.10 for e in entries)
-        fractions.append(hits / len(truth["scenes"]))
+        hits = sum(any(e["chain"] == c and e["scene"] == sid and e["p_missing"] >= 0.5
+                       and e["label_probabilities"].get("plate", 0) >= 0.5
+                       and np.hypot(e["mean"][0] - r["x"], e["mean"][1] - r["y"]) <= 0.10 for e in entries)
+                   for sid, r in removed)
+        fractions.append(hits / len(removed) if removed else float("nan"))
     return float(np.mean(fractions)) if fractions else float("nan")
 
 
