@@ -111,27 +111,6 @@ def _part_log_ml(n, sx, sxx, counts, config) -> float:
                          np.asarray(counts, dtype=float), _nw(config))
 
 
-@functools.lru_cache(maxsize=4096)
-def _ibp_rate(n_instances: int, alpha_p: float, c_p: float) -> float:
-    return alpha_p * float(np.sum(c_p / (np.arange(n_instances, dtype=float) + c_p)))
-
-
-def _ibp_term(n_instances: int, part_counts, alpha_p: float, c_p: float) -> float:
-    """``M.ibp_structure_term`` (5.13, 5.14) in scalars: K log(c alpha) - alpha sum_i c / (i - 1 + c) (cached)
-    + sum_k log B(m_k, N - m_k + c)."""
-    lg, big = math.lgamma, math.lgamma(n_instances + c_p)
-    return (len(part_counts) * math.log(c_p * alpha_p) - _ibp_rate(n_instances, alpha_p, c_p)
-            + sum(lg(m) + lg(n_instances - m + c_p) - big for m in part_counts))
-
-
-def _crp_term(type_sizes, alpha_t: float) -> float:
-    """``M.crp_term`` (5.12) in scalars, for positive sizes."""
-    if not type_sizes:
-        return 0.0
-    return (len(type_sizes) * math.log(alpha_t) + sum(math.lgamma(n) for n in type_sizes) + math.lgamma(alpha_t)
-            - math.lgamma(alpha_t + sum(type_sizes)))
-
-
 def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
     """The scene's factor of the joint; -inf when a pose or a noise object lies off the table (zero prior)."""
     scene = problem.data.scenes[s]
@@ -237,10 +216,10 @@ class _Edit:
             if n_inst == 0:
                 types.pop(t, None)
                 continue
-            term = _ibp_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
+            term = M.ibp_structure_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
             term += sum(q.log_ml for q in parts.values())
             types[t] = TypeState(n_inst, parts, next_part, term, {})
-        crp = _crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
+        crp = M.crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
         total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
         return State(tuple(scenes), types, self.next_type, crp, total)
 

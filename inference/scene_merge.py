@@ -261,7 +261,8 @@ def _split_frame_log_q(problem, merged, group1, g) -> float:
 # --- the moves ------------------------------------------------------------------------------------------------
 
 class MergeSplit(NamedTuple):
-    """The random choices of one merge / split proposal: the ordered pair, the allocation order, the frame."""
+    """The choices shared by a merge / split and its reverse: the ordered pair of instances (scene, position)
+    and the order in which the other instances of their type(s) are allocated."""
 
     i: tuple
     j: tuple

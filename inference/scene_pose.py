@@ -30,10 +30,21 @@ MAX_THETA_SD = 0.5
 _WRAPS = 2 * math.pi * np.arange(-2, 3)
 
 
+def _predictive_gaussian(config, n, sx, sxx):
+    """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive (Appendix A.7)
+    of a part with statistics (n, sx, sxx); where that t has no finite covariance (df <= 2), three times its
+    scale."""
+    kn, vn = config.nw_kappa0 + n, config.nw_nu0 + n
+    mu = sx / kn
+    t_n = config.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
+    df = vn - 1
+    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
+    return mu, np.linalg.inv(cov)
+
+
 def _targets(problem, state, s, j):
     """Scene positions x_i of the instance's objects, and the Gaussian (mean, precision) in the cover frame
     matching the 5.15 predictive of each object given the other objects of its part."""
-    cfg = problem.config
     inst = state.scenes[s].instances[j]
     scene = problem.data.scenes[s]
     ts = state.types[inst.type]
@@ -41,15 +52,10 @@ def _targets(problem, state, s, j):
     for k, i in inst.parts:
         part = ts.parts[k]
         u = M.to_cover_frame(scene.xy[i], inst.pose)
-        n, sx, sxx = part.n - 1, part.sx - u, part.sxx - np.outer(u, u)
-        kn, vn = cfg.nw_kappa0 + n, cfg.nw_nu0 + n
-        mu = sx / kn
-        t_n = cfg.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
-        df = vn - 1
-        cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
+        mu, prec = _predictive_gaussian(problem.config, part.n - 1, part.sx - u, part.sxx - np.outer(u, u))
         xs.append(scene.xy[i])
         mus.append(mu)
-        precs.append(np.linalg.inv(cov))
+        precs.append(prec)
     return np.array(xs), np.array(mus), np.array(precs)
 
 

@@ -33,19 +33,6 @@ from spatialzoo.inference import scene_pose as P
 from spatialzoo.models import scene as M
 
 GEOMETRY_SD = 0.03  # m: tolerance of the distances between objects against those between their parts' means
-_NO_PART = -2  # in a target: an object of D that the target leaves unassociated (impossible for _typed)
-
-
-def _predictive_gaussian(problem, part: I.Part | None):
-    """Mean and precision of the Gaussian matching the 5.15 predictive of a part (None: a new part)."""
-    cfg = problem.config
-    n, sx, sxx = (0, np.zeros(2), np.zeros((2, 2))) if part is None else (part.n, part.sx, part.sxx)
-    kn, vn = cfg.nw_kappa0 + n, cfg.nw_nu0 + n
-    mu = sx / kn
-    t_n = cfg.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
-    df = vn - 1
-    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
-    return mu, np.linalg.inv(cov)
 
 
 def _typed(problem, state, s, objects, rng=None, target=None):
@@ -101,7 +88,8 @@ def _typed(problem, state, s, objects, rng=None, target=None):
         if c > 0:
             free[c - 1] = False
             placed.append((o, c - 1))
-    gauss = [_predictive_gaussian(problem, ts.parts[k] if k != I.NEW else None) for k, _ in parts]
+    gauss = [P._predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
+             P._predictive_gaussian(cfg, ts.parts[k].n, ts.parts[k].sx, ts.parts[k].sxx) for k, _ in parts]
     x = scene.xy[objects]
     mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])
     theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else target[2][2]

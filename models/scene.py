@@ -47,7 +47,7 @@ from dataclasses import asdict, dataclass, fields
 import jax.numpy as jnp
 import numpy as np
 from scipy import stats
-from scipy.special import betaln, gammaln
+from scipy.special import gammaln
 
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
@@ -139,21 +139,28 @@ def scene_log_factor(n_eps: int, n_m: int, area: float, n_labels: int, config: S
 
 
 def crp_term(type_sizes, alpha_t: float) -> float:
-    """K log alpha_t + sum log Gamma(N_t) + log Gamma(alpha_t) - log Gamma(alpha_t + N) (canonical CRP, 5.12)."""
-    sizes = np.asarray([n for n in type_sizes if n > 0], dtype=float)
-    if sizes.size == 0:
+    """K log alpha_t + sum log Gamma(N_t) + log Gamma(alpha_t) - log Gamma(alpha_t + N) (canonical CRP, 5.12).
+    Scalar math: the sampler evaluates it on every move."""
+    sizes = [n for n in type_sizes if n > 0]
+    if not sizes:
         return 0.0
-    return float(len(sizes) * math.log(alpha_t) + gammaln(sizes).sum() + gammaln(alpha_t)
-                 - gammaln(alpha_t + sizes.sum()))
+    return (len(sizes) * math.log(alpha_t) + sum(math.lgamma(n) for n in sizes) + math.lgamma(alpha_t)
+            - math.lgamma(alpha_t + sum(sizes)))
+
+
+@functools.lru_cache(maxsize=4096)
+def _ibp_rate(n_instances: int, alpha_p: float, c_p: float) -> float:
+    """alpha_p sum_{i=1}^{N} c_p / (i - 1 + c_p): the expected number of parts of a type with N instances."""
+    return alpha_p * math.fsum(c_p / (i + c_p) for i in range(n_instances))
 
 
 def ibp_structure_term(n_instances: int, part_counts, alpha_p: float, c_p: float) -> float:
     """Canonical two-parameter IBP of one type (5.13, 5.14): K log(c alpha) - alpha sum_i c / (i - 1 + c)
-    + sum_k log B(m_k, N - m_k + c). Equals ``processes.ibp_log_prob`` plus sum over customers of log n_+!."""
-    m = np.asarray(part_counts, dtype=float)
-    i = np.arange(n_instances, dtype=float)
-    return float(len(m) * math.log(c_p * alpha_p) - alpha_p * np.sum(c_p / (i + c_p))
-                 + np.sum(betaln(m, n_instances - m + c_p)))
+    + sum_k log B(m_k, N - m_k + c). Equals ``processes.ibp_log_prob`` plus sum over customers of log n_+!.
+    Scalar math with the harmonic sum cached: the sampler evaluates it on every move."""
+    lg, big = math.lgamma, math.lgamma(n_instances + c_p)
+    return (len(part_counts) * math.log(c_p * alpha_p) - _ibp_rate(int(n_instances), alpha_p, c_p)
+            + sum(lg(m) + lg(n_instances - m + c_p) - big for m in part_counts))
 
 
 @functools.lru_cache(maxsize=16)

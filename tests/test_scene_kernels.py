@@ -195,16 +195,22 @@ def test_matching_mode_and_its_density_equal_numpy():
                                                                                          rel=1e-13)
 
 
-def test_scalar_structure_terms_equal_the_model():
+def test_scalar_structure_terms_equal_their_scipy_forms():
+    """``M.ibp_structure_term`` and ``M.crp_term`` (scalar math, on every move) against the betaln / gammaln
+    forms of 5.12-5.14."""
+    from scipy.special import betaln, gammaln
+
     rng = np.random.default_rng(6)
     for _ in range(10):
         n_inst = int(rng.integers(1, 40))
         m = rng.integers(1, n_inst + 1, size=rng.integers(0, 6)).tolist()
-        assert I._ibp_term(n_inst, m, CFG.alpha_p, CFG.c_p) == pytest.approx(
-            M.ibp_structure_term(n_inst, m, CFG.alpha_p, CFG.c_p), rel=1e-12, abs=1e-10)
+        ref = (len(m) * math.log(CFG.c_p * CFG.alpha_p) - CFG.alpha_p * np.sum(CFG.c_p / (np.arange(n_inst) + CFG.c_p))
+               + np.sum(betaln(np.asarray(m, float), n_inst - np.asarray(m, float) + CFG.c_p)))
+        assert M.ibp_structure_term(n_inst, m, CFG.alpha_p, CFG.c_p) == pytest.approx(ref, rel=1e-12, abs=1e-10)
         sizes = rng.integers(1, 30, size=rng.integers(0, 8)).tolist()
-        assert I._crp_term(sizes, CFG.alpha_t) == pytest.approx(M.crp_term(sizes, CFG.alpha_t), rel=1e-12,
-                                                                abs=1e-10)
+        ref = (len(sizes) * math.log(CFG.alpha_t) + gammaln(np.asarray(sizes, float)).sum() + gammaln(CFG.alpha_t)
+               - gammaln(CFG.alpha_t + sum(sizes))) if sizes else 0.0
+        assert M.crp_term(sizes, CFG.alpha_t) == pytest.approx(ref, rel=1e-12, abs=1e-10)
 
 
 # --- the Laplace fit of the pose proposal (inference/scene_pose.py) against a numpy reference ---------------
