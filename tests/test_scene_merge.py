@@ -10,6 +10,7 @@ from test_scene_helpers import empty_scene_exact, trained_state
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_merge as G
+from spatialzoo.models import processes
 from spatialzoo.models import scene as M
 
 
@@ -157,17 +158,6 @@ def test_type_moves_are_not_proposed_while_scenes_are_held_fixed(trained):
     assert G.propose_merge_split(np.random.default_rng(0), held, state) == (None, None)
 
 
-def _set_partitions(items):
-    if not items:
-        yield []
-        return
-    first, rest = items[0], items[1:]
-    for part in _set_partitions(rest):
-        for k in range(len(part)):
-            yield part[:k] + [[first] + part[k]] + part[k + 1:]
-        yield [[first]] + part
-
-
 def _part_problem():
     """Five instances at fixed poses; instance 0 has two objects (one per cluster), the others one each."""
     poses = [(-0.3, 0.0, 0.0), (0.0, 0.25, 0.0), (0.25, 0.2, 0.0), (0.3, -0.25, 0.0), (-0.25, -0.3, 0.0)]
@@ -184,7 +174,9 @@ def _part_problem():
                 parts[owner[i]][k] = i
         return [[{"pose": p, "type": 0, "parts": d} for p, d in zip(poses, parts)]]
 
-    valid = [b for b in _set_partitions(list(range(6))) if all(len({owner[i] for i in x}) == len(x) for x in b)]
+    partitions = ([[i for i, g in enumerate(labels) if g == block] for block in range(max(labels) + 1)]
+                  for labels in processes.set_partitions(6))
+    valid = [b for b in partitions if all(len({owner[i] for i in x}) == len(x) for x in b)]
     return data, cfg, structure, valid
 
 
