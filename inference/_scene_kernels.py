@@ -3,7 +3,7 @@
 Each mirrors a numpy expression of the sampler or of models/scene.py (tests/test_scene_kernels.py checks them
 against those): the 2-D normal-Wishart marginal of a part's positions (5.15, Appendix A.1), the
 Dirichlet-multinomial of its labels (5.16), the association walk of the birth proposal and its matching mode
-(5.22). ``nw`` is (kappa0, nu0, t0, beta, gamma table of ``models.scene._nw_gamma_table``).
+(5.22). ``nw`` is (kappa0, nu0, t0, beta, gamma table of ``models.scene.nw_gamma_table``).
 """
 
 import math

@@ -2,7 +2,7 @@
 
 State: per scene the instances (pose, type, part -> object) and the noise objects; per type the instance count
 and, per part, the sufficient statistics (n, sum u, sum u u^T, label counts) of the relative positions of its
-objects with their cached log marginal. The state is immutable: a move builds the next state with an ``_Edit``
+objects with their cached log marginal. The state is immutable: a move builds the next state with an ``Edit``
 that copies only the scenes, types and parts it touches and updates the joint incrementally, so a move costs
 work proportional to the objects it touches.
 
@@ -66,7 +66,7 @@ class TypeState(NamedTuple):
     parts: dict  # part id -> Part (never mutated)
     next_part: int
     log_term: float
-    arrays: dict  # cache, filled on demand by ``_type_arrays`` and ``_match_rows``
+    arrays: dict  # cache, filled on demand by ``type_arrays`` and ``_match_rows``
 
 
 class State(NamedTuple):
@@ -102,7 +102,7 @@ def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Proble
 def _nw(config: M.SceneConfig) -> tuple:
     """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py)."""
     v0 = float(config.nw_nu0)
-    return float(config.nw_kappa0), v0, float(config.nw_t0), float(config.label_beta), M._nw_gamma_table(v0)
+    return float(config.nw_kappa0), v0, float(config.nw_t0), float(config.label_beta), M.nw_gamma_table(v0)
 
 
 def _part_log_ml(n, sx, sxx, counts, config) -> float:
@@ -123,7 +123,7 @@ def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
             - math.lgamma(scene.n_objects + 1))
 
 
-class _Edit:
+class Edit:
     """Copy-on-write builder of the next state."""
 
     def __init__(self, problem: Problem, state: State):
@@ -234,7 +234,7 @@ def empty_state(problem: Problem) -> State:
 def state_from_structure(problem: Problem, structure) -> State:
     """Build a state (statistics and cached terms) from the plain structure format of models/scene.py."""
     state = empty_state(problem)
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     names: dict = {}
     part_names: dict = {}  # type id -> {part key -> part id}
     for s, sc in enumerate(structure):
@@ -266,7 +266,7 @@ def _stack_parts(problem: Problem, parts: dict) -> tuple:
             np.array([q.sxx for q in qs]), np.array([q.counts for q in qs], dtype=float))
 
 
-def _type_arrays(problem: Problem, ts: TypeState | None):
+def type_arrays(problem: Problem, ts: TypeState | None):
     """``_stack_parts`` of a type (none: no parts), computed once per TypeState."""
     if ts is None:
         return _stack_parts(problem, {})
@@ -278,19 +278,19 @@ def _type_arrays(problem: Problem, ts: TypeState | None):
 def _match_rows(problem: Problem, t, ts: TypeState) -> np.ndarray:
     """``K.match``'s rows of type t: (t, part id, n, sx, counts) per part, computed once per TypeState."""
     if "match" not in ts.arrays:
-        ids, n, sx, _, counts = _type_arrays(problem, ts)
+        ids, n, sx, _, counts = type_arrays(problem, ts)
         ts.arrays["match"] = np.column_stack([np.full(len(ids), t), ids, n, sx, counts]).astype(float)
     return ts.arrays["match"]
 
 
-def _log_pred(problem: Problem, u, labels, n, sx, sxx, counts):
+def log_pred(problem: Problem, u, labels, n, sx, sxx, counts):
     """log p(u_o, omega_o | part) for objects o (rows) and parts (columns): (5.15) x (5.16)."""
     u, n, sx, sxx, counts = (np.asarray(a, dtype=float) for a in (u, n, sx, sxx, counts))
     return K.log_pred(u.reshape(-1, 2), np.asarray(labels, dtype=np.int64).reshape(-1), n, sx, sxx, counts,
                       _nw(problem.config))
 
 
-def _log_pred_new(problem: Problem, u):
+def log_pred_new(problem: Problem, u):
     """log p(u_o, omega_o | a new part) (5.15, labels uniform)."""
     u = np.asarray(u, dtype=float).reshape(-1, 2)
     return K.log_pred_new(u, _nw(problem.config)) - math.log(problem.n_labels)
@@ -314,12 +314,12 @@ def logsumexp(x, axis=None, keepdims=False):
     return out if keepdims else np.squeeze(out, axis=axis)
 
 
-def _categorical(rng, logw) -> int:
+def categorical(rng, logw) -> int:
     """Index drawn with probabilities proportional to exp(logw)."""
     return K.categorical(np.asarray(logw, dtype=float).ravel(), rng.random())
 
 
-def _wrap(theta):
+def wrap(theta):
     return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -328,7 +328,7 @@ def _log_vonmises_norm(kappa: float) -> float:
     return math.log(2 * math.pi * i0e(kappa))
 
 
-def _log_vonmises(x, mu, kappa):
+def log_vonmises(x, mu, kappa):
     return kappa * (np.cos(x - mu) - 1.0) - _log_vonmises_norm(float(kappa))
 
 
@@ -388,23 +388,23 @@ def _sample_pose_type(rng, problem: Problem, s: int, ctx: _BirthContext):
     cfg = problem.config
     scene = problem.data.scenes[s]
     modes = list(ctx.mode_logw)
-    mode = modes[_categorical(rng, [ctx.mode_logw[m] for m in modes])]
+    mode = modes[categorical(rng, [ctx.mode_logw[m] for m in modes])]
     keys = list(ctx.crp_log)
     if mode == "uniform":
-        t = keys[_categorical(rng, list(ctx.crp_log.values()))]
+        t = keys[categorical(rng, list(ctx.crp_log.values()))]
         pose = (rng.uniform(-scene.width / 2, scene.width / 2), rng.uniform(-scene.depth / 2, scene.depth / 2),
                 rng.uniform(-math.pi, math.pi))
     elif mode == "object":
-        t = keys[_categorical(rng, list(ctx.crp_log.values()))]
+        t = keys[categorical(rng, list(ctx.crp_log.values()))]
         c = scene.xy[ctx.noise[rng.integers(len(ctx.noise))]] + rng.normal(0, cfg.birth_object_sd, 2)
         pose = (c[0], c[1], rng.uniform(-math.pi, math.pi))
     else:
         pair_t, _, _, logpm, centre, theta = ctx.match
         e = rng.integers(len(ctx.noise))
-        q = _categorical(rng, logpm[e])
+        q = categorical(rng, logpm[e])
         t = int(pair_t[q])
         c = centre[e, q] + rng.normal(0, cfg.birth_match_sd, 2)
-        pose = (c[0], c[1], _wrap(rng.vonmises(theta[e, q], cfg.birth_match_kappa)))
+        pose = (c[0], c[1], wrap(rng.vonmises(theta[e, q], cfg.birth_match_kappa)))
     return tuple(float(v) for v in pose), t
 
 
@@ -418,7 +418,7 @@ def _associations(problem: Problem, state: State, s: int, ctx: _BirthContext, po
     if e == 0:
         return (), 0.0
     ts = state.types.get(t)
-    ids, n, sx, sxx, counts = _type_arrays(problem, ts)
+    ids, n, sx, sxx, counts = type_arrays(problem, ts)
     n_t = ts.n_instances if ts is not None else 0
     base, order = K.birth_table(scene.xy[ctx.noise], scene.labels[ctx.noise], *map(float, pose), n, sx, sxx, counts,
                                 float(n_t), float(cfg.c_p), math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)),
@@ -460,7 +460,7 @@ def propose_birth(rng, problem, state, s):
     """Birth (reverse of 5.17): log ratio = log q_d - log q_b, q_d = 1 / (n_m + 1)."""
     n_m = len(state.scenes[s].instances)
     inst, log_qb = birth_sample(rng, problem, state, s)
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     edit.attach(s, inst, int(rng.integers(n_m + 1)))
     return edit.finish(), -math.log(n_m + 1) - log_qb
 
@@ -470,22 +470,22 @@ def propose_death(rng, problem, state, s, j=None):
     n_m = len(state.scenes[s].instances)
     if n_m == 0:
         return None
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     inst = edit.detach(s, int(rng.integers(n_m)) if j is None else j)
     new = edit.finish()
     return new, birth_log_q(problem, new, s, inst) + math.log(n_m)
 
 
-def _detached(problem, state, s, j):
+def detached(problem, state, s, j):
     """(instance j of scene s, the state without it)."""
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     inst = edit.detach(s, j)
     return inst, edit.finish()
 
 
-def _attached(problem, state, s, inst, j):
+def attached(problem, state, s, inst, j):
     """The state with ``inst`` inserted at position j of scene s (NEW markers get fresh ids)."""
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     edit.attach(s, inst, j)
     return edit.finish()
 
@@ -503,11 +503,11 @@ def propose_cover_split(rng, problem, state, s, j=None):
     if n_m == 0:
         return None
     j = int(rng.integers(n_m)) if j is None else j
-    old, s0 = _detached(problem, state, s, j)
+    old, s0 = detached(problem, state, s, j)
     c1, log_q1 = birth_sample(rng, problem, s0, s)
-    s1 = _attached(problem, s0, s, c1, j)
+    s1 = attached(problem, s0, s, c1, j)
     c2, log_q2 = birth_sample(rng, problem, s1, s)
-    new = _attached(problem, s1, s, c2, n_m)
+    new = attached(problem, s1, s, c2, n_m)
     return new, birth_log_q(problem, s0, s, old) - log_q1 - log_q2 - math.log(n_m + 1)
 
 
@@ -519,10 +519,10 @@ def propose_cover_merge(rng, problem, state, s, j=None):
     if n_m < 2:
         return None
     j = int(rng.integers(n_m - 1)) if j is None else j
-    c2, s1 = _detached(problem, state, s, n_m - 1)
-    c1, s0 = _detached(problem, s1, s, j)
+    c2, s1 = detached(problem, state, s, n_m - 1)
+    c1, s0 = detached(problem, s1, s, j)
     inst, log_q = birth_sample(rng, problem, s0, s)
-    new = _attached(problem, s0, s, inst, j)
+    new = attached(problem, s0, s, inst, j)
     return new, birth_log_q(problem, s0, s, c1) + birth_log_q(problem, s1, s, c2) - log_q + math.log(n_m)
 
 
@@ -533,13 +533,13 @@ def propose_switch(rng, problem, state, s, j=None):
     if n_m == 0:
         return None
     j = int(rng.integers(n_m)) if j is None else j
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     old = edit.detach(s, j)
     mid = edit.finish()
     ctx = _birth_context(problem, mid, s)
     inst, log_q_new = birth_sample(rng, problem, mid, s, ctx)
     log_q_old = birth_log_q(problem, mid, s, old, ctx)
-    edit = _Edit(problem, mid)
+    edit = Edit(problem, mid)
     edit.attach(s, inst, j)
     return edit.finish(), log_q_old - log_q_new
 
@@ -549,8 +549,8 @@ def propose_shift(rng, problem, state, s, j):
     cfg = problem.config
     inst = state.scenes[s].instances[j]
     c = np.asarray(inst.pose[:2]) + rng.normal(0, cfg.shift_sd_xy, 2)
-    pose = (float(c[0]), float(c[1]), float(_wrap(inst.pose[2] + rng.normal(0, cfg.shift_sd_theta))))
-    edit = _Edit(problem, state)
+    pose = (float(c[0]), float(c[1]), float(wrap(inst.pose[2] + rng.normal(0, cfg.shift_sd_theta))))
+    edit = Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(pose=pose), j)
     return edit.finish(), 0.0
@@ -584,13 +584,13 @@ def _association_weights(problem, state, s, j, k):
 def propose_assoc_existing(rng, problem, state, s, j, k):
     """Association with existing part k (Gibbs, 5.20); the log ratio makes the MH acceptance exactly one."""
     options, logw, current = _association_weights(problem, state, s, j, k)
-    choice = _categorical(rng, logw)
+    choice = categorical(rng, logw)
     new_obj = options[choice]
     if new_obj == current:
         return state, 0.0
     inst = state.scenes[s].instances[j]
     parts = tuple((kk, i) for kk, i in inst.parts if kk != k) + (((k, new_obj),) if new_obj is not None else ())
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(parts=parts), j)
     return edit.finish(), float(logw[options.index(current)] - logw[choice])
@@ -620,7 +620,7 @@ def propose_assoc_new(rng, problem, state, s, j):
         k, _ = single[rng.integers(len(single))]
         parts = tuple(p for p in inst.parts if p[0] != k)
         log_q = -math.log(len(noise) + 1) + math.log(len(single))
-    edit = _Edit(problem, state)
+    edit = Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(parts=parts), j)
     return edit.finish(), log_q

@@ -65,7 +65,7 @@ ACTIVATION_PSEUDO = 0.5  # pseudo-counts of the allocation's activation predicti
 def _forward(pose, g):
     """Pose of an instance whose type's frame is mapped by g = (phi, t): u' = R(phi) u + t."""
     phi, t = g
-    theta = float(I._wrap(pose[2] - phi))
+    theta = float(I.wrap(pose[2] - phi))
     c = np.asarray(pose[:2]) - M.rotation(theta) @ t
     return (float(c[0]), float(c[1]), theta)
 
@@ -74,7 +74,7 @@ def _backward(pose, g):
     """Inverse of ``_forward``."""
     phi, t = g
     c = np.asarray(pose[:2]) + M.rotation(pose[2]) @ t
-    return (float(c[0]), float(c[1]), float(I._wrap(pose[2] + phi)))
+    return (float(c[0]), float(c[1]), float(I.wrap(pose[2] + phi)))
 
 
 def _refs(state: I.State, types=None):
@@ -137,10 +137,10 @@ def _allocation(problem, state, t, i, j, order, rng=None, target=None):
             act = (n[g] + ACTIVATION_PSEUDO) / (size[g] + 2 * ACTIVATION_PSEUDO)
             logw[g] += np.log(act[used]).sum() + np.log1p(-act[~used]).sum()
             if cols:
-                lp = I._log_pred(problem, obj[1], obj[2], n[g], sx[g], sxx[g], counts[g])
+                lp = I.log_pred(problem, obj[1], obj[2], n[g], sx[g], sxx[g], counts[g])
                 logw[g] += lp[np.arange(len(cols)), cols].sum()
         logw -= I.logsumexp(logw)
-        g = I._categorical(rng, logw) if rng is not None else target[ref]
+        g = I.categorical(rng, logw) if rng is not None else target[ref]
         log_q += logw[g]
         add(ref, g, obj)
     return groups, float(log_q)
@@ -184,7 +184,7 @@ def _matching(problem, state, ta, tb, rng=None, target=None):
             math.log(float(a_sum[a][1] @ lab_b)) - 0.5 * ((radius_a[a] - r_b) / MATCH_RADIUS_SD) ** 2
             for a in free])
         logw -= I.logsumexp(logw)
-        c = I._categorical(rng, logw) if rng is not None else options.index(target[b])
+        c = I.categorical(rng, logw) if rng is not None else options.index(target[b])
         log_q += logw[c]
         matching[b] = options[c]
         if options[c] is not None:
@@ -231,7 +231,7 @@ def _frame_fit(problem, state, ta, tb, matching) -> _FrameFit:
 
 
 def _frame_draw(rng, fit: _FrameFit):
-    phi = rng.uniform(-math.pi, math.pi) if fit.phi_hat is None else I._wrap(rng.vonmises(fit.phi_hat, fit.kappa))
+    phi = rng.uniform(-math.pi, math.pi) if fit.phi_hat is None else I.wrap(rng.vonmises(fit.phi_hat, fit.kappa))
     t = fit.a - M.rotation(phi) @ fit.b + rng.normal(0, fit.sd, 2)
     return float(phi), t
 
@@ -239,7 +239,7 @@ def _frame_draw(rng, fit: _FrameFit):
 def _frame_log_q(fit: _FrameFit, g) -> float:
     phi, t = g
     log_phi = (-math.log(2 * math.pi) if fit.phi_hat is None
-               else float(I._log_vonmises(phi, fit.phi_hat, fit.kappa)))
+               else float(I.log_vonmises(phi, fit.phi_hat, fit.kappa)))
     d = t - (fit.a - M.rotation(phi) @ fit.b)
     return log_phi - 0.5 * float(d @ d) / fit.sd**2 - math.log(2 * math.pi * fit.sd**2)
 
@@ -344,7 +344,7 @@ class _Renamer:
 
     def __init__(self, problem, state, t, new_type=False):
         self.problem, self.state, self.t = problem, state, t
-        self.edit = I._Edit(problem, state)
+        self.edit = I.Edit(problem, state)
         if new_type:
             self.edit.next_type += 1
         self.ty = self.edit._type(t)
@@ -414,9 +414,9 @@ def _part_allocation(problem, a, b, order, rng=None, target=None):
     add(a, 0)
     add(b, 1)
     for m in order:
-        logw = np.log(n) + I._log_pred(problem, m[4][None], [m[5]], n, sx, sxx, counts)[0]
+        logw = np.log(n) + I.log_pred(problem, m[4][None], [m[5]], n, sx, sxx, counts)[0]
         logw -= I.logsumexp(logw)
-        g = I._categorical(rng, logw) if rng is not None else target[_key(m)]
+        g = I.categorical(rng, logw) if rng is not None else target[_key(m)]
         log_q += logw[g]
         add(m, g)
     return groups, float(log_q)

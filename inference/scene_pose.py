@@ -30,7 +30,7 @@ MAX_THETA_SD = 0.5
 _WRAPS = 2 * math.pi * np.arange(-2, 3)
 
 
-def _predictive_gaussian(config, n, sx, sxx):
+def predictive_gaussian(config, n, sx, sxx):
     """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive (Appendix A.7)
     of a part with statistics (n, sx, sxx); where that t has no finite covariance (df <= 2), three times its
     scale."""
@@ -52,14 +52,14 @@ def _targets(problem, state, s, j):
     for k, i in inst.parts:
         part = ts.parts[k]
         u = M.to_cover_frame(scene.xy[i], inst.pose)
-        mu, prec = _predictive_gaussian(problem.config, part.n - 1, part.sx - u, part.sxx - np.outer(u, u))
+        mu, prec = predictive_gaussian(problem.config, part.n - 1, part.sx - u, part.sxx - np.outer(u, u))
         xs.append(scene.xy[i])
         mus.append(mu)
         precs.append(prec)
     return np.array(xs), np.array(mus), np.array(precs)
 
 
-class _Laplace:
+class Laplace:
     """The proposal for one instance: full (c, theta) Gaussian, or the centre's Gaussian given the angle."""
 
     def __init__(self, x, mu, prec, theta_now):
@@ -85,14 +85,14 @@ class _Laplace:
 
     def draw(self, rng, theta_now):
         z = self.mean + self.chol @ rng.standard_normal(len(self.mean))
-        return (float(z[0]), float(z[1]), float(I._wrap(z[2]) if self.full else theta_now))
+        return (float(z[0]), float(z[1]), float(I.wrap(z[2]) if self.full else theta_now))
 
     def log_q(self, pose) -> float:
         if not self.full:
             d = np.asarray(pose[:2]) - self.mean
             return self.log_norm - 0.5 * float(d @ np.linalg.solve(self.cov, d))
         d = np.array([pose[0] - self.mean[0], pose[1] - self.mean[1], 0.0]) + np.zeros((len(_WRAPS), 3))
-        d[:, 2] = I._wrap(pose[2] - self.mean[2]) + _WRAPS
+        d[:, 2] = I.wrap(pose[2] - self.mean[2]) + _WRAPS
         sol = np.linalg.solve(self.chol, d.T)
         return self.log_norm + float(I.logsumexp(-0.5 * np.sum(sol**2, axis=0)))
 
@@ -103,9 +103,9 @@ def propose_pose(rng, problem: I.Problem, state: I.State, s: int, j: int):
     if not inst.parts:
         return None
     x, mu, prec = _targets(problem, state, s, j)
-    lap = _Laplace(x, mu, prec, inst.pose[2])
+    lap = Laplace(x, mu, prec, inst.pose[2])
     pose = lap.draw(rng, inst.pose[2])
-    edit = I._Edit(problem, state)
+    edit = I.Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(pose=pose), j)
     return edit.finish(), lap.log_q(inst.pose) - lap.log_q(pose)

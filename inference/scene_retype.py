@@ -46,7 +46,7 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw = []
     for t in types:
         ts = state.types[t]
-        _, n, _, _, counts = I._type_arrays(problem, ts)
+        _, n, _, _, counts = I.type_arrays(problem, ts)
         if len(n):
             best = np.max((counts + cfg.label_beta) / (n + problem.n_labels * cfg.label_beta)[:, None], axis=0)
             fit = float(np.log(best[labels]).sum())
@@ -57,11 +57,11 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw = np.array(logw) - math.log(cfg.alpha_t + total)
     logw -= I.logsumexp(logw)
     options = types + [I.NEW]
-    c = I._categorical(rng, logw) if rng is not None else options.index(target[0])
+    c = I.categorical(rng, logw) if rng is not None else options.index(target[0])
     log_q, t = float(logw[c]), options[c]
     ts = state.types.get(t)
     n_t = ts.n_instances if ts is not None else 0
-    ids, n, sx, _, counts = I._type_arrays(problem, ts) if ts is not None else ([], np.zeros(0), None, None, None)
+    ids, n, sx, _, counts = I.type_arrays(problem, ts) if ts is not None else ([], np.zeros(0), None, None, None)
     free = np.ones(len(ids), dtype=bool)
     if len(ids):
         means = sx / n[:, None]
@@ -80,7 +80,7 @@ def _typed(problem, state, s, objects, rng=None, target=None):
             w[1:] = np.where(free, base[r] + geo, -np.inf)
         w -= I.logsumexp(w)
         if rng is not None:
-            c = I._categorical(rng, w)
+            c = I.categorical(rng, w)
         else:
             c = 0 if target[1][o] == I.NEW else 1 + ids.index(target[1][o])
         log_q += float(w[c])
@@ -88,12 +88,12 @@ def _typed(problem, state, s, objects, rng=None, target=None):
         if c > 0:
             free[c - 1] = False
             placed.append((o, c - 1))
-    gauss = [P._predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
-             P._predictive_gaussian(cfg, ts.parts[k].n, ts.parts[k].sx, ts.parts[k].sxx) for k, _ in parts]
+    gauss = [P.predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
+             P.predictive_gaussian(cfg, ts.parts[k].n, ts.parts[k].sx, ts.parts[k].sxx) for k, _ in parts]
     x = scene.xy[objects]
     mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])
     theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else target[2][2]
-    lap = P._Laplace(x, mu, prec, theta)  # without a fitted angle: theta uniform, the centre given theta
+    lap = P.Laplace(x, mu, prec, theta)  # without a fitted angle: theta uniform, the centre given theta
     pose = lap.draw(rng, theta) if rng is not None else target[2]
     log_q += lap.log_q(pose) - (0.0 if lap.full else math.log(2 * math.pi))
     return I.Instance(tuple(pose), t, tuple(parts)), log_q
@@ -117,10 +117,10 @@ def propose_retype(rng, problem: I.Problem, state: I.State, s: int, j: int):
     objects = _objects_of(inst)
     if not objects:
         return None
-    _, mid = I._detached(problem, state, s, j)
+    _, mid = I.detached(problem, state, s, j)
     new, log_new = _typed(problem, mid, s, objects, rng=rng)
     _, log_old = _typed(problem, mid, s, objects, target=_target(mid, inst))
-    return I._attached(problem, mid, s, new, j), log_old - log_new
+    return I.attached(problem, mid, s, new, j), log_old - log_new
 
 
 def _absorb(problem, state, s, j, objects, rng=None, target=None):
@@ -133,18 +133,18 @@ def _absorb(problem, state, s, j, objects, rng=None, target=None):
     ts = state.types[inst.type]
     others = ts.n_instances - 1
     free = sorted(set(ts.parts) - {k for k, _ in inst.parts})
-    ids, n, sx, sxx, counts = I._type_arrays(problem, ts)
+    ids, n, sx, sxx, counts = I.type_arrays(problem, ts)
     col = {k: c for c, k in enumerate(ids)}
     u = M.to_cover_frame(scene.xy[objects], inst.pose).reshape(-1, 2)
     lab = scene.labels[objects]
-    lp = I._log_pred(problem, u, lab, n, sx, sxx, counts) if ids else np.zeros((len(objects), 0))
-    lp_new = I._log_pred_new(problem, u) + math.log(cfg.c_p * cfg.alpha_p / (others + cfg.c_p))
+    lp = I.log_pred(problem, u, lab, n, sx, sxx, counts) if ids else np.zeros((len(objects), 0))
+    lp_new = I.log_pred_new(problem, u) + math.log(cfg.c_p * cfg.alpha_p / (others + cfg.c_p))
     out, log_q = {}, 0.0
     for r, o in enumerate(objects):
         w = np.array([lp_new[r]] + [lp[r, col[k]] + math.log(n[col[k]] / (others + cfg.c_p)) for k in free])
         w -= I.logsumexp(w)
         opts = [I.NEW] + free
-        c = I._categorical(rng, w) if rng is not None else opts.index(target[o])
+        c = I.categorical(rng, w) if rng is not None else opts.index(target[o])
         log_q += float(w[c])
         out[o] = opts[c]
         if opts[c] != I.NEW:
@@ -170,7 +170,7 @@ def _shed_log_choice(problem, s, inst: I.Instance, objects) -> float:
 def _without(problem, state, s, j, objects):
     """The state with ``objects`` released from instance j (kept at its position, pose and type)."""
     inst = state.scenes[s].instances[j]
-    edit = I._Edit(problem, state)
+    edit = I.Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(parts=tuple((k, i) for k, i in inst.parts if i not in objects)), j)
     return edit.finish()
@@ -196,7 +196,7 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
     ts = s0.types[inst.type]
     back = {i: (k if k in ts.parts else I.NEW) for k, i in inst.parts if i in shed}
     _, log_absorb = _absorb(problem, s0, s, j, objects, target=back)
-    return (I._attached(problem, s0, s, new, n_m), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
+    return (I.attached(problem, s0, s, new, n_m), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
             - math.log(n_m + 1))
 
 
@@ -212,14 +212,14 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     objects = _objects_of(last)
     if not objects or not inst.parts:
         return None
-    _, s0 = I._detached(problem, state, s, n_m - 1)
+    _, s0 = I.detached(problem, state, s, n_m - 1)
     parts, log_absorb = _absorb(problem, s0, s, j, objects, rng=rng)
     joined = inst._replace(parts=inst.parts + tuple((k, o) for o, k in parts.items()))
     log_choice = _shed_log_choice(problem, s, joined, objects)
     if not np.isfinite(log_choice):
         return None  # the shed could not propose this D from the joined instance
     _, log_q = _typed(problem, s0, s, objects, target=_target(s0, last))
-    edit = I._Edit(problem, s0)
+    edit = I.Edit(problem, s0)
     edit.detach(s, j)
     edit.attach(s, joined, j)
     return edit.finish(), log_choice + log_q - log_absorb + math.log(n_m)

@@ -64,7 +64,7 @@ def detach(rng, problem, state, t, k):
     n_types, n_parts, m = len(state.types), len(state.types[t].parts), len(members)
     deltas = rng.normal(0, OFFSET_SD, 2) + rng.normal(0, SPREAD_SD, (m, 2))
     thetas = rng.uniform(-math.pi, math.pi, m)
-    edit = I._Edit(problem, state)
+    edit = I.Edit(problem, state)
     for s, j, _ in members:
         inst = state.scenes[s].instances[j]
         edit.detach(s, j)
@@ -90,7 +90,7 @@ def attach(problem, state, singles, t):
         return None
     deltas = np.array([M.to_cover_frame(problem.data.scenes[s].xy[i], inst.pose) for s, _, i, inst in covers])
     n_types, n_parts, m = len(state.types), len(state.types[t].parts), len(covers)
-    edit = I._Edit(problem, state)
+    edit = I.Edit(problem, state)
     for s, j, _, _ in sorted(covers, reverse=True):
         edit.detach(s, j)
     ty = edit._type(t)

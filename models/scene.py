@@ -52,8 +52,6 @@ from scipy.special import gammaln
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
 
-LOG_PI = math.log(math.pi)
-
 
 @dataclass(frozen=True)
 class SceneConfig:
@@ -164,38 +162,9 @@ def ibp_structure_term(n_instances: int, part_counts, alpha_p: float, c_p: float
 
 
 @functools.lru_cache(maxsize=16)
-def _nw_gamma_table(nu0: float, size: int = 4096) -> np.ndarray:
+def nw_gamma_table(nu0: float, size: int = 4096) -> np.ndarray:
     v = nu0 + np.arange(size)
     return gammaln(v / 2) + gammaln(v / 2 - 0.5) - gammaln(nu0 / 2) - gammaln(nu0 / 2 - 0.5)
-
-
-def nw_log_marginal_2d(n, sx, sxx, config: SceneConfig):
-    """numpy twin of ``conjugate.nw_log_marginal`` for d = 2 and mu0 = 0, broadcasting over leading axes.
-
-    The sampler evaluates thousands of tiny marginals per sweep, where a jax dispatch costs more than the
-    arithmetic; tests check this equals the conjugate module's value."""
-    n = np.asarray(n, dtype=float)
-    k0, v0, t0 = config.nw_kappa0, config.nw_nu0, config.nw_t0
-    kn, vn = k0 + n, v0 + n
-    mu = np.asarray(sx) / kn[..., None]
-    t = np.asarray(sxx) - kn[..., None, None] * mu[..., :, None] * mu[..., None, :]
-    a, b, d = t[..., 0, 0] + t0, t[..., 0, 1], t[..., 1, 1] + t0
-    logdet_n = np.log(a * d - b * b)
-    table = _nw_gamma_table(float(v0))
-    ni = n.astype(np.int64)
-    if np.all(ni == n) and np.all((ni >= 0) & (ni < len(table))):
-        gam = table[ni]
-    else:
-        gam = gammaln(vn / 2) + gammaln(vn / 2 - 0.5) - gammaln(v0 / 2) - gammaln(v0 / 2 - 0.5)
-    return (-n * LOG_PI + gam + v0 * math.log(t0) - 0.5 * vn * logdet_n + math.log(k0) - np.log(kn))
-
-
-def dirmult_log_marginal_np(counts, beta: float):
-    """numpy twin of ``conjugate.dirmult_log_marginal`` for a symmetric prior (last axis = labels)."""
-    counts = np.asarray(counts, dtype=float)
-    nl = counts.shape[-1]
-    return (gammaln(nl * beta) - gammaln(nl * beta + counts.sum(-1))
-            + np.sum(gammaln(beta + counts), axis=-1) - nl * gammaln(beta))
 
 
 # --- the reference joint ------------------------------------------------------------------------------------

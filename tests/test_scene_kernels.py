@@ -26,43 +26,45 @@ def _part(rng, n):
     return float(n), u.sum(0), u.T @ u, np.bincount(rng.integers(L, size=n), minlength=L).astype(float)
 
 
+def _nw_ref(n, sx, sxx, cfg):
+    """The jax reference (models.conjugate) of the 2-D normal-Wishart log marginal, broadcast over parts."""
+    return np.asarray(conjugate.nw_log_marginal(cfg.nw, jnp.asarray(n, dtype=float), jnp.asarray(sx, dtype=float),
+                                                jnp.asarray(sxx, dtype=float)))
+
+
 def _parts(rng, sizes=SIZES):
     n, sx, sxx, counts = zip(*(_part(rng, m) for m in sizes))
     return np.array(n), np.array(sx), np.array(sxx), np.array(counts)
 
 
-def test_nw_marginal_and_part_marginal_equal_the_numpy_and_jax_references():
+def test_nw_marginal_and_part_marginal_equal_the_jax_references():
     rng = np.random.default_rng(0)
     for m in SIZES:
         n, sx, sxx, counts = _part(rng, m)
-        ref = float(M.nw_log_marginal_2d(n, sx, sxx, CFG))
-        jax_ref = float(conjugate.nw_log_marginal(CFG.nw, n, jnp.asarray(sx), jnp.asarray(sxx)))
+        ref = float(_nw_ref(n, sx, sxx, CFG))
         got = K.nw_log_ml(n, sx[0], sx[1], sxx[0, 0], sxx[0, 1], sxx[1, 1], NW)
-        assert got == pytest.approx(ref, rel=1e-12, abs=1e-10)
-        assert got == pytest.approx(jax_ref, rel=1e-10, abs=1e-9)
-        lab = float(M.dirmult_log_marginal_np(counts, CFG.label_beta))
-        assert lab == pytest.approx(float(conjugate.dirmult_log_marginal(jnp.asarray(counts), CFG.label_beta)),
-                                    rel=1e-12, abs=1e-10)
+        assert got == pytest.approx(ref, rel=1e-10, abs=1e-9)
+        lab = float(conjugate.dirmult_log_marginal(jnp.asarray(counts), CFG.label_beta))
         assert I._part_log_ml(int(m), sx, sxx, counts, CFG) == pytest.approx(ref + lab, rel=1e-12, abs=1e-10)
 
 
 def _pred_reference(u, labels, n, sx, sxx, counts):
     """log p(u_o, omega_o | part k) (5.15 x 5.16) as a ratio of numpy marginals, (objects, parts)."""
     uu = u[:, None, :, None] * u[:, None, None, :]
-    return (M.nw_log_marginal_2d(n + 1, sx + u[:, None], sxx + uu, CFG) - M.nw_log_marginal_2d(n, sx, sxx, CFG)
+    return (_nw_ref(n + 1, sx + u[:, None], sxx + uu, CFG) - _nw_ref(n, sx, sxx, CFG)
             + np.log(counts[:, labels].T + CFG.label_beta) - np.log(n + L * CFG.label_beta))
 
 
-def test_predictives_equal_ratios_of_numpy_marginals():
+def test_predictives_equal_ratios_of_reference_marginals():
     rng = np.random.default_rng(1)
     n, sx, sxx, counts = _parts(rng)
     u, labels = rng.normal(0, 0.1, size=(6, 2)), rng.integers(L, size=6)
     ref = _pred_reference(u, labels, n, sx, sxx, counts)
     assert np.isfinite(ref).all()
     np.testing.assert_allclose(K.log_pred(u, labels, n, sx, sxx, counts, NW), ref, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(I._log_pred(I.Problem(None, CFG, (), ()), u, labels, n, sx, sxx, counts), ref,
+    np.testing.assert_allclose(I.log_pred(I.Problem(None, CFG, (), ()), u, labels, n, sx, sxx, counts), ref,
                                rtol=1e-12, atol=1e-10)
-    ref_new = M.nw_log_marginal_2d(np.ones(6), u, u[:, :, None] * u[:, None, :], CFG)
+    ref_new = _nw_ref(np.ones(6), u, u[:, :, None] * u[:, None, :], CFG)
     np.testing.assert_allclose(K.log_pred_new(u, NW), ref_new, rtol=1e-12, atol=1e-12)
     k = 3  # Gibbs (5.20): part k plus the object of row 2, which the kernel takes out first
     xy, pose = rng.normal(0, 0.3, size=(6, 2)), (0.1, -0.2, 2.0)
@@ -125,7 +127,7 @@ def test_birth_table_and_association_walk_equal_numpy():
                                 log_noise, NW)
     u = M.to_cover_frame(xy, pose)
     ref = np.column_stack([np.log(n / (n_t + c_p)) + _pred_reference(u, labels, n, sx, sxx, counts),
-                           log_new + (M.nw_log_marginal_2d(np.ones(5), u, u[:, :, None] * u[:, None, :], CFG)
+                           log_new + (_nw_ref(np.ones(5), u, u[:, :, None] * u[:, None, :], CFG)
                                       - math.log(L)), np.full(5, log_noise)])
     np.testing.assert_allclose(base, ref, rtol=1e-12, atol=1e-10)
     np.testing.assert_array_equal(order, np.lexsort((np.arange(5), np.sum((xy - pose[:2]) ** 2, axis=1))))
@@ -156,7 +158,7 @@ def _match_reference(xy, labels, parts, sigma):
     resid = np.linalg.norm(dx, axis=1)[:, None] - np.linalg.norm(dmu, axis=1)[None]
     logpm = -0.5 * (resid / sigma) ** 2 + lab_a[:, labels].T + lab_b[:, labels[nn]].T
     logpm -= sp_logsumexp(logpm, axis=1, keepdims=True)
-    theta = I._wrap(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
+    theta = I.wrap(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
     mid_x, mid_mu = 0.5 * (xy + xy[nn]), 0.5 * (mu_a + mu_b)
     c, sn = np.cos(theta), np.sin(theta)
     centre = np.stack([mid_x[:, None, 0] - (c * mid_mu[None, :, 0] - sn * mid_mu[None, :, 1]),

@@ -262,13 +262,13 @@ def test_cover_split_ratio_is_minus_the_merge_ratio_back(trained):
         for j in range(n_m):
             new, log_q = I.propose_cover_split(rng, problem, state, s, j)
             c1, c2 = new.scenes[s].instances[j], new.scenes[s].instances[n_m]
-            edit = I._Edit(problem, new)
+            edit = I.Edit(problem, new)
             edit.detach(s, n_m)
             s1 = edit.finish()
-            edit = I._Edit(problem, s1)
+            edit = I.Edit(problem, s1)
             edit.detach(s, j)
             s0 = edit.finish()
-            edit = I._Edit(problem, state)
+            edit = I.Edit(problem, state)
             old = edit.detach(s, j)
             assert _canonical(edit.finish()) == _canonical(s0)
             back = (I.birth_log_q(problem, s0, s, c1) + I.birth_log_q(problem, s1, s, c2)
@@ -349,7 +349,7 @@ def test_detach_attach_keep_the_exact_odds_of_the_two_explanations():
         d = data.scenes[0].xy[1] - p[:, :2]
         return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
 
-    delta = I._log_pred_new(problem, u_of(poses)) - I._log_pred_new(problem, u_of(np.array([ref_pose])))[0]
+    delta = I.log_pred_new(problem, u_of(poses)) - I.log_pred_new(problem, u_of(np.array([ref_pose])))[0]
     cell = (0.6 / 120) * (0.5 / 100) * (2 * math.pi / 36)
     log_odds = state_a.log_joint - (state_b.log_joint + I.logsumexp(delta) + math.log(cell))
     rng = np.random.default_rng(12)

@@ -2,26 +2,13 @@
 
 import math
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import gammaln
 
 from spatialzoo.data import scene as sd
-from spatialzoo.models import conjugate, processes
+from spatialzoo.models import processes
 from spatialzoo.models import scene as M
-
-
-def test_numpy_marginals_equal_the_conjugate_module():
-    cfg = M.SceneConfig()
-    rng = np.random.default_rng(1)
-    for n in (0, 1, 2, 7):
-        u = rng.normal(0.05, 0.1, size=(n, 2))
-        ref = float(conjugate.nw_log_marginal(cfg.nw, float(n), jnp.asarray(u.sum(0)), jnp.asarray(u.T @ u)))
-        assert M.nw_log_marginal_2d(n, u.sum(0), u.T @ u, cfg) == pytest.approx(ref, rel=1e-10, abs=1e-10)
-        counts = rng.integers(0, 4, size=5)
-        ref = float(conjugate.dirmult_log_marginal(jnp.asarray(counts), 0.3))
-        assert M.dirmult_log_marginal_np(counts, 0.3) == pytest.approx(ref, rel=1e-10)
 
 
 def test_ibp_term_is_ibp_log_prob_plus_the_new_part_factorials():

@@ -28,7 +28,7 @@ def test_typed_proposal_scores_what_it_samples(trained):
     rng = np.random.default_rng(1)
     full_fit = set()
     for s, j in _instances(state):
-        edit = I._Edit(problem, state)
+        edit = I.Edit(problem, state)
         inst = edit.detach(s, j)
         mid = edit.finish()
         for objects in (R._objects_of(inst), R._objects_of(inst)[:1]):
@@ -49,7 +49,7 @@ def test_laplace_pose_proposal_is_a_density(n_objects):
     x = np.array([[0.1, 0.0], [0.22, 0.05], [0.12, 0.15]])[:n_objects]
     mu = np.array([[0.0, 0.0], [0.12, 0.04], [0.01, 0.15]])[:n_objects]
     prec = np.array([np.eye(2) / 0.02**2] * n_objects)
-    lap = P._Laplace(x, mu, prec, 0.3)
+    lap = P.Laplace(x, mu, prec, 0.3)
     assert lap.full == (n_objects == 3)
     n = 20000
     sd_box = 4 * np.sqrt(np.diag(lap.cov))
@@ -78,7 +78,7 @@ def test_shed_and_absorb_ratios_are_each_others_negatives(trained):
         born = new.scenes[s].instances[-1]
         j = next(p for p, (a, b) in enumerate(zip(state.scenes[s].instances, new.scenes[s].instances)) if a != b)
         old = state.scenes[s].instances[j]
-        edit = I._Edit(problem, new)
+        edit = I.Edit(problem, new)
         edit.detach(s, n_m)
         s0 = edit.finish()
         objects = R._objects_of(born)
@@ -98,7 +98,7 @@ def test_shed_and_absorb_ratios_are_each_others_negatives(trained):
                           if a != b)
                 joined = joined_state.scenes[s].instances[jj]
                 last = new.scenes[s].instances[-1]
-                edit = I._Edit(problem, new)
+                edit = I.Edit(problem, new)
                 edit.detach(s, n_m)
                 t0 = edit.finish()
                 ts = t0.types[joined.type]
@@ -162,9 +162,9 @@ def _retype_exact(problem, structure):
                         d = scene.xy[obj] - poses[:, :2]
                         u = np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], 1)
                         if k == "new":
-                            return I._log_pred_new(problem, u)
-                        ids, n, sx, sxx, counts = I._type_arrays(problem, base.types[t])
-                        lp = I._log_pred(problem, u, np.full(len(u), scene.labels[obj]), n, sx, sxx, counts)
+                            return I.log_pred_new(problem, u)
+                        ids, n, sx, sxx, counts = I.type_arrays(problem, base.types[t])
+                        lp = I.log_pred(problem, u, np.full(len(u), scene.labels[obj]), n, sx, sxx, counts)
                         return lp[:, ids.index(k)]
                     delta += pred(grid) - pred(np.array([ref_pose]))[0]
                 out[(t, k0, k1)] = ref + I.logsumexp(delta)

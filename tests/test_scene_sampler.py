@@ -32,7 +32,7 @@ def trained():
 
 def _freed(problem, state):
     """The state with each scene's largest instance removed, so that its objects are noise again."""
-    edit = I._Edit(problem, state)
+    edit = I.Edit(problem, state)
     for s, sc in enumerate(state.scenes):
         if sc.instances:
             edit.detach(s, max(range(len(sc.instances)), key=lambda j: len(sc.instances[j].parts)))
@@ -183,7 +183,7 @@ def test_death_ratio_is_the_reverse_birth_density(trained):
         n_m = len(sc.instances)
         assert (I.propose_death(rng, problem, state, s) is None) == (n_m == 0)
         for j in range(n_m):
-            edit = I._Edit(problem, state)
+            edit = I.Edit(problem, state)
             inst = edit.detach(s, j)
             after = edit.finish()
             new, log_death = I.propose_death(rng, problem, state, s, j)
@@ -192,7 +192,7 @@ def test_death_ratio_is_the_reverse_birth_density(trained):
             log_qb = I.birth_log_q(problem, after, s, inst)
             assert np.isfinite(log_qb)
             assert log_death == pytest.approx(log_qb + math.log(n_m), abs=1e-9)
-            edit = I._Edit(problem, after)  # putting C_j back at j restores the state and its joint
+            edit = I.Edit(problem, after)  # putting C_j back at j restores the state and its joint
             edit.attach(s, inst, j)
             back = edit.finish()
             _assert_same_instances(back.scenes[s].instances, sc.instances)
