@@ -38,7 +38,7 @@ from spatialzoo.models import scene as M
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
-         "detach", "attach")
+         "detach", "attach", "single_birth", "single_death")
 
 
 class Instance(NamedTuple):
@@ -643,8 +643,8 @@ SWITCH_FRACTION = 0.25  # of the instances get a switch (5.18) each sweep; every
 
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
     """One iteration of every move, each fed to ``accept``. Per movable scene: two birth-or-death moves (5.17),
-    a cover split-or-merge and a shed-or-absorb (``scene_retype``). Per instance: a switch (5.18) for a
-    ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
+    a cover split-or-merge, a single-object birth-or-death and a shed-or-absorb (``scene_retype``). Per
+    instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
     proposal (``scene_pose``), the Gibbs association of every existing part (5.20) and a new-part +/- move
     (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
     part merge-or-split and one part detach-or-attach (``scene_singletons``) per ``MERGE_SPLIT_PER_INSTANCES``
@@ -676,6 +676,11 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
                 run("cover_split", propose_cover_split(rng, problem, state, s))
         elif "cover_merge" in moves:
             run("cover_merge", propose_cover_merge(rng, problem, state, s))
+        if rng.random() < 0.5:
+            if "single_birth" in moves:
+                run("single_birth", scene_retype.propose_single_birth(rng, problem, state, s))
+        elif "single_death" in moves:
+            run("single_death", scene_retype.propose_single_death(rng, problem, state, s))
         if rng.random() < 0.5:
             if "shed" in moves:
                 run("shed", scene_retype.propose_shed(rng, problem, state, s))

@@ -22,6 +22,17 @@ Moves (each returns (new state, log proposal ratio) for the shared ``accept``):
   whose D(o) is D, on ordered instance lists (the joint / n_m!)
 
       log r_shed = log p(new) - log p(old) - log(n_m + 1) + log q_absorb(d_D | S0) - log(k_D / m) - log q(C | S0).
+
+* ``propose_single_birth`` / ``propose_single_death`` (clutter as noise or as a cover of its own, issue 10): a
+  uniform one of the N noise objects o becomes the instance C ~ ``_typed({o})`` at a uniform one of the n_m + 1
+  positions; the reverse removes a uniform one of the N1' single-object instances. The uniform insertion
+  cancels the ordered list's 1 / (n_m + 1), so
+
+      log r_birth = log p(new) - log p(old) + log N - log N1' - log q(C | S),
+
+  and log r_death is its negative with the N and N1' of the state without C. Unlike the thesis' birth (5.17),
+  whose pose proposal is built for covers of several objects, C's pose comes from the fit onto its part's
+  predictive, so an object's two explanations swap often.
 """
 
 import math
@@ -223,3 +234,34 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     edit.detach(s, j)
     edit.attach(s, joined, j)
     return edit.finish(), log_choice + log_q - log_absorb + math.log(n_m)
+
+
+def _singles(state: I.State, s: int) -> list:
+    """Positions of the single-object instances of scene s."""
+    return [j for j, inst in enumerate(state.scenes[s].instances) if len(inst.parts) == 1]
+
+
+def propose_single_birth(rng, problem: I.Problem, state: I.State, s: int):
+    """A uniform noise object o becomes a cover of its own: ``_typed`` for {o}, inserted at a uniform position
+    (see the module docstring for the ratio)."""
+    noise = sorted(state.scenes[s].noise)
+    if not noise:
+        return None
+    o = noise[int(rng.integers(len(noise)))]
+    inst, log_q = _typed(problem, state, s, [o], rng=rng)
+    new = I.attached(problem, state, s, inst, int(rng.integers(len(state.scenes[s].instances) + 1)))
+    return new, math.log(len(noise)) - math.log(len(_singles(new, s))) - log_q
+
+
+def propose_single_death(rng, problem: I.Problem, state: I.State, s: int, j=None):
+    """A uniform (or the given) single-object instance j is removed, its object becoming noise (reverse of
+    ``propose_single_birth``)."""
+    singles = _singles(state, s)
+    if not singles:
+        return None
+    j = singles[int(rng.integers(len(singles)))] if j is None else j
+    if j not in singles:
+        raise ValueError(f"j: instance {j} of scene {s} does not hold exactly one object")
+    inst, mid = I.detached(problem, state, s, j)
+    _, log_q = _typed(problem, mid, s, _objects_of(inst), target=_target(mid, inst))
+    return mid, log_q + math.log(len(singles)) - math.log(len(mid.scenes[s].noise))

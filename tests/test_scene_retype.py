@@ -1,12 +1,13 @@
 """Per-move checks of the data-driven proposals (inference/scene_retype.py, inference/scene_pose.py)."""
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 from test_scene_helpers import trained_state
 
-from spatialzoo.data.scene import SceneData
+from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_pose as P
 from spatialzoo.inference import scene_retype as R
@@ -196,3 +197,70 @@ def test_retype_alone_reaches_the_exact_posterior_of_type_and_parts():
         freq = np.array([b.mean() for b in np.array_split(hits, batches)])
         se = freq.std(ddof=1) / math.sqrt(batches)
         assert abs(freq.mean() - p) < 4 * se + 2e-3, f"{key}: {freq.mean():.4f} vs exact {p:.4f} (se {se:.4f})"
+
+
+def test_single_birth_and_death_ratios_are_each_others_negatives(trained):
+    """A single-object birth and the death that removes its cover again, scored independently, have opposite log
+    proposal ratios; the death restores the state."""
+    problem, trained_state = trained
+    rng = np.random.default_rng(5)
+    done, most_singles = 0, 0
+    for s, start in itertools.product(range(len(trained_state.scenes)), (trained_state, I.empty_state(problem))):
+        state = start
+        for _ in range(4):  # each birth from the state of the last one: several single-object covers
+            out = R.propose_single_birth(rng, problem, state, s)
+            if out is None:
+                continue
+            new, log_q = out
+            born = next(j for j, inst in enumerate(new.scenes[s].instances)
+                        if j >= len(state.scenes[s].instances) or inst != state.scenes[s].instances[j])
+            back, death = R.propose_single_death(rng, problem, new, s, j=born)
+            assert back.scenes[s].noise == state.scenes[s].noise and back.log_joint == pytest.approx(state.log_joint)
+            assert log_q == pytest.approx(-death, abs=1e-9)
+            ref = M.log_joint(I.structure_of(new), problem.data, problem.config)
+            assert new.log_joint == pytest.approx(ref, abs=1e-7) or not np.isfinite(new.log_joint)
+            done, most_singles = done + 1, max(most_singles, len(R._singles(new, s)))
+            state = new
+    assert done >= 5 and most_singles >= 3
+
+
+def test_single_birth_death_keep_the_exact_odds_of_noise_and_a_cover_of_its_own():
+    """Object b as noise (A) or as the only object of a cover of a second type (B, that cover's pose integrated
+    on a grid), beside a fixed cover of a: with single births and deaths alone the chain's time in A and in B
+    has the exact odds, whatever else it visits."""
+    cfg = M.SceneConfig(nw_t0=0.004, nw_kappa0=0.5, alpha_p=1.0, c_p=1.0, label_beta=0.5)
+    data = SceneData(("a", "b"), (Scene("s", 0.6, 0.5, np.array([[0.0, 0.0], [0.15, 0.1]]), np.array([0, 1])),))
+    problem = I.make_problem(data, cfg)
+    pose0 = (0.02, 0.0, 0.0)
+    state_a = I.state_from_structure(problem, [[{"pose": pose0, "type": 0, "parts": {0: 0}}]])
+    ref_pose = (0.1, 0.05, 0.3)
+    state_b = I.state_from_structure(problem, [[{"pose": pose0, "type": 0, "parts": {0: 0}},
+                                                 {"pose": ref_pose, "type": 1, "parts": {0: 1}}]])
+    gx, gy, gt = np.meshgrid(np.linspace(-0.3, 0.3, 121), np.linspace(-0.25, 0.25, 101),
+                             np.linspace(-math.pi, math.pi, 36, endpoint=False), indexing="ij")
+    poses = np.stack([gx.ravel(), gy.ravel(), gt.ravel()], 1)
+
+    def u_of(p):
+        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        d = data.scenes[0].xy[1] - p[:, :2]
+        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
+
+    delta = I.log_pred_new(problem, u_of(poses)) - I.log_pred_new(problem, u_of(np.array([ref_pose])))[0]
+    cell = (0.6 / 120) * (0.5 / 100) * (2 * math.pi / 36)
+    log_odds = state_a.log_joint - (state_b.log_joint + I.logsumexp(delta) + math.log(cell))
+    rng = np.random.default_rng(13)
+    state, hits, counts = state_a, [], {}
+    for _ in range(20000):
+        state = I.sweep(rng, problem, state, counts, moves=("single_birth", "single_death"))
+        insts = state.scenes[0].instances
+        objs = sorted(tuple(sorted(i for _, i in inst.parts)) for inst in insts)
+        two_types = len({inst.type for inst in insts}) == 2
+        hits.append(1 if objs == [(0,)] else (2 if objs == [(0,), (1,)] and two_types else 0))
+    hits = np.array(hits)
+    assert counts["single_birth"][1] > 200 and counts["single_death"][1] > 200
+    in_a = np.array([np.mean(b == 1) for b in np.array_split(hits, 20)])
+    in_b = np.array([np.mean(b == 2) for b in np.array_split(hits, 20)])
+    p_a = 1 / (1 + math.exp(-log_odds))
+    frac = in_a / (in_a + in_b)
+    se = frac.std(ddof=1) / math.sqrt(20)
+    assert abs(frac.mean() - p_a) < 4 * se + 0.01, f"P(A | A or B) {frac.mean():.3f} vs exact {p_a:.3f} (se {se:.3f})"
