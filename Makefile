@@ -17,6 +17,7 @@ demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/spatialzoo demo --out $(REPORT)
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	MPLBACKEND=Agg $(BIN)/python -m pytest -m "not slow" -q -n 2 --durations=15
 
 test-slow: $(STAMP)

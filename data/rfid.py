@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from spatialzoo.data import default_path
+from spatialzoo.numeric import wrap_angle
 
 DT = 0.1  # reading cycle (10 Hz)
 P_MAX = 0.3
@@ -91,7 +92,7 @@ def antenna_poses(cart: np.ndarray, antennas: np.ndarray) -> np.ndarray:
     c, s = np.cos(th), np.sin(th)
     ax = x + c * antennas[:, 0] - s * antennas[:, 1]
     ay = y + s * antennas[:, 0] + c * antennas[:, 1]
-    return np.stack([ax, ay, _wrap(th + antennas[:, 2])], axis=-1)
+    return np.stack([ax, ay, wrap_angle(th + antennas[:, 2])], axis=-1)
 
 
 def relative_position(antenna: np.ndarray, tag_xy: np.ndarray) -> np.ndarray:
@@ -99,10 +100,6 @@ def relative_position(antenna: np.ndarray, tag_xy: np.ndarray) -> np.ndarray:
     dx, dy = tag_xy[..., 0] - antenna[..., 0], tag_xy[..., 1] - antenna[..., 1]
     c, s = np.cos(antenna[..., 2]), np.sin(antenna[..., 2])
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 # ----------------------------------------------------------------------------------------------------- worlds
@@ -215,7 +212,7 @@ def drive(rng: np.random.Generator, waypoints, start_theta=0.0, spins=(), pause_
     out = []
 
     def heading_error():
-        return _wrap(np.arctan2(goal[1] - y, goal[0] - x) - th)
+        return wrap_angle(np.arctan2(goal[1] - y, goal[0] - x) - th)
 
     def step(state, n_max, mean=None, steer=None, until=None):
         nonlocal x, y, th
@@ -232,7 +229,7 @@ def drive(rng: np.random.Generator, waypoints, start_theta=0.0, spins=(), pause_
             out.append((x, y, th, state))
             x += DT * (v[0] * np.cos(th) - v[1] * np.sin(th))
             y += DT * (v[0] * np.sin(th) + v[1] * np.cos(th))
-            th = _wrap(th + DT * v[2])
+            th = wrap_angle(th + DT * v[2])
 
     for k in range(1, len(wp)):
         goal = wp[k]

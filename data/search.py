@@ -649,8 +649,6 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
     ``vmax``, default their maximum), the graph,
     the landmarks, an optional robot ``path`` (node ids) and ``highlight`` nodes (e.g. target access nodes)."""
     import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
     from matplotlib.patches import Polygon as MplPolygon

@@ -8,10 +8,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import arviz as az
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
@@ -72,6 +68,8 @@ def compare_table(idatas: Mapping[str, az.InferenceData], var_names: list[str]) 
 
 def plot_diagnostics(idatas: Mapping[str, az.InferenceData], var_names: list[str], out_dir: Path) -> list[Path]:
     """arviz trace and rank plots for each sampler and one forest plot of all of them; returns the PNG paths."""
+    import matplotlib.pyplot as plt
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -9,7 +9,10 @@ import numpy as np
 
 from spatialzoo.data.rfid import RFIDLog, relative_position
 from spatialzoo.inference import particle_filter as pf
+from spatialzoo.inference import runner
+from spatialzoo.inference.runner import Draws
 from spatialzoo.models import rfid as sensor_models
+from spatialzoo.numeric import wrap_angle
 
 
 class Detections(NamedTuple):
@@ -180,19 +183,15 @@ def nuts_inputs(log: RFIDLog, tag_ids, box_low, box_high, negative: bool = False
 
 def nuts_tag_locations(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids, box_low, box_high, *,
                        negative=False, chains=4, draws=1000, warmup=500, seed=0, progress=False,
-                       chain_method="sequential"):
-    """NUTS over all tag locations at once (the numpyro twin); returns (samples dict of (chain, draw, G) arrays,
-    sample-stats dict, seconds of compilation, warm-up and sampling)."""
-    import time
-
-    import jax
+                       chain_method="sequential") -> Draws:
+    """NUTS over all tag locations at once (the numpyro twin), run by ``inference.runner.run_kernel``; returns
+    ``Draws``: posterior tag_x, tag_y of (chain, draw, G), az.from_numpyro's sample stats, attrs
+    sampling_seconds (warm-up and draws) and compile_seconds."""
     import jax.numpy as jnp
-    from numpyro.infer import MCMC, NUTS
+    from numpyro.infer import NUTS
 
     kwargs = nuts_inputs(log, tag_ids, box_low, box_high, negative)
     kernel = NUTS(sensor_models.tag_locations_model, target_accept_prob=0.85)
-    mcmc = MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains, chain_method=chain_method,
-                progress_bar=progress)
     # start every chain near the centroid of the tag's detection cones, jittered by 0.3 m per chain
     centre = cone_centroids(log, tag_ids)
     rng = np.random.default_rng(seed)
@@ -201,16 +200,9 @@ def nuts_tag_locations(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids,
     frac = np.clip((init - lo) / (hi - lo), 0.02, 0.98)
     z = np.log(frac) - np.log1p(-frac)  # the unconstrained (logit) coordinates of the uniform priors
     init_params = {"tag_x": jnp.asarray(z[..., 0]), "tag_y": jnp.asarray(z[..., 1])}
-    if chains == 1:
-        init_params = {k: v[0] for k, v in init_params.items()}
-    start = time.perf_counter()
-    mcmc.run(jax.random.PRNGKey(seed), sensor=sensor, init_params=init_params,
-             extra_fields=("diverging", "num_steps"), **kwargs)
-    seconds = time.perf_counter() - start
-    samples = {k: np.asarray(v) for k, v in mcmc.get_samples(group_by_chain=True).items()}
-    extra = mcmc.get_extra_fields(group_by_chain=True)
-    stats = {"diverging": np.asarray(extra["diverging"]), "n_steps": np.asarray(extra["num_steps"])}
-    return samples, stats, seconds
+    return runner.run_kernel(kernel, chains=chains, draws=draws, warmup=warmup, seed=seed,
+                             model_kwargs={"sensor": sensor, **kwargs}, init_params=init_params,
+                             progress=progress, chain_method=chain_method, desc=f"NUTS tag locations ({chains} chains)")
 
 
 def cone_centroids(log: RFIDLog, tag_ids, ahead: float = 1.0) -> np.ndarray:
@@ -486,7 +478,7 @@ def localization_errors(result: LocalizationResult, log: RFIDLog) -> dict[str, f
     out = {}
     for name, est in (("mean", result.mean_pose), ("best", result.best_pose)):
         out[f"position_error_m_{name}"] = float(np.mean(np.hypot(*(est[:, :2] - truth[:, :2]).T)))
-        dth = (est[:, 2] - truth[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        dth = wrap_angle(est[:, 2] - truth[:, 2])
         out[f"orientation_error_deg_{name}"] = float(np.degrees(np.mean(np.abs(dth))))
     return out
 

@@ -37,7 +37,8 @@ Gibbs refuses interval supports with array-valued bounds), which changes the joi
 Start: per chain, the first ceil(N_s / 3) slots of each scene exist, centred on randomly chosen objects of the
 scene with random angles and types; part means N(0, 0.1^2), part spread 5 cm, part rates 0.3, uniform labels.
 Chains run vectorized (``jax.vmap`` over the kernel's ``sample``), in blocks of ``block`` iterations compiled
-once (``compile_seconds``, ahead of time); a KeyboardInterrupt keeps the finished blocks.
+once (``compile_seconds``, ahead of time) by the zoo's shared driver ``inference.runner.run_kernel``; a
+KeyboardInterrupt keeps the finished blocks. Its statistics carry az.from_numpyro's names.
 
 From a draw to the exact model
 ------------------------------
@@ -54,7 +55,6 @@ only be noise and gives log_joint = -inf.
 """
 
 import math
-import time
 from functools import partial
 from typing import NamedTuple
 
@@ -68,12 +68,14 @@ from numpyro import handlers
 from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.reparam import Reparam
 from numpyro.infer.util import unconstrain_fn
-from tqdm.auto import tqdm
 
 from spatialzoo.data.scene import SceneData
+from spatialzoo.inference import runner
 from spatialzoo.inference import scene as I
+from spatialzoo.models import processes
 from spatialzoo.models import scene as M
 from spatialzoo.models import scene_twin as tw
+from spatialzoo.numeric import wrap_angle
 
 GIBBS_SITES = ("n_covers", "cover_type")
 ENVELOPE_SD = 1.0
@@ -101,7 +103,8 @@ class TwinResult(NamedTuple):
     interrupted: bool
     compile_seconds: float  # building the chains' initial states and ahead-of-time compilation of the sampler
     samples: dict  # numpyro sites (constrained), (chain, draw, ...)
-    stats: dict  # NUTS statistics per draw: accept_prob, diverging, num_steps, tree_depth, step_size
+    stats: dict  # NUTS statistics per draw as az.from_numpyro names them (inference.runner.numpyro_stats):
+    #   acceptance_rate, step_size, tree_depth, n_steps, diverging, energy, lp
     warmup_seconds: float  # the part of sampling_seconds up to the end of the block in which warm-up ends
     final_structures: list  # per chain the last draw's structure in the twin's labels (type k, part p)
 
@@ -128,8 +131,7 @@ class _Envelope(dist.Distribution):
         return a + jnp.log1p(-jnp.exp(b - a)) - math.log(2 * math.pi)
 
 
-def wrap(x):
-    return jnp.remainder(x + math.pi, 2 * math.pi) - math.pi
+wrap = wrap_angle  # theta = wrap(x): the angle of the real-line site x
 
 
 def _uniform_base(name, fn, obs, reparam: str) -> dist.Uniform:
@@ -196,8 +198,7 @@ def _model(data: SceneData, config: M.SceneConfig, trunc: Truncation):
 
 def type_weights(type_stick):
     """Stick-breaking weights (Eq. 2.88) of the K - 1 sticks, as ``models.scene_twin``."""
-    v = jnp.concatenate([type_stick, jnp.ones(1)])
-    return v * jnp.concatenate([jnp.ones(1), jnp.cumprod(1.0 - v)[:-1]])
+    return processes.truncated_stick_breaking_weights(type_stick, jnp)
 
 
 def poses(arr: _Arrays, sites: dict):
@@ -380,17 +381,12 @@ def _kernel(data, config, trunc, max_tree_depth, target_accept):
     return model, HMCGibbs(nuts, gibbs_fn=fn, gibbs_sites=list(GIBBS_SITES))
 
 
-def _record(state):
-    h = state.block_states[1]
-    return state.z, {"accept_prob": h.accept_prob, "diverging": h.diverging, "num_steps": h.num_steps,
-                     "step_size": h.adapt_state.step_size}
-
-
 def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, warmup: int, seed: int,
              progress: bool = True, truncation: Truncation = DEFAULT_TRUNCATION, *, block: int = 10,
              max_tree_depth: int = 8, target_accept: float = 0.8) -> TwinResult:
     """HMCGibbs on ``scene_twin_relaxed``: ``chains`` vectorized chains of ``warmup`` adaptation and ``draws``
-    kept iterations; each kept draw is converted to the exact model's structure (module docstring)."""
+    kept iterations (``inference.runner.run_kernel``); each kept draw is converted to the exact model's structure
+    (module docstring)."""
     _check(data, chains, draws, warmup, seed, truncation)
     for name, value in (("block", block), ("max_tree_depth", max_tree_depth)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -399,57 +395,22 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
         raise ValueError(f"target_accept: must lie in (0, 1), got {target_accept!r}")
     model, kernel = _kernel(data, config, truncation, max_tree_depth, target_accept)
     rng = np.random.default_rng(seed)
-    key = jax.random.PRNGKey(seed)
     inits = [_init_values(rng, data, truncation) for _ in range(chains)]
-    cont, gibbs = (jax.tree.map(lambda *x: jnp.stack(x), *(v[i] for v in inits)) for i in (0, 1))
+    start = tuple(jax.tree.map(lambda *x: jnp.stack(x), *(v[i] for v in inits)) for i in (0, 1))
 
-    def init(k, cont, gibbs):
+    def init(k, values):
+        cont, gibbs = values
         unc = unconstrain_fn(handlers.condition(model, gibbs), (), {}, cont)
         return kernel.init(k, warmup, {**unc, **gibbs}, (), {})
 
-    t0 = time.perf_counter()
-    state = jax.jit(jax.vmap(init))(jax.random.split(key, chains), cont, gibbs)
-    init_seconds = time.perf_counter() - t0
-    block = min(block, warmup + draws)
-
-    def one(st, _):
-        st = kernel.sample(st, (), {})
-        return st, _record(st)
-
-    t0 = time.perf_counter()
-    run_block = jax.jit(jax.vmap(lambda st: jax.lax.scan(one, st, None, length=block))).lower(state).compile()
-    compile_seconds = init_seconds + time.perf_counter() - t0
-    kept, done, interrupted, warm_seconds = [], 0, False, 0.0
-    total = warmup + draws
-    bar = tqdm(total=total, desc=f"scene twin HMCGibbs ({chains} chains)", unit="it", disable=not progress)
-    start = time.perf_counter()
-    try:
-        while done < total:
-            state, rec = run_block(state)
-            rec = jax.tree.map(np.asarray, rec)
-            first = max(warmup - done, 0)
-            if first < block:
-                kept.append(jax.tree.map(lambda a, f=first: a[:, f:], rec))
-            if done < warmup <= done + block:
-                warm_seconds = time.perf_counter() - start
-            bar.update(min(block, total - done))
-            done += block
-            bar.set_postfix(accept=f"{float(rec[1]['accept_prob'].mean()):.2f}")
-    except KeyboardInterrupt:
-        interrupted = True
-        bar.write("interrupted: keeping the draws made so far")
-    finally:
-        bar.close()
-    seconds = time.perf_counter() - start
-    if not kept:
-        raise KeyboardInterrupt("interrupted before the first draw after warm-up")
-    z, stats = jax.tree.map(lambda *parts: np.concatenate(parts, axis=1)[:, :draws], *kept)
-    post = jax.jit(jax.vmap(jax.vmap(kernel.postprocess_fn((), {}))))
-    samples = {k: np.asarray(v) for k, v in post(z).items()}
-    stats["tree_depth"] = np.ceil(np.log2(stats["num_steps"] + 1)).astype(np.int64)
-    draws_out, finals, structures = _convert(jax.random.fold_in(key, chains), data, config, truncation, samples)
-    return TwinResult(draws_out, {}, finals, seconds, interrupted, compile_seconds, samples, stats, warm_seconds,
-                      structures)
+    run = runner.run_kernel(kernel, chains=chains, draws=draws, warmup=warmup, seed=seed, init_params=start,
+                            init=init, progress=progress, block=block,
+                            desc=f"scene twin HMCGibbs ({chains} chains)")
+    draws_out, finals, structures = _convert(jax.random.fold_in(jax.random.PRNGKey(seed), chains), data, config,
+                                             truncation, run.posterior)
+    a = run.attrs
+    return TwinResult(draws_out, {}, finals, a["sampling_seconds"], bool(a["interrupted"]), a["compile_seconds"],
+                      run.posterior, run.sample_stats, a["warmup_seconds"], structures)
 
 
 def _convert(key, data, config, trunc, samples):

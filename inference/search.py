@@ -32,11 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from numpyro.infer import MCMC, NUTS
+from numpyro.infer import NUTS
 from numpyro.infer.util import log_density
 from sklearn.tree import DecisionTreeClassifier
 
 from spatialzoo.data.search import CATEGORIES, Market, validate_target
+from spatialzoo.inference import runner
+from spatialzoo.inference.runner import Draws
 from spatialzoo.models import search as sm
 
 ALPHA = 0.4
@@ -186,20 +188,40 @@ def laplace_draws(ts: TrainingSet, fit: MapFit, kind: str, prior_scale, chains: 
     return fit.weights + z @ chol.T, cov
 
 
-def sample_nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500,
-                warmup: int = 300, seed: int = 0, progress: bool = True):
-    """NUTS draws of the MaxEnt weights from the numpyro model; returns (MCMC, seconds)."""
+def nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500, warmup: int = 300,
+         seed: int = 0, progress: bool = True, chain_method: str = "sequential") -> Draws:
+    """NUTS draws of the MaxEnt weights from the numpyro model (``inference.runner.run_kernel``): ``Draws`` with
+    posterior ``weights`` (chain, draw, F), az.from_numpyro's sample stats, sampling and compile seconds."""
     if prior_scale is None:
         raise ValueError("prior_scale: NUTS needs a proper prior on the weights")
     args, kwargs = _model_args(ts, kind, prior_scale)
-    mcmc = MCMC(NUTS(sm.maxent_model), num_warmup=warmup, num_samples=draws, num_chains=chains,
-                chain_method="sequential", progress_bar=progress)
-    t0 = time.perf_counter()
-    try:
-        mcmc.run(jax.random.PRNGKey(seed), *args, **kwargs, extra_fields=("diverging", "energy", "num_steps"))
-    except KeyboardInterrupt:
-        pass
-    return mcmc, time.perf_counter() - t0
+    return runner.run_kernel(NUTS(sm.maxent_model), chains=chains, draws=draws, warmup=warmup, seed=seed,
+                             model_args=args, model_kwargs=kwargs, progress=progress, chain_method=chain_method,
+                             desc=f"NUTS MaxEnt weights ({chains} chains)")
+
+
+def sample_nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500,
+                warmup: int = 300, seed: int = 0, progress: bool = True) -> tuple[Draws, float]:
+    """``nuts`` and its seconds (compilation, warm-up and draws): (Draws, seconds). ``Draws.get_samples()``
+    answers as numpyro's ``MCMC.get_samples()`` did."""
+    run = nuts(ts, kind, prior_scale, chains, draws, warmup, seed, progress)
+    return run, run.attrs["sampling_seconds"] + run.attrs["compile_seconds"]
+
+
+_TRAINING_CACHE: list = []  # at most one entry: (markets, key, training set); it holds the markets themselves
+
+
+def cached_training_set(markets, cfg: "sm.SearchConfig", local_models=None) -> TrainingSet:
+    """``training_set`` for ``cfg`` (observed_fraction, n_masks, seed), cached for the last markets given (the
+    same objects, in the same order) so that a fit, its second sampler and its report share one."""
+    key = (cfg.observed_fraction, cfg.n_masks, cfg.seed)
+    if _TRAINING_CACHE:
+        cached, cached_key, ts = _TRAINING_CACHE[0]
+        if cached_key == key and len(cached) == len(markets) and all(a is b for a, b in zip(cached, markets)):
+            return ts
+    ts = training_set(markets, cfg.observed_fraction, cfg.n_masks, cfg.seed, local_models=local_models)
+    _TRAINING_CACHE[:] = [(tuple(markets), key, ts)]
+    return ts
 
 
 # ===================================================================== beliefs and the inference-based search
@@ -303,10 +325,10 @@ class BeliefSearch:
         self._rel = jnp.asarray(rel)
         self._onehot = jnp.asarray(local.vocab.attr_onehot)
         self._weights = jnp.asarray(fusion.weights if fusion.weights is not None else (0.0,))
-        self._belief = make_belief_fn(fusion)
+        self.belief_fn = make_belief_fn(fusion)  # the compiled belief of ``belief_inputs``
         self.n_updates = 0
 
-    def _belief_inputs(self, product: str, observed: np.ndarray):
+    def belief_inputs(self, product: str, observed: np.ndarray):
         obs_values = np.pad(self.arrays.observed_values(observed).astype(float), ((0, self._pad), (0, 0)))
         cand = np.pad(self.arrays.candidates(observed), (0, self._pad))
         return (self._weights, self._rel, jnp.asarray(obs_values), jnp.asarray(cand),
@@ -315,7 +337,7 @@ class BeliefSearch:
     def unit_belief(self, product: str, observed: np.ndarray) -> np.ndarray:
         """p(x | z) over the market's units for ``product`` given the seen shelves ``observed``."""
         self.n_updates += 1
-        out = np.asarray(self._belief(*self._belief_inputs(product, observed)))
+        out = np.asarray(self.belief_fn(*self.belief_inputs(product, observed)))
         return out[:self.market.n_units]
 
     def node_probability(self, product: str, observed: np.ndarray) -> np.ndarray:
@@ -386,7 +408,7 @@ class BeliefSearch:
             stale = state.move(m, nxt)
             steps += 1
             if steps > max_steps:
-                raise RuntimeError(f"search did not terminate within {max_steps} steps")
+                raise ValueError(f"search did not terminate within {max_steps} steps")
         return SearchResult(list(state.path), state.length, found_at, found), state
 
 
@@ -441,7 +463,7 @@ def _edge_walk(market, start, goals, promising, rng, max_steps=None, skip_visite
         else:
             target = _nearest_with_unvisited_edge(market, node, used)
             if target is None:
-                raise RuntimeError("every edge visited without finding the target")
+                raise ValueError("every edge visited without finding the target")
             route = market.paths[node][target][1:]
         for v in route:
             used[(node, v)] = used.get((node, v), 0) + 1
@@ -453,7 +475,7 @@ def _edge_walk(market, start, goals, promising, rng, max_steps=None, skip_visite
                 break
         steps += 1
         if steps > max_steps:
-            raise RuntimeError(f"search did not terminate within {max_steps} steps")
+            raise ValueError(f"search did not terminate within {max_steps} steps")
     return path, length
 
 

@@ -62,11 +62,19 @@ def crp_n_tables_pmf(n: int, alpha: float) -> np.ndarray:
     return np.exp(log_p)
 
 
-def stick_breaking_weights(v: np.ndarray) -> np.ndarray:
-    """DP weights w_i = v_i prod_{k<i} (1 - v_k) (Eq. 2.88) along the last axis."""
-    v = np.asarray(v, dtype=float)
-    remaining = np.cumprod(1.0 - v, axis=-1)
-    return v * np.concatenate([np.ones_like(v[..., :1]), remaining[..., :-1]], axis=-1)
+def stick_breaking_weights(v, xp=np):
+    """DP weights w_i = v_i prod_{k<i} (1 - v_k) (Eq. 2.88) along the last axis; ``xp`` = numpy or jax.numpy."""
+    v = np.asarray(v, dtype=float) if xp is np else xp.asarray(v)
+    remaining = xp.cumprod(1.0 - v, axis=-1)
+    return v * xp.concatenate([xp.ones_like(v[..., :1]), remaining[..., :-1]], axis=-1)
+
+
+def truncated_stick_breaking_weights(v, xp=np):
+    """The T weights of a DP truncated at T from its T - 1 sticks ``v`` (last axis): the T-th weight takes the
+    remaining stick, so they sum to one (Eq. 2.88 with v_T = 1); ``xp`` = numpy or jax.numpy."""
+    v = np.asarray(v, dtype=float) if xp is np else xp.asarray(v)
+    return stick_breaking_weights(xp.concatenate([v, xp.ones_like(v[..., :1], shape=v.shape[:-1] + (1,))], axis=-1),
+                                  xp)
 
 
 def dp_stick_breaking_sample(rng: np.random.Generator, n: int, alpha: float, truncation: int) -> np.ndarray:

@@ -25,7 +25,38 @@ import numpyro.distributions as dist
 import optax
 import tinygp
 
+from spatialzoo import config as config_rules
+from spatialzoo.numeric import wrap_angle
+
 KINDS = ("combined", "detection", "rssi")
+SENSORS = ("semi_autonomous", "cone")
+
+
+@dataclass(frozen=True)
+class RFIDConfig:
+    """Hyperparameters of ``spatialzoo fit rfid`` (every key optional in the JSON config; ``load_config``)."""
+
+    n_particles: int = 500
+    kind: str = "combined"  # combined | detection | rssi
+    sensor: str = "semi_autonomous"  # semi_autonomous (from the log's true tags) | cone (plain initial model)
+    negative: bool = False  # use non-detections (negative information)
+    max_range: float = 4.0  # half-width (m) of the initial box around the first detection pose
+    liu_west_gamma: float = 0.95
+
+
+CONFIG_RULES = {
+    "n_particles": config_rules.integer(low=2),
+    "kind": config_rules.one_of(KINDS),
+    "sensor": config_rules.one_of(SENSORS),
+    "negative": config_rules.boolean(),
+    "max_range": config_rules.number(0.5, 20, what="a number of metres"),
+    "liu_west_gamma": config_rules.number(1 / 3, 1, low_open=True),
+}
+
+
+def load_config(raw=None) -> RFIDConfig:
+    """``RFIDConfig`` from a JSON object (None: the defaults); ValueError on unknown keys or bad values."""
+    return config_rules.load_dataclass(RFIDConfig, raw, CONFIG_RULES)
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -341,7 +372,7 @@ def learn_motion_model(trajectories, n_states: int = 7, dt: float = 0.1, prior_c
         np.add.at(counts, (m[:-1], m[1:]), 1.0)
         d = np.diff(traj[:, :3], axis=0)
         c, s = np.cos(traj[:-1, 2]), np.sin(traj[:-1, 2])
-        dth = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        dth = wrap_angle(d[:, 2])
         vel.append(np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], dth], axis=1) / dt)
         lab.append(m[:-1])
     vel, lab = np.concatenate(vel), np.concatenate(lab)

@@ -69,6 +69,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import Predictive
 
+from spatialzoo.models import processes
 from spatialzoo.models.scene import SceneConfig, sample_prior
 
 DEFAULT_CONFIG = SceneConfig()
@@ -105,11 +106,9 @@ def _global_sites(n_labels: int, config: SceneConfig, K: int, P: int):
     if K > 1:
         with numpyro.plate("type_sticks", K - 1):
             v = numpyro.sample("type_stick", dist.Beta(1.0, config.alpha_t))
-        v = jnp.concatenate([v, jnp.ones(1)])
     else:
-        v = jnp.ones(1)
-    remaining = jnp.concatenate([jnp.ones(1), jnp.cumprod(1.0 - v)[:-1]])
-    type_weights = numpyro.deterministic("type_weights", v * remaining)
+        v = jnp.zeros(0)
+    type_weights = numpyro.deterministic("type_weights", processes.truncated_stick_breaking_weights(v, jnp))
     # finite beta-process approximation, normal-Wishart positions, Dirichlet labels
     with numpyro.plate("types", K, dim=-2), numpyro.plate("parts", P, dim=-1):
         part_prob = numpyro.sample("part_prob", dist.Beta(config.c_p * config.alpha_p / P,

@@ -36,6 +36,7 @@ import numpyro.distributions as dist
 import shapely
 from numpyro import handlers
 
+from spatialzoo import config as config_rules
 from spatialzoo.data.search import CATEGORIES, SHELF_TYPES, Market
 
 ATTRIBUTES = ("fine category", "coarse category", "shelf type", "edible")
@@ -332,3 +333,34 @@ def pool_belief(probs, mask, kind: str, models=None):
     else:
         raise ValueError(f"pool: must be 'linear' or 'log', got {kind!r}")
     return jax.nn.softmax(jnp.where(mask, score, -jnp.inf), axis=-1)
+
+
+# ===================================================================== the zoo config (``spatialzoo fit search``)
+@dataclass(frozen=True)
+class SearchConfig:
+    """Hyperparameters of ``spatialzoo fit search`` (every key optional in the JSON config; ``load_config``):
+    the feature kind, the Normal prior's sd on the weights, the fraction [low, high] of the held-out market's
+    shelves seen, examples per market and product, the seed of the masks, and the RPROP steps of the MAP."""
+
+    feature: str = "log"
+    prior_scale: float = 1.0
+    observed_fraction: tuple = (0.05, 0.5)
+    n_masks: int = 1
+    seed: int = 0
+    map_steps: int = 600
+
+
+CONFIG_RULES = {
+    "feature": config_rules.one_of(FEATURES),
+    "prior_scale": config_rules.number(0, None, low_open=True, what="a positive number"),
+    "observed_fraction": config_rules.Constraint(lambda v: len(v) == 2 and 0 <= v[0] <= v[1] < 1,
+                                                 "[low, high] with 0 <= low <= high < 1", convert=tuple),
+    "n_masks": config_rules.integer(low=1),
+    "seed": config_rules.integer(low=0),
+    "map_steps": config_rules.integer(low=1),
+}
+
+
+def load_config(raw=None) -> SearchConfig:
+    """``SearchConfig`` from a JSON object (None: the defaults); ValueError on unknown keys or bad values."""
+    return config_rules.load_dataclass(SearchConfig, raw, CONFIG_RULES)

@@ -17,8 +17,8 @@ import json
 import os
 import time
 
+from spatialzoo.experiments import rfid as experiments
 from spatialzoo.inference import rfid as inference
-from spatialzoo.zoo import rfid as zoo_rfid
 
 
 def main(argv=None):
@@ -30,7 +30,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
-    setup = zoo_rfid.SupermarketSetup(args.scale, seed=0, n_map_particles=300, progress=True)
+    setup = experiments.SupermarketSetup(args.scale, seed=0, n_map_particles=300, progress=True)
     setup_seconds = time.perf_counter() - start
     train_min = sum(lg.duration for lg in setup.train) / 60
     rows = {"scale": args.scale, "particles": args.particles,

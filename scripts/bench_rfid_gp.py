@@ -12,8 +12,8 @@ import argparse
 import json
 import time
 
+from spatialzoo.experiments import rfid as experiments
 from spatialzoo.inference import rfid as inference
-from spatialzoo.zoo import rfid as zoo_rfid
 
 
 def main(argv=None):
@@ -25,7 +25,7 @@ def main(argv=None):
     parser.add_argument("--out", default="bench_rfid_gp.json")
     args = parser.parse_args(argv)
 
-    setup = zoo_rfid.SupermarketSetup(args.scale, seed=0, n_map_particles=300)
+    setup = experiments.SupermarketSetup(args.scale, seed=0, n_map_particles=300)
     rows = {"scale": args.scale, "particles": args.particles, "pose_noise": args.pose_noise}
     for kind in ("point", "pose"):
         start = time.perf_counter()

@@ -24,6 +24,7 @@ from spatialzoo.data import scene as sd
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_twin as T
 from spatialzoo.models import scene as M
+from spatialzoo.runner import markdown_table
 from spatialzoo.zoo import RunSettings
 
 VARS = ("log_joint", "total_covers")
@@ -73,9 +74,7 @@ def main() -> None:
     table = pd.DataFrame(rows)
     cols = ["sampler", "compile_seconds", "sampling_seconds", "wall_seconds"] + [f"{k}_{v}" for v in VARS for k in
                                                                  ("mean", "ess", "ess_per_s", "ess_per_s_with_compile")]
-    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
-    for row in rows:
-        print("| " + " | ".join(f"{row[c]:.4g}" if isinstance(row[c], float) else str(row[c]) for c in cols) + " |")
+    print(markdown_table(table[cols]))
     for var in VARS:
         ratio = rows[0][f"ess_per_s_{var}"] / rows[1][f"ess_per_s_{var}"]
         with_compile = rows[0][f"ess_per_s_with_compile_{var}"] / rows[1][f"ess_per_s_with_compile_{var}"]

@@ -8,6 +8,7 @@ market instead of all shared products.
 """
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -15,9 +16,9 @@ import jax
 import numpy as np
 
 from spatialzoo.data import search as ds
+from spatialzoo.experiments import search as ev_search
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
-from spatialzoo.zoo import search as zs
 
 
 def _median_seconds(f, n):
@@ -59,14 +60,14 @@ def main(argv=None):
     res["belief_market"] = m.name
     res["belief_units"] = m.n_units
     res["belief_update_seconds"] = _median_seconds(lambda: bs.unit_belief("yogurt", observed), 300)
-    inputs = bs._belief_inputs("yogurt", observed)
-    res["belief_kernel_seconds"] = _median_seconds(lambda: bs._belief(*inputs).block_until_ready(), 300)
+    inputs = bs.belief_inputs("yogurt", observed)
+    res["belief_kernel_seconds"] = _median_seconds(lambda: bs.belief_fn(*inputs).block_until_ready(), 300)
 
-    settings = zs.EvalSettings.full()
+    settings = ev_search.EvalSettings.full()
     if args.quick:
-        settings = zs.dataclasses.replace(settings, products_t44=20)
+        settings = dataclasses.replace(settings, products_t44=20)
     t0 = time.perf_counter()
-    ev = zs.Evaluation(markets, settings, progress=False)
+    ev = ev_search.Evaluation(markets, settings, progress=False)
     table = ev.table_4_4()
     res["table_4_4_products_per_market"] = len(ev.t44_products)
     res["table_4_4_seconds"] = time.perf_counter() - t0

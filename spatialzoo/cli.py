@@ -1,14 +1,16 @@
 """The ``spatialzoo`` command line: list, fit, compare, demo, plus chapter-specific subcommands.
 
 Every input is validated before any sampling starts; a ValueError becomes ``error: ...`` on stderr and exit
-status 2.
+status 2. ``--help`` and ``list`` answer from ``zoo.REGISTRY`` without importing any adapter (nor jax, numpyro,
+arviz, matplotlib); a chapter subcommand imports the one adapter that registers it, ``fit``, ``compare`` and
+``demo`` the adapters of the models they run.
 """
 
 import argparse
 import sys
 from pathlib import Path
 
-from spatialzoo import runner, zoo
+from spatialzoo import zoo
 
 
 def _add_run_flags(parser: argparse.ArgumentParser) -> None:
@@ -36,12 +38,14 @@ def _settings(args) -> zoo.RunSettings:
 
 
 def _cmd_list(args, models) -> int:
-    for name, model in models.items():
-        print(f"{name:10s} samplers: {', '.join(model.samplers):20s} {model.summary}")
+    for name, entry in zoo.REGISTRY.items():
+        print(f"{name:10s} samplers: {', '.join(entry.samplers):20s} {entry.summary}")
     return 0
 
 
 def _cmd_fit(args, models) -> int:
+    from spatialzoo import runner
+
     model = zoo.get(args.model)
     idata = runner.fit(model, args.sampler, _settings(args), args.out, args.data, args.config)
     print(f"wrote {args.out / (args.sampler + '.nc')} ({', '.join(idata.posterior.data_vars)}) and "
@@ -50,6 +54,8 @@ def _cmd_fit(args, models) -> int:
 
 
 def _cmd_compare(args, models) -> int:
+    from spatialzoo import runner
+
     model = zoo.get(args.model)
     table = runner.compare(model, _settings(args), args.out, args.data, args.config)
     print(table.to_string(index=False))
@@ -58,13 +64,23 @@ def _cmd_compare(args, models) -> int:
 
 
 def _cmd_demo(args, models) -> int:
-    chosen = {name: models[name] for name in args.models} if args.models else models
+    from spatialzoo import runner
+
+    chosen = {name: models[name] for name in (args.models or models)}
     index = runner.demo(args.out, chosen, args.workers)
     print(f"report: {index.resolve()}")
     return 0
 
 
-def build_parser(models) -> argparse.ArgumentParser:
+def _command_of(argv: list[str]) -> str | None:
+    """The top-level subcommand in ``argv`` (its first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser for ``argv``: the chapter subcommands of the adapter that owns ``argv``'s subcommand are
+    registered by its ``add_commands``; the others appear (in ``--help``) from ``zoo.REGISTRY`` alone."""
+    owner = zoo.command_owner(_command_of(sys.argv[1:] if argv is None else argv))
     parser = argparse.ArgumentParser(prog="spatialzoo", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="the models and their samplers").set_defaults(func=_cmd_list)
@@ -80,19 +96,22 @@ def build_parser(models) -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="compare every model on its embedded data and write a report")
     demo.add_argument("--out", type=Path, default=Path("report"))
-    demo.add_argument("--models", nargs="*", choices=list(models), help="only these models")
+    demo.add_argument("--models", nargs="*", choices=list(zoo.REGISTRY), help="only these models")
     _add_workers_flag(demo)
     demo.set_defaults(func=_cmd_demo)
 
-    for model in models.values():
-        if model.add_commands is not None:
-            model.add_commands(sub)
+    for name, entry in zoo.REGISTRY.items():
+        if name == owner:
+            zoo.get(name).add_commands(sub)
+        else:
+            for command, helptext in entry.commands:
+                sub.add_parser(command, help=helptext, add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    models = zoo.available()
-    args = build_parser(models).parse_args(argv)
+    models = zoo.Models()
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args, models)
     except ValueError as err:

@@ -1,18 +1,48 @@
-"""The zoo registry: one adapter module per model, discovered automatically.
+"""The zoo registry: one adapter module per model, imported only when a command needs it.
 
-Each module in this package defines ``MODEL = ZooModel(...)``, which tells the CLI how to load and validate the
-model's data and config, run each of its samplers, draw the model's own figure, and (optionally) register extra
-chapter-specific subcommands. Adding a model means adding a module here; nothing else is edited.
+Each adapter module in this package defines ``MODEL = ZooModel(...)``, which tells the CLI how to load and
+validate the model's data and config, run each of its samplers, draw the model's own figure, and (optionally)
+register extra chapter-specific subcommands. ``REGISTRY`` below names every adapter with what ``spatialzoo list``
+and ``spatialzoo --help`` print (its samplers, its one-line summary, the top-level subcommands its
+``add_commands`` registers), so that the CLI answers those without importing jax, numpyro or arviz. Adding a
+model means adding a module here and one ``REGISTRY`` line; ``tests/test_zoo_registry.py`` checks that the line
+agrees with the module's ``MODEL``.
 """
 
+from __future__ import annotations
+
 import importlib
-import pkgutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-import arviz as az
+
+class Entry(NamedTuple):
+    """One line of ``REGISTRY``: the adapter module and what the CLI prints before importing it."""
+
+    module: str
+    samplers: tuple[str, ...]
+    summary: str
+    commands: tuple[tuple[str, str], ...] = ()  # (top-level subcommand, help) registered by ``add_commands``
+
+
+REGISTRY: dict[str, Entry] = {
+    "dpgmm": Entry("spatialzoo.zoo.dpgmm", ("exact", "numpyro"),
+                   "Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs vs truncated NUTS"),
+    "rfid": Entry("spatialzoo.zoo.rfid", ("pf", "numpyro"),
+                  "RFID tag mapping from known poses (Ch. 3): per-tag particle filters vs NUTS",
+                  (("rfid", "Chapter 3 jobs: bootstrap, localize, evaluate"),)),
+    "scene": Entry("spatialzoo.zoo.scene", ("exact", "numpyro"),
+                   "Ch. 5 hierarchical nonparametric scene model (covers, types, parts), exact MH",
+                   (("parse", "scene: parse new scenes with the types learned by a fit"),
+                    ("complete", "scene: predict the missing objects of partial scenes"),
+                    ("resume", "scene: continue the chains of a fit or parse from their saved states"))),
+    "search": Entry("spatialzoo.zoo.search", ("map", "numpyro"),
+                    "Ch. 4 MaxEnt fusion weights of 20 naive-Bayes co-occurrence models (supermarket search)",
+                    (("search", "Chapter 4: object search in supermarkets"),)),
+}
+"""Every model by name, in the order ``spatialzoo list`` prints them."""
 
 
 @dataclass(frozen=True)
@@ -65,30 +95,49 @@ class ZooModel:
     samplers: tuple[str, ...]
     load_data: Callable[[str | None], Any]
     load_config: Callable[[Mapping | None], Any]
-    fit: Callable[[str, Any, Any, RunSettings], az.InferenceData]
+    fit: Callable[[str, Any, Any, RunSettings], Any]  # -> az.InferenceData
     compare_vars: tuple[str, ...]
-    plot: Callable[[Mapping[str, az.InferenceData], Any, Any, Path], list[Path]]
+    plot: Callable[[Mapping[str, Any], Any, Any, Path], list[Path]]
     demo_settings: RunSettings = field(default_factory=RunSettings)
     demo_first: bool = False
     check: Callable[[Any, Any], None] | None = None
-    describe: Callable[[Mapping[str, az.InferenceData], Any, Any], str] | None = None
+    describe: Callable[[Mapping[str, Any], Any, Any], str] | None = None
     add_commands: Callable[[Any], None] | None = None
 
 
-def available() -> dict[str, ZooModel]:
-    """All registered models by name, in module order."""
-    models = {}
-    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        model = getattr(module, "MODEL", None)
-        if isinstance(model, ZooModel):
-            models[model.name] = model
-    return models
-
-
 def get(name: str) -> ZooModel:
-    """The model called ``name``; ValueError listing the known names otherwise."""
-    models = available()
-    if name not in models:
-        raise ValueError(f"unknown model {name!r}; known models: {', '.join(models) or 'none'}")
-    return models[name]
+    """The model called ``name`` (importing its adapter); ValueError listing the known names otherwise."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown model {name!r}; known models: {', '.join(REGISTRY) or 'none'}")
+    model = getattr(importlib.import_module(REGISTRY[name].module), "MODEL", None)
+    if not isinstance(model, ZooModel) or model.name != name:
+        raise ValueError(f"registry: {REGISTRY[name].module} defines no ZooModel named {name!r}")
+    return model
+
+
+def command_owner(command: str | None) -> str | None:
+    """The model whose ``add_commands`` registers the top-level subcommand ``command`` (None: no model's)."""
+    for name, entry in REGISTRY.items():
+        if any(command == cmd for cmd, _ in entry.commands):
+            return name
+    return None
+
+
+class Models(Mapping):
+    """The registered models by name, each adapter imported on first access (``models["rfid"]``)."""
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(REGISTRY)
+
+    def __len__(self) -> int:
+        return len(REGISTRY)
+
+    def __getitem__(self, name: str) -> ZooModel:
+        if name not in REGISTRY:
+            raise KeyError(name)
+        return get(name)
+
+
+def available() -> dict[str, ZooModel]:
+    """All registered models by name, in registry order (imports every adapter; ``Models()`` is the lazy view)."""
+    return {name: get(name) for name in REGISTRY}

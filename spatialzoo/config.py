@@ -1,0 +1,101 @@
+"""Declarative validation of the zoo's JSON configs: a dataclass of defaults plus one constraint per field.
+
+    RULES = {"n_particles": integer(low=2), "kind": one_of(KINDS), "max_range": number(0.5, 20)}
+    cfg = load_dataclass(RFIDConfig, raw, RULES)
+
+``load_dataclass`` refuses unknown keys (naming the known ones), converts the values that need it (a JSON list
+to a tuple), builds the dataclass and checks every field, defaults included, raising ``ValueError("config.NAME:
+must be EXPECTED, got VALUE")``. A small table rather than a library such as pydantic: the configs are flat
+dataclasses of a handful of scalars, the messages are the CLI's contract, and a dependency would be one more
+lower bound to keep for five checks per model.
+"""
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+
+class Constraint(NamedTuple):
+    """``check(value) -> bool`` (exceptions count as False), the phrase after "must be", and an optional
+    conversion applied to the raw JSON value first."""
+
+    check: Callable[[Any], bool]
+    expected: str
+    convert: Callable[[Any], Any] | None = None
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def integer(low: int | None = None, high: int | None = None) -> Constraint:
+    """An integer in [low, high] (either bound optional); booleans are refused."""
+    bounds = " and ".join(p for p in (f">= {low}" if low is not None else "",
+                                      f"<= {high}" if high is not None else "") if p)
+    return Constraint(lambda v: _is_int(v) and (low is None or v >= low) and (high is None or v <= high),
+                      f"an integer {bounds}".strip())
+
+
+def number(low: float | None = None, high: float | None = None, *, low_open: bool = False,
+           high_open: bool = False, what: str = "a number") -> Constraint:
+    """A number in the interval from ``low`` to ``high`` (open at an end when ``*_open``; a bound may be None)."""
+
+    def check(v):
+        if not _is_number(v):
+            return False
+        if low is not None and (v <= low if low_open else v < low):
+            return False
+        return high is None or (v < high if high_open else v <= high)
+
+    if low is not None and high is not None:
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        expected = f"{what} in {interval}"
+    elif low is not None:
+        expected = f"{what} {'>' if low_open else '>='} {low:g}"
+    elif high is not None:
+        expected = f"{what} {'<' if high_open else '<='} {high:g}"
+    else:
+        expected = what
+    return Constraint(check, expected)
+
+
+def boolean() -> Constraint:
+    return Constraint(lambda v: isinstance(v, bool), "true or false")
+
+
+def one_of(options) -> Constraint:
+    options = tuple(options)
+    return Constraint(lambda v: v in options, f"one of {', '.join(map(repr, options))}")
+
+
+def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constraint], where: str = "config"):
+    """An instance of the dataclass ``cls`` from the JSON object ``raw`` (None: the defaults), every field
+    checked by ``constraints`` (module docstring); ValueError on unknown keys or a bad value."""
+    raw = dict(raw or {})
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys {sorted(names)}")
+    values = {}
+    for key, value in raw.items():
+        rule = constraints.get(key)
+        if rule is not None and rule.convert is not None:
+            try:
+                value = rule.convert(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}.{key}: must be {rule.expected}, got {value!r}") from None
+        values[key] = value
+    obj = cls(**values)
+    for name, rule in constraints.items():
+        value = getattr(obj, name)
+        try:
+            ok = bool(rule.check(value))
+        except (TypeError, ValueError, IndexError):
+            ok = False
+        if not ok:
+            raise ValueError(f"{where}.{name}: must be {rule.expected}, got {value!r}")
+    return obj

@@ -1,0 +1,58 @@
+"""The zoo registry and the CLI's start: the static table agrees with the adapters, and `--help`, `list` and the
+light modules import none of jax, numpyro, arviz or matplotlib."""
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from spatialzoo import zoo
+
+HEAVY = ("jax", "numpyro", "arviz", "matplotlib", "matplotlib.pyplot")
+
+
+@pytest.mark.parametrize("name", list(zoo.REGISTRY))
+def test_registry_line_agrees_with_the_adapter(name):
+    entry, model = zoo.REGISTRY[name], zoo.get(name)
+    assert (model.name, model.samplers, model.summary) == (name, entry.samplers, entry.summary)
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    if model.add_commands is not None:
+        model.add_commands(sub)
+    registered = {action.dest: action.help for action in sub._choices_actions}
+    assert registered == dict(entry.commands)
+
+
+def test_unknown_model_is_a_value_error():
+    with pytest.raises(ValueError, match="known models"):
+        zoo.get("nosuch")
+    assert zoo.command_owner("rfid") == "rfid" and zoo.command_owner("fit") is None
+
+
+def _loaded(code: str) -> list[str]:
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys\nprint(' '.join(sorted(sys.modules)))"],
+                         capture_output=True, text=True, check=True).stdout.split()
+    return [m for m in HEAVY if m in out]
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["list"]])
+def test_help_and_list_import_nothing_heavy(argv):
+    code = ("import contextlib, io\nfrom spatialzoo import cli\n"
+            f"with contextlib.redirect_stdout(io.StringIO()):\n    try:\n        cli.main({argv!r})\n"
+            "    except SystemExit:\n        pass")
+    assert _loaded(code) == []
+
+
+@pytest.mark.parametrize("module", ["spatialzoo", "spatialzoo.data.dpgmm", "spatialzoo.data.rfid",
+                                    "spatialzoo.config", "spatialzoo.figures", "spatialzoo.numeric"])
+def test_light_modules_stay_light(module):
+    assert _loaded(f"import {module}") == []
+
+
+@pytest.mark.parametrize("module", ["spatialzoo.zoo.rfid", "spatialzoo.zoo.search", "spatialzoo.experiments.rfid",
+                                    "spatialzoo.experiments.search", "spatialzoo.inference.arviz_bridge",
+                                    "spatialzoo.inference.scene_twin", "spatialzoo.data.search"])
+def test_no_pyplot_at_import(module):
+    loaded = _loaded(f"import {module}")
+    assert "matplotlib.pyplot" not in loaded or "arviz" in loaded  # arviz 0.2x itself imports pyplot
