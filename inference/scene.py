@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import wrap_angle
 
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
@@ -301,26 +302,14 @@ def _log_noise_weight(problem: Problem, s: int) -> float:
     return math.log(problem.config.alpha_eps / (problem.n_labels * problem.data.scenes[s].area))
 
 
-def logsumexp(x, axis=None, keepdims=False):
-    """log sum exp along ``axis`` (compiled over all entries when axis is None); -inf when empty."""
-    x = np.asarray(x, dtype=float)
-    if axis is None and not keepdims:
-        return K.logsumexp(x.ravel())
-    if x.size == 0:
-        return -math.inf if axis is None else np.full(np.delete(x.shape, axis), -np.inf)
-    m = np.max(x, axis=axis, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    out = np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)) + m
-    return out if keepdims else np.squeeze(out, axis=axis)
+def logsumexp(x) -> float:
+    """log sum exp over all entries (compiled); -inf when empty."""
+    return K.logsumexp(np.asarray(x, dtype=float).ravel())
 
 
 def categorical(rng, logw) -> int:
     """Index drawn with probabilities proportional to exp(logw)."""
     return K.categorical(np.asarray(logw, dtype=float).ravel(), rng.random())
-
-
-def wrap(theta):
-    return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
 @functools.lru_cache(maxsize=64)
@@ -404,7 +393,7 @@ def _sample_pose_type(rng, problem: Problem, s: int, ctx: _BirthContext):
         q = categorical(rng, logpm[e])
         t = int(pair_t[q])
         c = centre[e, q] + rng.normal(0, cfg.birth_match_sd, 2)
-        pose = (c[0], c[1], wrap(rng.vonmises(theta[e, q], cfg.birth_match_kappa)))
+        pose = (c[0], c[1], wrap_angle(rng.vonmises(theta[e, q], cfg.birth_match_kappa)))
     return tuple(float(v) for v in pose), t
 
 
@@ -549,7 +538,7 @@ def propose_shift(rng, problem, state, s, j):
     cfg = problem.config
     inst = state.scenes[s].instances[j]
     c = np.asarray(inst.pose[:2]) + rng.normal(0, cfg.shift_sd_xy, 2)
-    pose = (float(c[0]), float(c[1]), float(wrap(inst.pose[2] + rng.normal(0, cfg.shift_sd_theta))))
+    pose = (float(c[0]), float(c[1]), float(wrap_angle(inst.pose[2] + rng.normal(0, cfg.shift_sd_theta))))
     edit = Edit(problem, state)
     edit.detach(s, j)
     edit.attach(s, inst._replace(pose=pose), j)

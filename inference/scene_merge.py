@@ -56,6 +56,7 @@ import numpy as np
 
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import wrap_angle
 
 MATCH_NONE_LOG_WEIGHT = math.log(0.1)  # log weight of leaving a B part unmatched (a label match has ~0.8)
 MATCH_RADIUS_SD = 0.05  # m: tolerance of the parts' distances from their type's centroid
@@ -65,7 +66,7 @@ ACTIVATION_PSEUDO = 0.5  # pseudo-counts of the allocation's activation predicti
 def _forward(pose, g):
     """Pose of an instance whose type's frame is mapped by g = (phi, t): u' = R(phi) u + t."""
     phi, t = g
-    theta = float(I.wrap(pose[2] - phi))
+    theta = float(wrap_angle(pose[2] - phi))
     c = np.asarray(pose[:2]) - M.rotation(theta) @ t
     return (float(c[0]), float(c[1]), theta)
 
@@ -74,7 +75,7 @@ def _backward(pose, g):
     """Inverse of ``_forward``."""
     phi, t = g
     c = np.asarray(pose[:2]) + M.rotation(pose[2]) @ t
-    return (float(c[0]), float(c[1]), float(I.wrap(pose[2] + phi)))
+    return (float(c[0]), float(c[1]), float(wrap_angle(pose[2] + phi)))
 
 
 def _refs(state: I.State, types=None):
@@ -231,7 +232,7 @@ def _frame_fit(problem, state, ta, tb, matching) -> _FrameFit:
 
 
 def _frame_draw(rng, fit: _FrameFit):
-    phi = rng.uniform(-math.pi, math.pi) if fit.phi_hat is None else I.wrap(rng.vonmises(fit.phi_hat, fit.kappa))
+    phi = rng.uniform(-math.pi, math.pi) if fit.phi_hat is None else wrap_angle(rng.vonmises(fit.phi_hat, fit.kappa))
     t = fit.a - M.rotation(phi) @ fit.b + rng.normal(0, fit.sd, 2)
     return float(phi), t
 

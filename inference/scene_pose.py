@@ -23,6 +23,7 @@ import numpy as np
 from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import wrap_angle
 
 INFLATE = 1.5
 GAUSS_NEWTON_STEPS = 3
@@ -85,14 +86,14 @@ class Laplace:
 
     def draw(self, rng, theta_now):
         z = self.mean + self.chol @ rng.standard_normal(len(self.mean))
-        return (float(z[0]), float(z[1]), float(I.wrap(z[2]) if self.full else theta_now))
+        return (float(z[0]), float(z[1]), float(wrap_angle(z[2]) if self.full else theta_now))
 
     def log_q(self, pose) -> float:
         if not self.full:
             d = np.asarray(pose[:2]) - self.mean
             return self.log_norm - 0.5 * float(d @ np.linalg.solve(self.cov, d))
         d = np.array([pose[0] - self.mean[0], pose[1] - self.mean[1], 0.0]) + np.zeros((len(_WRAPS), 3))
-        d[:, 2] = I.wrap(pose[2] - self.mean[2]) + _WRAPS
+        d[:, 2] = wrap_angle(pose[2] - self.mean[2]) + _WRAPS
         sol = np.linalg.solve(self.chol, d.T)
         return self.log_norm + float(I.logsumexp(-0.5 * np.sum(sol**2, axis=0)))
 

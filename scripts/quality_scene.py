@@ -33,10 +33,10 @@ import numpy as np
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
+from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
-from spatialzoo.zoo.scene_compare import mean_ari, plates_recovered
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import alt_scene_generator as alt

@@ -107,10 +107,17 @@ def compare(model: ZooModel, settings: RunSettings, out: Path, data_path: str | 
     return table
 
 
-def markdown_table(table: pd.DataFrame) -> str:
-    """A pandas table as GitHub markdown (no extra dependency)."""
+def format_cell(v, digits: int = 4) -> str:
+    """A table cell: floats to ``digits`` significant digits, NaN as n/a."""
+    if isinstance(v, (float, np.floating)):
+        return "n/a" if np.isnan(v) else f"{v:.{digits}g}"
+    return str(v)
+
+
+def markdown_table(table: pd.DataFrame, digits: int = 4) -> str:
+    """A pandas table as GitHub markdown (no extra dependency), cells by ``format_cell``."""
     def cell(v):
-        return f"{v:.4g}" if isinstance(v, (float, np.floating)) else str(v)
+        return format_cell(v, digits)
 
     lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]

@@ -9,12 +9,12 @@ import pytest
 from spatialzoo import cli
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
+from spatialzoo.experiments import scene_compare as C
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_completion as SC
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
-from spatialzoo.zoo import scene_compare as C
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The scene sampler comparison (spatialzoo.zoo.scene_compare): metrics against the truth, the tables built from
+"""The scene sampler comparison (spatialzoo.experiments.scene_compare): metrics against the truth, the tables built from
 real (tiny) exact runs, the merge/split paragraph, and the side-by-side figures."""
 
 import json
@@ -12,11 +12,11 @@ from spatialzoo import cli, runner
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
+from spatialzoo.experiments import scene_compare as C
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings, ZooModel
 from spatialzoo.zoo import scene as Z
-from spatialzoo.zoo import scene_compare as C
 
 N_SCENES = 3
 

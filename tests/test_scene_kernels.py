@@ -13,6 +13,7 @@ from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
 from spatialzoo.models import conjugate
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import wrap_angle
 
 CFG = M.SceneConfig()
 NW = I._nw(CFG)
@@ -158,7 +159,7 @@ def _match_reference(xy, labels, parts, sigma):
     resid = np.linalg.norm(dx, axis=1)[:, None] - np.linalg.norm(dmu, axis=1)[None]
     logpm = -0.5 * (resid / sigma) ** 2 + lab_a[:, labels].T + lab_b[:, labels[nn]].T
     logpm -= sp_logsumexp(logpm, axis=1, keepdims=True)
-    theta = I.wrap(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
+    theta = wrap_angle(np.arctan2(dx[:, 1], dx[:, 0])[:, None] - np.arctan2(dmu[:, 1], dmu[:, 0])[None])
     mid_x, mid_mu = 0.5 * (xy + xy[nn]), 0.5 * (mu_a + mu_b)
     c, sn = np.cos(theta), np.sin(theta)
     centre = np.stack([mid_x[:, None, 0] - (c * mid_mu[None, :, 0] - sn * mid_mu[None, :, 1]),

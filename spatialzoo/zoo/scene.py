@@ -7,16 +7,13 @@ import math
 from pathlib import Path
 
 import arviz as az
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Ellipse, Rectangle
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
+from spatialzoo.experiments import scene_compare as C
+from spatialzoo.figures import save
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_completion as SC
@@ -24,7 +21,6 @@ from spatialzoo.inference import scene_twin as T
 from spatialzoo.inference.scene_completion import completion, posterior_completion  # noqa: F401 (the zoo API)
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import RunSettings, ZooModel
-from spatialzoo.zoo import scene_compare as C
 
 RUN_ATTR = "scene_run"
 
@@ -112,19 +108,27 @@ def parse(train_idata: az.InferenceData, new: SceneData, draws: int, warmup: int
 # --- figures --------------------------------------------------------------------------------------------------
 
 def _ellipse(ax, mean, cov, **kw):
+    from matplotlib.patches import Ellipse
+
     vals, vecs = np.linalg.eigh(np.asarray(cov))
     angle = math.degrees(math.atan2(vecs[1, 1], vecs[0, 1]))
     w, h = 2 * 2 * np.sqrt(np.maximum(vals[::-1], 0))
     ax.add_patch(Ellipse(mean, w, h, angle=angle, fill=False, **kw))
 
 
-def plot_scenes(problem: I.Problem, state: I.State, scenes, path: Path, title: str, completions=None) -> Path:
+def plot_scenes(problem: I.Problem, state: I.State, scenes, title: str = "", completions=None, axes=None):
     """Fig. 5.5 / 5.6 style: objects, covers coloured by type, lines from objects to the instance pose coloured
-    by part; optional predicted missing objects (p_missing >= 0.5) as 2-sigma ellipses."""
+    by part; optional predicted missing objects (p_missing >= 0.5) as 2-sigma ellipses. One of ``axes`` (new
+    ones, three to a row, when None) per scene; returns them."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
     scenes = list(scenes)
     ncol = min(3, len(scenes))
     nrow = max(1, math.ceil(len(scenes) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.0 * nrow), squeeze=False)
+    if axes is None:
+        _, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.0 * nrow), squeeze=False)
+    axes = np.asarray(axes, dtype=object).reshape(-1)
     type_ids = sorted(state.types, key=lambda t: -state.types[t].n_instances)
     tcol = {t: plt.cm.tab10(i % 10) for i, t in enumerate(type_ids)}
     labels = problem.data.labels
@@ -153,19 +157,21 @@ def plot_scenes(problem: I.Problem, state: I.State, scenes, path: Path, title: s
         ax.set_title(sc.id, fontsize=8)
     for ax in axes.flat[len(scenes):]:
         ax.axis("off")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    if title:
+        axes[0].figure.suptitle(title)
+    return axes
 
 
-def plot_types(problem: I.Problem, state: I.State, path: Path, max_types: int = 3) -> Path:
+def plot_types(problem: I.Problem, state: I.State, max_types: int = 3, axes=None):
     """Fig. 5.7 style: each big type's parts as predictive 2-sigma ellipses in the cover frame, with activation
-    probability and most likely label."""
+    probability and most likely label; one of ``axes`` (new ones when None) per type; returns them."""
+    import matplotlib.pyplot as plt
+
     cfg = problem.config
     types = sorted(state.types, key=lambda t: -state.types[t].n_instances)[:max_types]
-    fig, axes = plt.subplots(1, max(1, len(types)), figsize=(4.2 * max(1, len(types)), 4), squeeze=False)
+    if axes is None:
+        _, axes = plt.subplots(1, max(1, len(types)), figsize=(4.2 * max(1, len(types)), 4), squeeze=False)
+    axes = np.asarray(axes, dtype=object).reshape(-1)
     for ax, t in zip(axes.flat, types):
         ts = state.types[t]
         for k, part in ts.parts.items():
@@ -183,25 +189,23 @@ def plot_types(problem: I.Problem, state: I.State, path: Path, max_types: int = 
         ax.set_ylim(-0.35, 0.35)
         ax.set_xlabel("[m]")
         ax.set_title(f"type {t}: {ts.n_instances} instances, {len(ts.parts)} parts", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return axes
 
 
-def plot_traces(idata: az.InferenceData, path: Path) -> Path:
-    """Fig. 5.9 style: log joint, total parts and types per chain over the kept sweeps."""
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+def plot_traces(idata: az.InferenceData, axes=None):
+    """Fig. 5.9 style: log joint, total parts and types per chain over the kept sweeps, on three ``axes`` (new
+    ones when None); returns them."""
+    import matplotlib.pyplot as plt
+
+    if axes is None:
+        _, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
     for ax, var in zip(axes, ("log_joint", "n_parts", "n_types")):
         vals = idata.posterior[var].values
         for c in range(vals.shape[0]):
             ax.plot(vals[c], lw=1)
         ax.set_ylabel(var)
     axes[-1].set_xlabel("sweep (after warm-up)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return axes
 
 
 def _best_state(idata):
@@ -223,9 +227,9 @@ def plot(idatas, data, config, out_dir: Path) -> list[Path]:
     idata = idatas["exact"]
     problem, state, first = _best_state(idata)
     shown = list(range(first, min(first + 6, len(problem.data.scenes))))
-    paths = [plot_scenes(problem, state, shown, out_dir / "scene_parses.png", "parsed scenes (best chain)"),
-             plot_types(problem, state, out_dir / "scene_types.png"),
-             plot_traces(idata, out_dir / "scene_traces.png")]
+    paths = [save(plot_scenes(problem, state, shown, "parsed scenes (best chain)"), out_dir / "scene_parses.png"),
+             save(plot_types(problem, state), out_dir / "scene_types.png"),
+             save(plot_traces(idata), out_dir / "scene_traces.png")]
     if data is not None:
         paths += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
         C.write(comparison(idatas, data, config), out_dir)  # tables, not figures: not in the returned list
@@ -342,9 +346,9 @@ def _cmd_complete(args, models) -> int:
     (out / "completion.json").write_text(json.dumps({"about": SC.ABOUT, "entries": entries}, indent=1))
     best = max(range(len(res.final_states)), key=lambda c: res.final_states[c].log_joint)
     shown = list(range(first, min(first + 6, len(problem.data.scenes))))
-    plot_scenes(problem, res.final_states[best], shown, out / "scene_completion.png",
-                "completed scenes (best chain; red: predicted missing objects)",
-                [e for e in entries if e["chain"] == best])
+    save(plot_scenes(problem, res.final_states[best], shown,
+                     "completed scenes (best chain; red: predicted missing objects)",
+                     [e for e in entries if e["chain"] == best]), out / "scene_completion.png")
     likely = sum(e["p_missing"] >= 0.5 for e in entries)
     print(f"wrote {out / 'completion.json'} ({len(entries)} predicted missing objects over {len(res.kept)} chains, "
           f"{likely} with p_missing >= 0.5) and {out / 'scene_completion.png'}\n{SC.ABOUT}")

@@ -14,16 +14,13 @@ from pathlib import Path
 from typing import NamedTuple
 
 import arviz as az
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 from sklearn.metrics import adjusted_rand_score
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
+from spatialzoo.runner import format_cell, markdown_table
 
 GLOBAL_VARS = ("n_types", "log_joint", "total_covers")
 DIFFERENCE = 0.5  # posterior mean covers of a scene that differ by more than this count as a merge or a split
@@ -130,16 +127,12 @@ def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, tr
     return pd.DataFrame(rows)
 
 
-def _cell(v):
-    if isinstance(v, (float, np.floating)):
-        return "n/a" if np.isnan(v) else f"{v:.3g}"
-    return str(v)
+def _cell(v) -> str:
+    return format_cell(v, digits=3)
 
 
-def _markdown(table: pd.DataFrame) -> str:
-    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
-    lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
-    return "\n".join(lines)
+def _table(table: pd.DataFrame) -> str:
+    return markdown_table(table, digits=3)
 
 
 def scene_markdown(variables: pd.DataFrame) -> str:
@@ -153,7 +146,7 @@ def scene_markdown(variables: pd.DataFrame) -> str:
         entry[f"{r.sampler} mean (sd)"] = f"{r.mean:.2f} ({r.sd:.2f})"
         entry[f"{r.sampler} ess / r_hat"] = f"{_cell(r.ess_bulk)} / {_cell(r.r_hat)}"
     cols = ["scene", "truth"] + [f"{s} {c}" for s in samplers for c in ("mean (sd)", "ess / r_hat")]
-    return _markdown(pd.DataFrame(list(wide.values()), columns=cols))
+    return _table(pd.DataFrame(list(wide.values()), columns=cols))
 
 
 # --- what the relaxation changed ------------------------------------------------------------------------------
@@ -230,6 +223,8 @@ def _counts_as_int(idata, var_names):
 def plot_side_by_side(idatas: Mapping[str, az.InferenceData], var_names, out_dir: Path) -> list[Path]:
     """arviz trace and rank plots of every sampler side by side (one column group per sampler) and a forest plot
     of the covers per scene of all samplers; returns the PNG paths."""
+    import matplotlib.pyplot as plt
+
     out_dir = Path(out_dir)
     var_names, names = list(var_names), list(idatas)
     paths = []
@@ -302,8 +297,8 @@ def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, ha
             "recovered: completion of the default incomplete set (n/a: the data are not the default training set, "
             "or the sampler has no completion)." if has_truth else
             "ARI and plates recovered: n/a (the data are not the default training set, whose truth is known).")
-    return "\n\n".join(["### Exact sampler vs numpyro twin", convergence_verdict(glob), _markdown(samplers), note,
-                        _markdown(glob), "Covers per scene:", scene_markdown(variables), paragraph])
+    return "\n\n".join(["### Exact sampler vs numpyro twin", convergence_verdict(glob), _table(samplers), note,
+                        _table(glob), "Covers per scene:", scene_markdown(variables), paragraph])
 
 
 RHAT_LIMIT = 1.05
