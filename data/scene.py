@@ -187,7 +187,7 @@ def _cover(rng: np.random.Generator, kind: str) -> list[tuple[str, str, tuple[fl
     return parts
 
 
-def generate_scene(rng: np.random.Generator, sid: str, labels=LABELS, min_plates: int = 0):
+def generate_scene(rng: np.random.Generator, sid: str, min_plates: int = 0):
     """One synthetic table: (scene JSON dict, truth dict). 2-6 covers at distinct seats, 0-2 clutter objects."""
     while True:
         width, depth = float(rng.uniform(1.3, 2.0)), float(rng.uniform(0.8, 1.2))

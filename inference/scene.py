@@ -15,7 +15,6 @@ chosen objects and part pairs is summed in closed form).
 """
 
 import functools
-import json
 import math
 import multiprocessing
 import os
@@ -23,7 +22,6 @@ import signal
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 from queue import Empty
 from typing import NamedTuple
 
@@ -904,19 +902,3 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     interrupted = any(g.interrupted for g in groups.values()) or sum(map(len, groups)) < chains
     return ChainResult(draws_out, counts_out, finals, seconds, interrupted,
                        [k[:n] for k in kept] if keep is not None else None)
-
-
-def save_states(path, problem: Problem, states: list) -> Path:
-    """Write chain states (their structures) as JSON so that a later run can resume from them."""
-    path = Path(path)
-    path.write_text(json.dumps({"n_scenes": len(problem.data.scenes), "states": [structure_of(s) for s in states]}))
-    return path
-
-
-def load_states(path, problem: Problem) -> list:
-    """States saved by ``save_states``, rebuilt on ``problem`` (which must hold the same scenes)."""
-    raw = json.loads(Path(path).read_text())
-    if raw.get("n_scenes") != len(problem.data.scenes):
-        raise ValueError(f"states: saved for {raw.get('n_scenes')} scenes, data has {len(problem.data.scenes)}")
-    return [state_from_structure(problem, [[{**inst, "parts": {int(k): i for k, i in inst["parts"].items()}}
-                                            for inst in sc] for sc in st]) for st in raw["states"]]

@@ -97,7 +97,6 @@ DEFAULT_TRUNCATION = Truncation()
 
 class TwinResult(NamedTuple):
     draws: dict  # as inference.scene.summarize, (chain, draw, ...)
-    counts: dict  # {} (no MH moves)
     final_states: list  # inference.scene.State of each chain's last draw
     sampling_seconds: float  # warm-up and kept draws, without compilation
     interrupted: bool
@@ -409,7 +408,7 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
     draws_out, finals, structures = _convert(jax.random.fold_in(jax.random.PRNGKey(seed), chains), data, config,
                                              truncation, run.posterior)
     a = run.attrs
-    return TwinResult(draws_out, {}, finals, a["sampling_seconds"], bool(a["interrupted"]), a["compile_seconds"],
+    return TwinResult(draws_out, finals, a["sampling_seconds"], bool(a["interrupted"]), a["compile_seconds"],
                       run.posterior, run.sample_stats, a["warmup_seconds"], structures)
 
 

@@ -49,6 +49,7 @@ import numpy as np
 from scipy import stats
 from scipy.special import gammaln
 
+from spatialzoo.config import load_dataclass, number
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
 
@@ -79,27 +80,20 @@ class SceneConfig:
     frame_sd_theta: float = 0.15
     split_frame_sd: float = 0.05  # a split's new frame: t ~ N(centre of the new type's objects, sd^2 I)
 
-    def __post_init__(self):
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{f.name}: must be a positive finite number, got {v!r}")
-        if self.nw_nu0 <= 1:
-            raise ValueError(f"nw_nu0: must exceed dim - 1 = 1, got {self.nw_nu0}")
-
     @property
     def nw(self) -> conjugate.NormalWishart:
         return conjugate.NormalWishart(jnp.zeros(2), self.nw_kappa0, self.nw_nu0, self.nw_t0 * jnp.eye(2))
 
 
+CONSTRAINTS = {**{f.name: number(0, low_open=True) for f in fields(SceneConfig)},
+               "nw_nu0": number(1, low_open=True)}
+"""Every SceneConfig key is a positive number; the normal-Wishart's nu0 must exceed the dimension minus one."""
+
+
 def load_config(raw: Mapping | None = None) -> SceneConfig:
-    """SceneConfig from a JSON object; unknown keys and non-positive values are refused (ValueError)."""
-    raw = dict(raw or {})
-    known = {f.name for f in fields(SceneConfig)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"config: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    return SceneConfig(**raw)
+    """SceneConfig from a JSON object (``spatialzoo.config.load_dataclass`` with ``CONSTRAINTS``): unknown keys
+    and bad values are refused (ValueError naming the key)."""
+    return load_dataclass(SceneConfig, raw, CONSTRAINTS)
 
 
 def config_dict(config: SceneConfig) -> dict:

@@ -11,6 +11,7 @@ lower bound to keep for five checks per model.
 """
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -42,10 +43,11 @@ def integer(low: int | None = None, high: int | None = None) -> Constraint:
 
 def number(low: float | None = None, high: float | None = None, *, low_open: bool = False,
            high_open: bool = False, what: str = "a number") -> Constraint:
-    """A number in the interval from ``low`` to ``high`` (open at an end when ``*_open``; a bound may be None)."""
+    """A finite number in the interval from ``low`` to ``high`` (open at an end when ``*_open``; a bound may be
+    None)."""
 
     def check(v):
-        if not _is_number(v):
+        if not _is_number(v) or not math.isfinite(v):
             return False
         if low is not None and (v <= low if low_open else v < low):
             return False

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from spatialzoo.inference import arviz_bridge
-from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import RunSettings, ZooModel, settings_for
 
 _VERSIONED = ("spatialzoo", "numpyro", "jax", "jaxlib", "arviz", "numpy", "scipy", "xarray")
 
@@ -84,27 +84,61 @@ def fit(model: ZooModel, sampler: str, settings: RunSettings, out: Path, data_pa
     return idata
 
 
-def compare(model: ZooModel, settings: RunSettings, out: Path, data_path: str | None = None,
-            config_path: str | None = None) -> pd.DataFrame:
-    """Run every sampler of ``model`` on the same data and seed; write netCDFs, summary.csv, figures, run.json."""
+def compare(model: ZooModel, settings: RunSettings | Mapping[str, RunSettings], out: Path,
+            data_path: str | None = None, config_path: str | None = None) -> pd.DataFrame:
+    """Run every sampler of ``model`` on the same data and seed (``settings``: one for all samplers, or per
+    sampler); write netCDFs, summary.csv (with the R-hat flag of ``convergence``), figures, notes.md, run.json."""
+    per_sampler = {sampler: settings_for(settings, sampler) for sampler in model.samplers}
     data, config = load(model, data_path, config_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     idatas, walls = {}, {}
     for sampler in model.samplers:
         start = time.perf_counter()
-        idatas[sampler] = model.fit(sampler, data, config, settings)
+        idatas[sampler] = model.fit(sampler, data, config, per_sampler[sampler])
         walls[sampler] = time.perf_counter() - start
         idatas[sampler].posterior.attrs["wall_seconds"] = walls[sampler]
         arviz_bridge.save(idatas[sampler], out / f"{sampler}.nc")
     table = arviz_bridge.compare_table(idatas, list(model.compare_vars))
+    table["converged"] = [convergence(r) for r in table["r_hat"]]
     table.to_csv(out / "summary.csv", index=False)
     arviz_bridge.plot_diagnostics(idatas, list(model.compare_vars), out)
-    model.plot(idatas, data, config, out)
-    notes = model.describe(idatas, data, config) if model.describe else ""
-    (out / "notes.md").write_text(notes)
-    _write_run_json(out, model, walls, settings, data_path, config, idata_by_sampler=idatas)
+    report = model.make_report(idatas, data, config, out)
+    (out / "notes.md").write_text(report.markdown)
+    _write_run_json(out, model, walls, per_sampler, data_path, config, idata_by_sampler=idatas)
     return table
+
+
+RHAT_GOOD, RHAT_FAIR = 1.01, 1.05
+
+
+def convergence(r_hat: float) -> str:
+    """The R-hat flag of one variable: 'yes' (< 1.01), 'fair' (< 1.05), 'NO' (>= 1.05) or 'n/a' (undefined,
+    e.g. a constant)."""
+    if not np.isfinite(r_hat):
+        return "n/a"
+    return "yes" if r_hat < RHAT_GOOD else ("fair" if r_hat < RHAT_FAIR else "NO")
+
+
+def verdict(table: pd.DataFrame) -> dict[str, str]:
+    """Per sampler of a ``compare`` table: one line saying whether its chains converged on the compared
+    variables (the largest rank R-hat against 1.01 and 1.05) and the smallest bulk ESS."""
+    out = {}
+    for sampler, rows in table.groupby("sampler", sort=False):
+        finite = rows[np.isfinite(rows["r_hat"])]
+        if finite.empty:
+            out[sampler] = "R-hat undefined on every compared variable (constants?)"
+            continue
+        worst = finite.loc[finite["r_hat"].idxmax()]
+        ess = float(np.nanmin(rows["ess_bulk"]))
+        if worst.r_hat < RHAT_GOOD:
+            head = f"converged (every R-hat < {RHAT_GOOD})"
+        elif worst.r_hat < RHAT_FAIR:
+            head = f"roughly converged (every R-hat < {RHAT_FAIR}, largest {worst.r_hat:.3f} on {worst.variable})"
+        else:
+            head = f"**NOT CONVERGED** (R-hat {worst.r_hat:.2f} on {worst.variable})"
+        out[sampler] = f"{head}; smallest bulk ESS {ess:.0f}"
+    return out
 
 
 def format_cell(v, digits: int = 4) -> str:
@@ -124,31 +158,70 @@ def markdown_table(table: pd.DataFrame, digits: int = 4) -> str:
     return "\n".join(lines)
 
 
+SUMMARY_ROWS = 12  # compare tables longer than this are summarised on the page (every row is in summary.csv)
+
+
+def _demo_settings(model: ZooModel, workers: int | None) -> dict[str, RunSettings]:
+    extra = {} if workers is None else {"workers": workers}
+    return {sampler: dataclasses.replace(settings_for(model.demo_settings, sampler), **extra)
+            for sampler in model.samplers}
+
+
+def _settings_line(settings: dict[str, RunSettings]) -> str:
+    def one(s):
+        return f"{s.chains} chains, {s.draws} draws, {s.warmup} warm-up, seed {s.seed}"
+
+    if len({one(s) for s in settings.values()}) == 1:
+        return f"Settings: {one(next(iter(settings.values())))}."
+    return "Settings: " + "; ".join(f"{name} {one(s)}" for name, s in settings.items()) + "."
+
+
+def _page_table(table: pd.DataFrame) -> pd.DataFrame:
+    """The compare table for the page: whole when short, else per sampler its worst-R-hat and smallest-ESS
+    rows."""
+    if len(table) <= SUMMARY_ROWS:
+        return table
+    rows = []
+    for _, part in table.groupby("sampler", sort=False):
+        picks = {part["r_hat"].fillna(-np.inf).idxmax(), part["ess_bulk"].fillna(np.inf).idxmin()}
+        rows.append(part.loc[sorted(picks)])
+    return pd.concat(rows)
+
+
 def demo(out: Path, models: Mapping[str, ZooModel], workers: int | None = None) -> Path:
     """``compare`` every model on its embedded data with its demo settings (``workers`` replacing theirs when
-    given), those marked ``demo_first`` first; write ``out/index.md``."""
-    settings = {name: dataclasses.replace(m.demo_settings, **({} if workers is None else {"workers": workers}))
-                for name, m in models.items()}  # validates ``workers`` before anything is written
+    given), those marked ``demo_first`` first; write ``out/index.md``, which leads with one convergence verdict
+    per model and sampler; a long table is summarised on the page (all of it is in ``<model>/summary.csv``)."""
+    settings = {name: _demo_settings(m, workers) for name, m in models.items()}  # validated before any work
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    sections = ["# spatialzoo demo report", "",
-                ("Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
-                "embedded default data, compared with arviz."), ""]
+    verdicts, sections = [], []
     for name, model in sorted(models.items(), key=lambda item: not item[1].demo_first):
         print(f"== {name}: {model.summary}", flush=True)
-        s = settings[name]
-        table = compare(model, s, out / name)
+        start = time.perf_counter()
+        table = compare(model, settings[name], out / name)
+        seconds = time.perf_counter() - start
         print(table.to_string(index=False), flush=True)
-        sections += [f"## {name}", "", model.summary, "",
-                     f"Settings: {s.chains} chains, {s.draws} draws, {s.warmup} warm-up, seed {s.seed}.", "",
-                     markdown_table(table), ""]
+        lines = verdict(table)
+        verdicts += [f"- **{name}** ({seconds:.0f} s): " + "; ".join(f"{k}: {v}" for k, v in lines.items())]
+        shown = _page_table(table)
+        sections += [f"## {name}", "", model.summary, "", _settings_line(settings[name]), "",
+                     markdown_table(shown), ""]
+        if len(shown) < len(table):
+            sections += [(f"({len(shown)} of {len(table)} rows: per sampler the largest R-hat and the smallest "
+                         f"bulk ESS; all rows in [{name}/summary.csv]({name}/summary.csv).)"), ""]
         notes = (out / name / "notes.md").read_text()
         if notes:
             sections += [notes, ""]
         for png in sorted((out / name).glob("*.png")):
             sections += [f"![{png.stem}]({name}/{png.name})", ""]
+    head = ["# spatialzoo demo report", "",
+            ("Every model of the zoo, fitted by its exact hand-written sampler and by numpyro on the model's "
+             "embedded default data, compared with arviz. Verdicts (rank R-hat of the compared variables, flags "
+             f"< {RHAT_GOOD} and < {RHAT_FAIR}; a comparison of chains that have not converged says nothing about "
+             "the samplers):"), "", *verdicts, ""]
     index = out / "index.md"
-    index.write_text("\n".join(sections))
+    index.write_text("\n".join(head + sections))
     return index
 
 
@@ -158,8 +231,9 @@ def _write_run_json(out, model, walls, settings, data_path, config, idata_by_sam
         "samplers": list(walls),
         "data": data_path or "embedded default",
         "config": jsonable(config),
-        "settings": dataclasses.asdict(settings),
-        "seed": settings.seed,
+        "settings": (dataclasses.asdict(settings) if isinstance(settings, RunSettings)
+                     else {k: dataclasses.asdict(v) for k, v in settings.items()}),
+        "seed": (settings if isinstance(settings, RunSettings) else next(iter(settings.values()))).seed,
         "wall_seconds": walls,
         "sampling_seconds": {k: float(v.posterior.attrs.get("sampling_seconds", np.nan))
                              for k, v in idata_by_sampler.items()},

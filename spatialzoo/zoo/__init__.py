@@ -82,11 +82,15 @@ class ZooModel:
         ``compare`` adds ``wall_seconds``, the time of the whole call.
     compare_vars: posterior variables both samplers report, summarised by ``compare``.
     plot(idatas, data, config, out_dir) -> list of written figure paths (the model's own picture).
-    demo_settings: the (small) settings ``spatialzoo demo`` uses.
+    demo_settings: the (small) settings ``spatialzoo demo`` uses: one ``RunSettings`` for every sampler, or a
+        mapping sampler -> ``RunSettings`` (e.g. longer exact chains than the twin's).
     demo_first: whether ``spatialzoo demo`` puts this model first (its centrepiece).
     check(data, config): optional; validates data and config together (e.g. dimensions), raising ValueError,
         before any output is written or sampling starts.
     describe(idatas, data, config) -> markdown: optional extra report text (model-specific metrics).
+    report(idatas, data, config, out_dir) -> Report: optional; the one hook ``compare`` calls for the model's
+        own figures and text, for adapters whose figures and text share work (default: ``plot`` then
+        ``describe``).
     add_commands(subparsers): optional hook adding chapter-specific subcommands.
     """
 
@@ -98,11 +102,35 @@ class ZooModel:
     fit: Callable[[str, Any, Any, RunSettings], Any]  # -> az.InferenceData
     compare_vars: tuple[str, ...]
     plot: Callable[[Mapping[str, Any], Any, Any, Path], list[Path]]
-    demo_settings: RunSettings = field(default_factory=RunSettings)
+    demo_settings: RunSettings | Mapping[str, RunSettings] = field(default_factory=RunSettings)
     demo_first: bool = False
     check: Callable[[Any, Any], None] | None = None
     describe: Callable[[Mapping[str, Any], Any, Any], str] | None = None
     add_commands: Callable[[Any], None] | None = None
+    report: Callable[[Mapping[str, Any], Any, Any, Path], Report] | None = None
+
+    def make_report(self, idatas: Mapping[str, Any], data, config, out_dir: Path) -> Report:
+        """The model's figures and text for ``compare``: ``report`` when given, else ``plot`` and ``describe``."""
+        if self.report is not None:
+            return self.report(idatas, data, config, out_dir)
+        figures = self.plot(idatas, data, config, out_dir)
+        return Report(list(figures), self.describe(idatas, data, config) if self.describe else "")
+
+
+class Report(NamedTuple):
+    """What ``ZooModel.make_report`` gives ``compare``: the written figures and markdown for the report page."""
+
+    figures: list
+    markdown: str
+
+
+def settings_for(settings: RunSettings | Mapping[str, RunSettings], sampler: str) -> RunSettings:
+    """The settings of one sampler from one ``RunSettings`` for all or a mapping sampler -> ``RunSettings``."""
+    if isinstance(settings, RunSettings):
+        return settings
+    if sampler not in settings:
+        raise ValueError(f"settings: none given for sampler {sampler!r} (have {', '.join(settings)})")
+    return settings[sampler]
 
 
 def get(name: str) -> ZooModel:

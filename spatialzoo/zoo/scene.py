@@ -20,7 +20,7 @@ from spatialzoo.inference import scene_completion as SC
 from spatialzoo.inference import scene_twin as T
 from spatialzoo.inference.scene_completion import completion, posterior_completion  # noqa: F401 (the zoo API)
 from spatialzoo.models import scene as M
-from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import Report, RunSettings, ZooModel
 
 RUN_ATTR = "scene_run"
 
@@ -34,11 +34,13 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
     posterior = {"n_covers": covers, "total_covers": covers.sum(-1), "n_types": d["n_types"].astype(float),
                  "n_parts": d["n_parts"].astype(float), "log_joint": d["log_joint"],
                  **{v: d[v][..., first_object:] for v in ("cover_of", "part_of", "type_of")}}
-    stats = {"lp": d["log_joint"]}
-    for move, (proposed, accepted) in res.counts.items():
-        stats[f"proposed_{move}"] = proposed
-        stats[f"accepted_{move}"] = accepted
-    stats.update(getattr(res, "stats", {}))  # NUTS statistics of a TwinResult
+    if isinstance(res, T.TwinResult):  # NUTS statistics as az.from_numpyro names them, lp the twin's own density
+        stats = dict(res.stats)
+    else:  # the exact sampler: its log joint and per move the proposals and acceptances
+        stats = {"lp": d["log_joint"]}
+        for move, (proposed, accepted) in res.counts.items():
+            stats[f"proposed_{move}"] = proposed
+            stats[f"accepted_{move}"] = accepted
     scenes = data.scenes[first_scene:]
     xy = np.concatenate([s.xy for s in scenes]) if scenes else np.zeros((0, 2))
     observed = {"x": xy[:, 0], "y": xy[:, 1],
@@ -218,28 +220,15 @@ def _best_state(idata):
     return problem, states[best], run["first_scene"]
 
 
-def plot(idatas, data, config, out_dir: Path) -> list[Path]:
-    """The exact run's figures (Figs. 5.5, 5.7, 5.9 style); given the run's data, also the comparison of all
-    samplers (``scene_compare``): side-by-side arviz trace and rank plots, a forest of the covers per scene, and
-    the comparison tables as CSV and markdown. Returns the figure paths only (the ZooModel contract)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    idata = idatas["exact"]
+def _exact_figures(idata, out_dir: Path) -> list[Path]:
     problem, state, first = _best_state(idata)
     shown = list(range(first, min(first + 6, len(problem.data.scenes))))
-    paths = [save(plot_scenes(problem, state, shown, "parsed scenes (best chain)"), out_dir / "scene_parses.png"),
-             save(plot_types(problem, state), out_dir / "scene_types.png"),
-             save(plot_traces(idata), out_dir / "scene_traces.png")]
-    if data is not None:
-        paths += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
-        C.write(comparison(idatas, data, config), out_dir)  # tables, not figures: not in the returned list
-    return paths
+    return [save(plot_scenes(problem, state, shown, "parsed scenes (best chain)"), out_dir / "scene_parses.png"),
+            save(plot_types(problem, state), out_dir / "scene_types.png"),
+            save(plot_traces(idata), out_dir / "scene_traces.png")]
 
 
-def describe(idatas, data, config) -> str:
-    """The exact run's number of types, covers, parts and move acceptance; given the run's data, then the
-    comparison of all samplers (``scene_compare.markdown``)."""
-    idata = idatas["exact"]
+def _exact_text(idata) -> str:
     post = idata.posterior
     types = post["n_types"].values.ravel()
     values, counts = np.unique(types, return_counts=True)
@@ -251,15 +240,44 @@ def describe(idatas, data, config) -> str:
         p = int(idata.sample_stats[f"proposed_{move}"].values.sum())
         a = int(idata.sample_stats[f"accepted_{move}"].values.sum())
         lines.append(f"| {move} | {p} | {a} | {a / p if p else float('nan'):.3f} |")
-    if data is not None:
-        lines = [comparison(idatas, data, config).markdown, "", "### Exact sampler: moves", ""] + lines
     return "\n".join(lines)
+
+
+def _after_comparison(comparison_markdown: str, text: str) -> str:
+    return f"{comparison_markdown}\n\n### Exact sampler: moves\n\n{text}"
+
+
+def report(idatas, data, config, out_dir: Path) -> Report:
+    """The exact run's figures (Figs. 5.5, 5.7, 5.9 style) and its types, covers, parts and move acceptance;
+    given the run's data, also the comparison of all samplers (``scene_compare``, with completion where the
+    truth is known), computed once: side-by-side arviz trace and rank plots, a forest of the covers per scene,
+    the tables as CSV and markdown (written to ``out_dir``), and its markdown leading the text."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures, text = _exact_figures(idatas["exact"], out_dir), _exact_text(idatas["exact"])
+    if data is not None:
+        result = comparison(idatas, data, config)
+        figures += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
+        C.write(result, out_dir)
+        text = _after_comparison(result.markdown, text)
+    return Report(figures, text)
+
+
+def plot(idatas, data, config, out_dir: Path) -> list[Path]:
+    """The figures of ``report`` (which also writes the comparison tables when ``data`` are given)."""
+    return report(idatas, data, config, out_dir).figures
+
+
+def describe(idatas, data, config) -> str:
+    """The text of ``report`` without its figures: the exact run's summary, after the comparison of all samplers
+    when ``data`` are given."""
+    text = _exact_text(idatas["exact"])
+    return text if data is None else _after_comparison(comparison(idatas, data, config).markdown, text)
 
 
 # --- the comparison of the samplers ----------------------------------------------------------------------------
 
 COMPLETION_SEED = 1
-_LAST: list = []  # the latest comparison with its inputs: ``plot`` and ``describe`` of one compare share it
 
 
 def _completion_scores(idatas, data: SceneData, config) -> dict:
@@ -290,15 +308,8 @@ def _completion_scores(idatas, data: SceneData, config) -> dict:
 
 
 def comparison(idatas, data: SceneData, config) -> C.Comparison:
-    """``scene_compare.build`` of the samplers' runs on ``data``, with completion where the truth is known;
-    computed once per set of runs."""
-    runs = (data, *idatas.values())
-    if _LAST and _LAST[0][0] == tuple(idatas) and len(_LAST[0][1]) == len(runs) \
-            and all(a is b for a, b in zip(_LAST[0][1], runs)):
-        return _LAST[0][2]
-    result = C.build(idatas, data, _completion_scores(idatas, data, config))
-    _LAST[:] = [(tuple(idatas), runs, result)]
-    return result
+    """``scene_compare.build`` of the samplers' runs on ``data``, with completion where the truth is known."""
+    return C.build(idatas, data, _completion_scores(idatas, data, config))
 
 
 # --- the parse and complete verbs ------------------------------------------------------------------------------
@@ -408,8 +419,10 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
     plot=plot,
-    demo_settings=RunSettings(chains=4, draws=12, warmup=20, seed=0, progress=False),
+    demo_settings={"exact": RunSettings(chains=4, draws=40, warmup=40, seed=0, progress=False),
+                   "numpyro": RunSettings(chains=4, draws=12, warmup=20, seed=0, progress=False)},
     demo_first=True,
     describe=describe,
+    report=report,
     add_commands=add_commands,
 )
