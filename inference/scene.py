@@ -132,13 +132,15 @@ class Edit:
         self.touched_parts: set = set()
         self.next_type = state.next_type
 
-    def _scene(self, s):
+    def scene_entry(self, s):
+        """The edited [instances list, noise set] of scene s (copied from the state on first use)."""
         if s not in self.scenes:
             sc = self.state.scenes[s]
             self.scenes[s] = (list(sc.instances), set(sc.noise))
         return self.scenes[s]
 
-    def _type(self, t):
+    def type_entry(self, t):
+        """The edited [n_instances, parts dict, next part id] of type t (copied, or new, on first use)."""
         if t not in self.types:
             if t in self.state.types:
                 ts = self.state.types[t]
@@ -148,7 +150,7 @@ class Edit:
         return self.types[t]
 
     def _part_update(self, t, k, u, label, sign):
-        parts = self._type(t)[1]
+        parts = self.type_entry(t)[1]
         old = parts.get(k)
         if old is None:
             n, sx, sxx = 0, np.zeros(2), np.zeros((2, 2))
@@ -162,18 +164,18 @@ class Edit:
         scene = self.p.data.scenes[s]
         u = K.cover_frame(scene.xy[i : i + 1], *inst.pose)[0]  # ``M.to_cover_frame``
         self._part_update(inst.type, k, u, scene.labels[i], sign)
-        noise = self._scene(s)[1]
+        noise = self.scene_entry(s)[1]
         if sign > 0:
             noise.remove(i)
         else:
             noise.add(i)
 
     def detach(self, s, j) -> Instance:
-        insts, _ = self._scene(s)
+        insts, _ = self.scene_entry(s)
         inst = insts.pop(j)
         for k, i in inst.parts:
             self._assoc(s, inst, k, i, -1)
-        self._type(inst.type)[0] -= 1
+        self.type_entry(inst.type)[0] -= 1
         return inst
 
     def attach(self, s, inst: Instance, position: int) -> Instance:
@@ -182,7 +184,7 @@ class Edit:
         if t == NEW:
             t = self.next_type
             self.next_type += 1
-        ty = self._type(t)
+        ty = self.type_entry(t)
         parts = []
         for k, i in inst.parts:
             if k == NEW:
@@ -193,7 +195,7 @@ class Edit:
         for k, i in inst.parts:
             self._assoc(s, inst, k, i, +1)
         ty[0] += 1
-        self._scene(s)[0].insert(position, inst)
+        self.scene_entry(s)[0].insert(position, inst)
         return inst
 
     def finish(self) -> State:
@@ -241,8 +243,8 @@ def state_from_structure(problem: Problem, structure) -> State:
             t = names.setdefault(inst["type"], len(names))
             own = part_names.setdefault(t, {})
             parts = tuple((own.setdefault(k, len(own)), int(i)) for k, i in inst["parts"].items())
-            edit._type(t)[2] = len(own)
-            edit.attach(s, Instance(tuple(float(v) for v in inst["pose"]), t, parts), len(edit._scene(s)[0]))
+            edit.type_entry(t)[2] = len(own)
+            edit.attach(s, Instance(tuple(float(v) for v in inst["pose"]), t, parts), len(edit.scene_entry(s)[0]))
     edit.next_type = len(names)
     return edit.finish()
 

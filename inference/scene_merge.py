@@ -348,7 +348,7 @@ class _Renamer:
         self.edit = I.Edit(problem, state)
         if new_type:
             self.edit.next_type += 1
-        self.ty = self.edit._type(t)
+        self.ty = self.edit.type_entry(t)
 
     def new_part(self) -> int:
         k = self.ty[2]

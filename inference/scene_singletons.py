@@ -71,11 +71,11 @@ def detach(rng, problem, state, t, k):
         edit.attach(s, inst._replace(parts=tuple(p for p in inst.parts if p[0] != k)), j)
     new_type = edit.next_type
     edit.next_type += 1
-    edit._type(new_type)[2] = 1  # its one part is part 0
+    edit.type_entry(new_type)[2] = 1  # its one part is part 0
     for (s, _, i), d, th in zip(members, deltas, thetas):
         c = problem.data.scenes[s].xy[i] - M.rotation(th) @ d
         edit.attach(s, I.Instance((float(c[0]), float(c[1]), float(th)), new_type, ((0, i),)),
-                    int(rng.integers(len(edit._scene(s)[0]) + 1)))
+                    int(rng.integers(len(edit.scene_entry(s)[0]) + 1)))
     log_rev = -math.log(n_types + 1) - math.log(n_types)
     log_fwd = -math.log(n_types) - math.log(n_parts) - m * math.log(2 * math.pi) + _log_q_offsets(deltas)
     return edit.finish(), log_rev - log_fwd
@@ -93,7 +93,7 @@ def attach(problem, state, singles, t):
     edit = I.Edit(problem, state)
     for s, j, _, _ in sorted(covers, reverse=True):
         edit.detach(s, j)
-    ty = edit._type(t)
+    ty = edit.type_entry(t)
     k_new = ty[2]
     ty[2] += 1
     for (s, _, i, _), (_, j) in zip(covers, targets):

@@ -215,7 +215,7 @@ def _params(arr: _Arrays, sites: dict, K: int):
 
 def _part_terms(arr: _Arrays, pi, mu, cov, gamma, cx, cy, theta):
     """log pi_kp + log N(u_snm; mu_kp, Sigma_kp) + log gamma_kp(omega_sn), shape (S, N, M, K, P) (5.5)."""
-    rot = tw._rotation(theta)  # (S, M, 2, 2)
+    rot = tw.rotation(theta)  # (S, M, 2, 2)
     rel = arr.xy[:, :, None, :] - jnp.stack([cx, cy], -1)[:, None]
     u = jnp.einsum("smji,snmj->snmi", rot, rel)  # R^T (x - c)
     log_gauss = dist.MultivariateNormal(mu, scale_tril=jnp.linalg.cholesky(cov)).log_prob(u[..., None, None, :])
@@ -340,7 +340,7 @@ def to_structure(assign, cx, cy, theta, cover_type, data: SceneData, P: int) -> 
 def _check(data: SceneData, chains, draws, warmup, seed, trunc):
     if not isinstance(trunc, Truncation):
         raise ValueError(f"truncation: expected a Truncation, got {type(trunc).__name__}")
-    tw._check_truncation(*(trunc.K, trunc.P, trunc.M, trunc.E))
+    tw.check_truncation(*(trunc.K, trunc.P, trunc.M, trunc.E))
     for name, value, low in (("chains", chains, 1), ("draws", draws, 1), ("warmup", warmup, 0), ("seed", seed, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")

@@ -76,7 +76,7 @@ DEFAULT_CONFIG = SceneConfig()
 SUMMARY_STATS = ("covers", "objects", "noise", "types", "parts")
 
 
-def _check_truncation(K: int, P: int, M: int, E: int):
+def check_truncation(K: int, P: int, M: int, E: int):
     for name, value, low in (("K", K, 1), ("P", P, 1), ("M", M, 1), ("E", E, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
@@ -96,7 +96,7 @@ def truncated_poisson(rate, n_max: int) -> dist.Categorical:
     return dist.Categorical(logits=logits)
 
 
-def _rotation(theta):
+def rotation(theta):
     c, s = jnp.cos(theta), jnp.sin(theta)
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
@@ -139,7 +139,7 @@ def _cover_sites(width, depth, type_weights, config: SceneConfig, M: int):
 
 
 def _check_args(tables, n_labels, K, P, M, E):
-    _check_truncation(K, P, M, E)
+    check_truncation(K, P, M, E)
     tables = _tables_array(tables)
     if isinstance(n_labels, bool) or not isinstance(n_labels, (int, np.integer)) or n_labels < 1:
         raise ValueError(f"n_labels: must be an integer >= 1, got {n_labels!r}")
@@ -162,7 +162,7 @@ def scene_twin(tables, n_labels: int, config: SceneConfig = DEFAULT_CONFIG, K: i
         with numpyro.handlers.mask(mask=exists[..., None]):
             active = numpyro.sample("part_active", dist.Bernoulli(part_prob[t]))
         # objects: transformed part Gaussians (5.5)
-        rot = _rotation(theta)[:, :, None]  # (S, M, 1, 2, 2)
+        rot = rotation(theta)[:, :, None]  # (S, M, 1, 2, 2)
         loc = jnp.stack([cx, cy], -1)[:, :, None, :] + (rot @ mean[t][..., None])[..., 0]
         tril = rot @ jnp.linalg.cholesky(cov[t])
         emits = exists[..., None] & (active > 0)
@@ -216,7 +216,7 @@ def relaxed_log_likelihood(xy, labels, mask, width, depth, exists, cx, cy, theta
     xy, labels, mask = jnp.asarray(xy), jnp.asarray(labels), jnp.asarray(mask)
     width, depth = jnp.asarray(width), jnp.asarray(depth)
     n_labels = part_label_probs.shape[-1]
-    rot = _rotation(theta)  # (S, M, 2, 2)
+    rot = rotation(theta)  # (S, M, 2, 2)
     rel = xy[:, :, None, :] - jnp.stack([cx, cy], -1)[:, None, :, :]  # (S, N, M, 2)
     u = jnp.einsum("smji,snmj->snmi", rot, rel)  # R^T (x - c)
     gauss = dist.MultivariateNormal(part_mean[cover_type][:, None], part_cov[cover_type][:, None])

@@ -269,7 +269,7 @@ def test_shift_alone_keeps_the_pose_uniform():
         assert abs(np.mean(x**2) - 1 / 3) / math.sqrt(4 / 45 / n) < 4, f"coordinate {col}: E x^2 {np.mean(x**2):.3f}"
 
 
-def test_chains_are_reproducible_and_resume(tmp_path):
+def test_chains_are_reproducible_and_resume():
     full = sd.load(None)
     data = SceneData(full.labels, full.scenes[:2])
     problem = I.make_problem(data, M.SceneConfig())
@@ -277,8 +277,7 @@ def test_chains_are_reproducible_and_resume(tmp_path):
     b = I.run_chains(problem, chains=2, draws=3, warmup=1, seed=4, progress=False)
     np.testing.assert_array_equal(a.draws["log_joint"], b.draws["log_joint"])
     assert a.draws["cover_of"].shape == (2, 3, data.n_objects)
-    path = I.save_states(tmp_path / "states.json", problem, a.final_states)
-    resumed = I.load_states(path, problem)
+    resumed = [I.state_from_structure(problem, I.structure_of(s)) for s in a.final_states]  # as ``resume`` does
     assert [r.log_joint for r in resumed] == pytest.approx([s.log_joint for s in a.final_states], abs=1e-8)
     c = I.run_chains(problem, chains=2, draws=2, warmup=0, seed=5, progress=False, init_states=resumed)
     assert c.draws["log_joint"].shape == (2, 2)
