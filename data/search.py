@@ -285,12 +285,18 @@ def market_from_json(raw: dict) -> Market:
     """A :class:`Market` from the JSON object of the module docstring; ValueError naming the bad field."""
     if not isinstance(raw, dict):
         raise ValueError(f"market: expected a JSON object, got {type(raw).__name__}")
-    if raw.get("format") != FORMAT:
-        raise ValueError(f"format: expected {FORMAT!r}, got {raw.get('format')!r}")
+    if "format" not in raw:
+        raise ValueError(f"format: missing; a market file starts with {{\"format\": \"{FORMAT}\"}} (is it a "
+                         "market file?)")
+    if raw["format"] != FORMAT:
+        raise ValueError(f"format: expected {FORMAT!r}, got {raw['format']!r}")
     name = str(_need(raw, "name", ""))
     products = []
     seen = set()
-    for i, p in enumerate(_need(raw, "products", "")):
+    raw_products = _need(raw, "products", "")
+    if not isinstance(raw_products, list) or not raw_products:
+        raise ValueError(f"products: the market names no product (a non-empty list is needed), got {raw_products!r}")
+    for i, p in enumerate(raw_products):
         where = f"products[{i}]."
         pname = str(_need(p, "name", where))
         if pname in seen:
@@ -381,23 +387,50 @@ def validate_target(market: Market, product: str) -> None:
         raise ValueError(f"target: product {product!r} is not in market {market.name!r}")
 
 
-def load_market(path) -> Market:
-    path = Path(path)
+def _read_json(path: Path):
     try:
-        raw = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except FileNotFoundError:
         raise ValueError(f"data: no such file {str(path)!r}") from None
-    except json.JSONDecodeError as err:
+    except IsADirectoryError:
+        raise ValueError(f"data: {str(path)!r} is a folder, not a market file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"data: {str(path)!r} is not valid JSON ({err})") from None
-    return market_from_json(raw)
+
+
+def _markets_of(raw, path: Path) -> list[Market]:
+    """The markets of one parsed file (one market or ``{"markets": [...]}``); errors name the file (and the
+    market's index in a list)."""
+    if isinstance(raw, dict) and "markets" in raw:
+        out = []
+        for i, m in enumerate(raw["markets"]):
+            try:
+                out.append(market_from_json(m))
+            except ValueError as err:
+                raise ValueError(f"data: {str(path)!r}: markets[{i}]: {err}") from None
+        return out
+    try:
+        return [market_from_json(raw)]
+    except ValueError as err:
+        raise ValueError(f"data: {str(path)!r}: {err}") from None
+
+
+def load_market(path) -> Market:
+    """The one market of the JSON file ``path``; ValueError naming the file and the field."""
+    path = Path(path)
+    markets = _markets_of(_read_json(path), path)
+    if len(markets) != 1:
+        raise ValueError(f"data: {str(path)!r} holds {len(markets)} markets; one is needed here")
+    return markets[0]
 
 
 DEFAULT_NAMES = ("A", "B", "C", "D")
 
 
 def load_markets(path=None) -> list[Market]:
-    """The four shipped markets (``path`` None), the markets of a folder of JSON files, or one JSON file holding
-    a single market or ``{"markets": [...]}``."""
+    """The four shipped markets (``path`` None), the markets of a folder of JSON files, or one JSON file; a file
+    holds a single market or ``{"markets": [...]}``. Every error names the file (a stray non-market JSON file in
+    a folder is refused by name)."""
     if path is None:
         from spatialzoo.data import default_path
         return [load_market(default_path(f"search_market_{n}.json")) for n in DEFAULT_NAMES]
@@ -406,16 +439,8 @@ def load_markets(path=None) -> list[Market]:
         files = sorted(path.glob("*.json"))
         if not files:
             raise ValueError(f"data: folder {str(path)!r} holds no .json market files")
-        return [load_market(f) for f in files]
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"data: no such file {str(path)!r}") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"data: {str(path)!r} is not valid JSON ({err})") from None
-    if isinstance(raw, dict) and "markets" in raw:
-        return [market_from_json(m) for m in raw["markets"]]
-    return [market_from_json(raw)]
+        return [m for f in files for m in _markets_of(_read_json(f), f)]
+    return _markets_of(_read_json(path), path)
 
 
 # ===================================================================== the generator

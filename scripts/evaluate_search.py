@@ -1,6 +1,6 @@
 """The Chapter 4 evaluation as a script: the same as ``spatialzoo search evaluate``.
 
-    .venv/bin/python scripts/evaluate_search.py --out DIR [--full] [--data PATH] [--seed N] [--no-nuts]
+    .venv/bin/python scripts/evaluate_search.py --out DIR [--full] [--data PATH] [--seed N] [--no-nuts] [--held-out]
 """
 
 import argparse

@@ -190,3 +190,37 @@ def test_nuts_posterior_centres_on_map():
     assert np.all(np.abs(draws.mean(0) - fit.weights) < 0.5 * sd + 0.05)
     _, cov = si.laplace_draws(ts, fit, "cont", 1.0, chains=1, draws=4000, seed=0)
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), sd, rtol=0.25)
+
+
+@pytest.mark.parametrize("scale", [50.0, 500.0, 5000.0])
+@pytest.mark.parametrize("kind", ["cont", "log"])
+def test_maxent_log_probs_match_scipy_log_softmax_with_large_weights(kind, scale):
+    """Eq. (4.11) normalised stably: with weights ~50 and larger, lambda . f reaches +-1000 and beyond (cont
+    features in [0, 1] overflow exp, log features near log 1e-12 underflow it), so a log-softmax that does not
+    subtract the maximum gives inf/nan; the masked entries must stay -inf and the rest match scipy."""
+    from scipy.special import log_softmax
+
+    rng = np.random.default_rng(7)
+    n, u = 6, 9
+    probs = np.concatenate([rng.uniform(1e-13, 1e-9, size=(n // 2, u, 20)),   # log features ~ -25: underflow
+                            rng.uniform(0.95, 1.0, size=(n - n // 2, u, 20))])  # cont logits ~ 20 x scale
+    mask = rng.random((n, u)) < 0.7
+    mask[:, 0] = mask[:, 4] = True
+    w = scale * (1.0 + 0.2 * rng.standard_normal(20))
+    feats = np.asarray(sm.features(jnp.asarray(probs), kind))
+    logits = np.where(mask, feats @ w, -np.inf)
+    expected = log_softmax(logits, axis=-1)
+    got = np.asarray(sm.maxent_log_probs(jnp.asarray(w), jnp.asarray(feats), jnp.asarray(mask)))
+    assert np.isfinite(got[mask]).all()
+    np.testing.assert_array_equal(got[~mask], -np.inf)
+    np.testing.assert_allclose(got[mask], expected[mask], rtol=1e-9, atol=1e-9)
+    # the likelihood and its gradient (Eqs. 2.62, 2.65) through the same normalisation stay finite and exact
+    target = np.zeros((n, u))
+    target[:, 0] = target[:, 4] = 0.5
+    ll = float(sm.avg_log_likelihood(jnp.asarray(w), jnp.asarray(feats), jnp.asarray(mask), jnp.asarray(target)))
+    np.testing.assert_allclose(ll, np.mean(0.5 * (expected[:, 0] + expected[:, 4])), rtol=1e-9)
+    grad = np.asarray(sm.maxent_gradient(jnp.asarray(w), jnp.asarray(feats), jnp.asarray(mask),
+                                         jnp.asarray(target)))
+    p = np.exp(expected)
+    np.testing.assert_allclose(grad, np.mean(np.einsum("nu,num->nm", target - p, feats), axis=0),
+                               rtol=1e-7, atol=1e-9)

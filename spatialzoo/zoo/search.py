@@ -12,10 +12,15 @@ observed_fraction ([low, high], fraction of the held-out market's shelves seen),
 product), seed, map_steps.
 
 ``spatialzoo search evaluate --out DIR`` reproduces the structure of Tables 4.2-4.4 and Figs. 4.9, 4.16, 4.17 on
-the simulated markets in a reduced setting (``--full`` for the thesis' repetitions); the evaluation lives in
-``spatialzoo.experiments.search``, the config in ``models.search``; this module holds dispatch, fit and figures.
+the simulated markets in a reduced setting (``--full`` for the thesis' repetitions; ``--held-out`` adds strict
+held-out MaxEnt rows beside the thesis setting). ``spatialzoo search run --market M.json --product NAME
+--strategy {maxent,tree,exploration} [--train PATH ...] --seed S --out DIR`` runs one search from the entrance
+and writes ``DIR/path.json`` (format ``spatialzoo.search.path/1``: visited nodes, length in m, found, optimal
+length, ratio) and ``DIR/path.png`` (Fig. 4.9 style). The experiments live in ``spatialzoo.experiments.search``,
+the config in ``models.search``; this module holds dispatch, fit and figures.
 """
 
+import json
 import time
 from pathlib import Path
 
@@ -136,12 +141,53 @@ def _cmd_evaluate(args, models) -> int:
     if args.seed < 0:
         raise ValueError(f"seed: must be a non-negative integer, got {args.seed}")
     markets = load_data(args.data)
-    settings = EvalSettings.full(args.seed) if args.full else EvalSettings.reduced(args.seed)
+    if args.held_out and len(markets) < 3:
+        raise ValueError(f"--held-out: strict held-out training needs at least three markets, got {len(markets)}")
+    make = EvalSettings.full if args.full else EvalSettings.reduced
+    settings = make(args.seed, held_out=args.held_out)
+    _, note = experiments.choose_table_products(si.shared_products(markets), settings.table_products)
+    if note:
+        print(f"note: {note}")
     tables = experiments.evaluate(markets, args.out, settings, progress=args.progress, nuts=args.nuts)
     for name in ("table_4_2", "table_4_3", "table_4_4"):
         print(f"== {name}")
         print(tables[name].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(experiments.headline(tables))
+    print(experiments.training_note(args.held_out))
+    if note:
+        print(f"note: {note}")
     print(f"wrote {Path(args.out) / 'tables.md'} with figures")
+    return 0
+
+
+def _cmd_run(args, models) -> int:
+    """``search run``: every input validated (the market, the product, the training markets) before DIR is
+    made; then one search, ``DIR/path.json`` and ``DIR/path.png``."""
+    if args.seed < 0:
+        raise ValueError(f"seed: must be a non-negative integer, got {args.seed}")
+    market = ds.load_market(args.market)
+    if args.strategy == "exploration":
+        if args.train:
+            print("note: --train is not used by the exploration strategy")
+        training = []
+    else:
+        training = [m for path in (args.train or [None]) for m in ds.load_markets(path)]
+    run = experiments.run_search(market, args.product, args.strategy, training, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {**run.to_json(), "market_file": str(args.market),
+              "training_files": [str(p) for p in args.train or ["(the shipped markets)"]] if training else []}
+    (out / "path.json").write_text(json.dumps(record, indent=1) + "\n")
+    fig = save(experiments.plot_run(run), out / "path.png", dpi=110)
+    if run.excluded:
+        print(f"note: training market(s) {', '.join(run.excluded)} are the searched market and were left out")
+    if args.strategy == "maxent" and not run.trained_on_product:
+        print(f"note: no training market carries {args.product!r}; its local models are uninformative (Eq. 4.10) "
+              "and the MaxEnt belief is the same for every candidate unit")
+    print(f"{args.strategy}: {'found' if run.found else 'did not find'} {args.product!r} in market "
+          f"{market.name!r} after {run.length:.1f} m (shortest path {run.optimal:.1f} m, ratio {run.ratio:.2f}, "
+          f"{len(run.path)} nodes)")
+    print(f"wrote {out / 'path.json'} and {fig}")
     return 0
 
 
@@ -154,8 +200,24 @@ def add_commands(subparsers) -> None:
     ev.add_argument("--full", action="store_true", help="the thesis' repetitions (slow) instead of the reduced")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--no-nuts", dest="nuts", action="store_false", help="skip the NUTS weight posterior")
+    ev.add_argument("--held-out", dest="held_out", action="store_true",
+                    help="add strict held-out MaxEnt rows (weights fitted without the scored market) beside the "
+                         "thesis setting (weights fitted on examples of every market, the scored one included)")
     ev.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
     ev.set_defaults(func=_cmd_evaluate)
+    run = sub.add_parser("run", help="one search for a product in a market: DIR/path.json and a Fig. 4.9 figure")
+    run.add_argument("--market", required=True, help="market JSON file (format spatialzoo.search.market/1)")
+    run.add_argument("--product", required=True, help="the product to find (a product name of the market)")
+    run.add_argument("--strategy", choices=experiments.RUN_STRATEGIES, default="maxent",
+                     help="maxent: inference-based (Sec. 4.2, default); tree: reactive decision tree (Sec. 4.1); "
+                          "exploration: random exploration baseline")
+    run.add_argument("--train", nargs="+", default=None, metavar="FOLDER_OR_FILE",
+                     help="training markets (folders or JSON files) for maxent and tree; default: the four "
+                          "shipped markets; a training market identical to --market is left out")
+    run.add_argument("--seed", type=int, default=0, help="seed of the MaxEnt training masks and of tree and "
+                                                         "exploration's random choices")
+    run.add_argument("--out", required=True, type=Path, help="output folder")
+    run.set_defaults(func=_cmd_run)
 
 
 MODEL = ZooModel(
