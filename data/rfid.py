@@ -13,7 +13,13 @@ along waypoints; poses and motion-state labels are logged at the 10 Hz reading c
 
 Files of a log with prefix P: P_readings.csv (t, antenna, tag, rssi), P_poses.csv (t, x, y, theta,
 motion_state), P_tags.csv (tag, x, y), P_antennas.csv (antenna, dx, dy, dtheta) and P_map.npz (occupancy,
-resolution, origin; 1 = occupied). The office log ships in data/default/ (rfid_office_*); the supermarket logs
+resolution, origin; 1 = occupied). Tag ids are read as text (``0042`` stays ``0042``, ``1E10`` stays ``1E10``).
+The RSSI column is in ``rssi_unit``: "linear" (received power, any positive unit, the simulator's and the
+thesis' scale) or "dbm" (decibel-milliwatts, any sign); the models work on the natural log of the received power,
+``RFIDLog.log_rssi`` (ln s for linear readings, dBm * ln(10) / 10 = ln(P / 1 mW) for dBm). P_tags.csv is optional
+where the true tags are unknown (``load_log(require_tags=False)``: bootstrapping, localization with a learned
+map) and P_poses.csv where the poses are unknown (``require_poses=False``: localization; the cycles are then the
+10 Hz clock from the first reading). The office log ships in data/default/ (rfid_office_*); the supermarket logs
 (~74 min training, ~24 min test) are regenerated from fixed seeds by ``supermarket_logs`` (too big to ship).
 """
 
@@ -27,6 +33,7 @@ from spatialzoo.data import default_path
 from spatialzoo.numeric import wrap_angle
 
 DT = 0.1  # reading cycle (10 Hz)
+RSSI_UNITS = ("linear", "dbm")
 P_MAX = 0.3
 MOTION_STATES = ("standing", "forwards", "backwards", "left_forwards", "right_forwards", "left_backwards",
                  "right_backwards")
@@ -76,14 +83,38 @@ class RFIDLog:
     antennas: np.ndarray
     world: World
     cycle: np.ndarray = field(default=None)  # pose row of each reading (filled by ``validate_log``)
+    rssi_unit: str = "linear"  # of readings.rssi: "linear" (power) or "dbm" (module docstring)
 
     @property
     def duration(self) -> float:
         return float(self.poses.t.iloc[-1] - self.poses.t.iloc[0])
 
+    @property
+    def has_true_poses(self) -> bool:
+        """Whether the poses are known (False for a log loaded without P_poses.csv: only the clock is known)."""
+        return bool(np.all(np.isfinite(self.poses[["x", "y", "theta"]].to_numpy(float))))
+
+    @property
+    def has_true_tags(self) -> bool:
+        """Whether the world lists the true tag locations (False for a log loaded without P_tags.csv)."""
+        return len(self.world.tags) > 0
+
+    def log_rssi(self) -> np.ndarray:
+        """The natural log of the received power of every reading, the quantity the models of Eq. (3.3) describe:
+        ln(rssi) for linear readings, rssi * ln(10) / 10 for dBm."""
+        return to_log_power(self.readings.rssi.to_numpy(float), self.rssi_unit)
+
     def antenna_poses(self) -> np.ndarray:
         """(T, A, 3) world poses of every antenna at every cycle."""
         return antenna_poses(self.poses[["x", "y", "theta"]].to_numpy(), self.antennas)
+
+
+def to_log_power(rssi, unit: str) -> np.ndarray:
+    """ln of the received power from RSSI values in ``unit`` (``RSSI_UNITS``); ValueError for another unit."""
+    if unit not in RSSI_UNITS:
+        raise ValueError(f"rssi_unit: must be one of {RSSI_UNITS}, got {unit!r}")
+    rssi = np.asarray(rssi, float)
+    return np.log(rssi) if unit == "linear" else rssi * (np.log(10.0) / 10.0)
 
 
 def antenna_poses(cart: np.ndarray, antennas: np.ndarray) -> np.ndarray:
@@ -336,39 +367,97 @@ def load_map(path: str | Path, tags: pd.DataFrame) -> World:
     return World(name, occ.astype(bool), float(res), (float(origin[0]), float(origin[1])), tags)
 
 
-def _read_csv(path, columns, what):
+def _read_csv(path, columns, what, ids=()):
+    """The ``columns`` of a CSV file; the id columns ``ids`` as text, exactly as written (no type guessing, no
+    NaN for "NA"); ValueError naming the file for a missing file, column or id."""
     try:
-        df = pd.read_csv(path)
+        df = pd.read_csv(path, dtype={c: str for c in ids}, keep_default_na=not ids,
+                         na_values={c: [""] for c in ids} if ids else None)
     except FileNotFoundError:
         raise ValueError(f"{what}: no such file {str(path)!r}") from None
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise ValueError(f"{what}: missing columns {missing} in {str(path)!r}")
+    for c in ids:
+        empty = df[c].isna().to_numpy() | (df[c].astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            raise ValueError(f"{what}.{c}: empty id at row {int(np.flatnonzero(empty)[0])} of {str(path)!r}")
     return df[list(columns)]
 
 
-def load_log(prefix: str | Path | None = None) -> RFIDLog:
-    """Load and validate the log with file prefix ``prefix``; None gives the shipped office log."""
+def load_tag_map(path: str | Path) -> pd.DataFrame:
+    """A tag map file (columns id (or tag), x, y, optionally spread: ``rfid bootstrap``'s tags.csv, or a log's
+    P_tags.csv) as a table tag, x, y (and spread), ids as text; ValueError naming the file and the field for a
+    missing file or column, duplicate ids or non-finite coordinates."""
+    path = str(path)
+    try:
+        head = pd.read_csv(path, nrows=0).columns
+    except FileNotFoundError:
+        raise ValueError(f"tags: no such file {path!r}") from None
+    key = "id" if "id" in head else "tag"
+    cols = (key, "x", "y") + (("spread",) if "spread" in head else ())
+    df = _read_csv(path, cols, "tags", ids=(key,)).rename(columns={key: "tag"})
+    dup = df.tag.duplicated(keep=False)
+    if dup.any():
+        raise ValueError(f"tags.{key}: duplicate ids {sorted(set(df.tag[dup]))[:5]} in {path!r}")
+    for c in cols[1:]:
+        vals = pd.to_numeric(df[c], errors="coerce").to_numpy(float)
+        if not np.all(np.isfinite(vals)):
+            raise ValueError(f"tags.{c}: non-numeric or non-finite value at row "
+                             f"{int(np.flatnonzero(~np.isfinite(vals))[0])} of {path!r}")
+        df[c] = vals
+    return df.reset_index(drop=True)
+
+
+def log_prefix(prefix: str | Path | None) -> str:
+    """The file prefix of a log given its prefix or the path of one of its files; None: the shipped office log."""
     if prefix is None:
-        prefix = str(default_path("rfid_office_readings.csv"))[: -len("_readings.csv")]
+        return str(default_path("rfid_office_readings.csv"))[: -len("_readings.csv")]
     prefix = str(prefix)
     for suffix in ("_readings.csv", "_poses.csv", "_tags.csv", "_antennas.csv", "_map.npz"):
         prefix = prefix.removesuffix(suffix)
-    readings = _read_csv(f"{prefix}_readings.csv", ("t", "antenna", "tag", "rssi"), "readings")
-    readings = readings.astype({"tag": str})
-    poses = _read_csv(f"{prefix}_poses.csv", ("t", "x", "y", "theta", "motion_state"), "poses")
-    tags = _read_csv(f"{prefix}_tags.csv", ("tag", "x", "y"), "tags").astype({"tag": str})
+    return prefix
+
+
+def load_log(prefix: str | Path | None = None, *, rssi_unit: str = "linear", require_tags: bool = True,
+             require_poses: bool = True) -> RFIDLog:
+    """Load and validate the log with file prefix ``prefix``; None gives the shipped office log. ``rssi_unit``:
+    that of readings.rssi (``RSSI_UNITS``). Without ``require_tags`` a missing P_tags.csv gives a world without
+    true tags; without ``require_poses`` a missing P_poses.csv gives poses of unknown (NaN) x, y, theta on the
+    10 Hz clock from the first reading to the last (``RFIDLog.has_true_poses`` False)."""
+    prefix = log_prefix(prefix)
+    if rssi_unit not in RSSI_UNITS:
+        raise ValueError(f"rssi_unit: must be one of {RSSI_UNITS}, got {rssi_unit!r}")
+    readings = _read_csv(f"{prefix}_readings.csv", ("t", "antenna", "tag", "rssi"), "readings", ids=("tag",))
+    if require_poses or Path(f"{prefix}_poses.csv").exists():
+        poses = _read_csv(f"{prefix}_poses.csv", ("t", "x", "y", "theta", "motion_state"), "poses")
+    else:
+        rt = pd.to_numeric(readings.t, errors="coerce").to_numpy(float)
+        if not (len(rt) and np.all(np.isfinite(rt))):
+            raise ValueError(f"readings.t: no readings or a non-finite time stamp in {prefix}_readings.csv")
+        t = rt.min() + DT * np.arange(int(np.floor((rt.max() - rt.min()) / DT + 1e-9)) + 2)
+        poses = pd.DataFrame({"t": np.round(t, 6), "x": np.nan, "y": np.nan, "theta": np.nan, "motion_state": 0})
+    if require_tags or Path(f"{prefix}_tags.csv").exists():
+        tags = _read_csv(f"{prefix}_tags.csv", ("tag", "x", "y"), "tags", ids=("tag",))
+        if tags.tag.duplicated().any():
+            raise ValueError(f"tags.tag: duplicate ids {sorted(set(tags.tag[tags.tag.duplicated()]))[:5]} in "
+                             f"{prefix + '_tags.csv'!r}")
+    else:
+        tags = pd.DataFrame({"tag": pd.Series([], dtype=str), "x": pd.Series([], dtype=float),
+                             "y": pd.Series([], dtype=float)})
     ant = _read_csv(f"{prefix}_antennas.csv", ("antenna", "dx", "dy", "dtheta"), "antennas")
     if not np.array_equal(ant.antenna.to_numpy(), np.arange(len(ant))):
         raise ValueError("antennas.antenna: ids must be 0, 1, ... in order")
     world = load_map(f"{prefix}_map.npz", tags)
-    return validate_log(RFIDLog(readings, poses, ant[["dx", "dy", "dtheta"]].to_numpy(float), world))
+    return validate_log(RFIDLog(readings, poses, ant[["dx", "dy", "dtheta"]].to_numpy(float), world,
+                                rssi_unit=rssi_unit))
 
 
 def validate_log(log: RFIDLog) -> RFIDLog:
     """Check every field of a log (ValueError naming it) and attach each reading's cycle (pose row)."""
     r, p = log.readings, log.poses
-    for col in ("t", "x", "y", "theta"):
+    known_poses = not p[["x", "y", "theta"]].isna().all().all()  # all NaN: a log without P_poses.csv
+    for col in ("t", "x", "y", "theta") if known_poses else ("t",):
         vals = pd.to_numeric(p[col], errors="coerce").to_numpy(float)
         if not np.all(np.isfinite(vals)):
             raise ValueError(f"poses.{col}: non-finite value at row {int(np.flatnonzero(~np.isfinite(vals))[0])}")
@@ -394,13 +483,17 @@ def validate_log(log: RFIDLog) -> RFIDLog:
     rssi = pd.to_numeric(r.rssi, errors="coerce").to_numpy(float)
     if not np.all(np.isfinite(rssi)):
         raise ValueError(f"readings.rssi: NaN or non-numeric at row {int(np.flatnonzero(~np.isfinite(rssi))[0])}")
-    if np.any(rssi <= 0):
-        raise ValueError(f"readings.rssi: must be positive (log-RSSI is modelled), row {int(np.flatnonzero(rssi <= 0)[0])}")
+    if log.rssi_unit not in RSSI_UNITS:
+        raise ValueError(f"rssi_unit: must be one of {RSSI_UNITS}, got {log.rssi_unit!r}")
+    if log.rssi_unit == "linear" and np.any(rssi <= 0):
+        raise ValueError(f"readings.rssi: must be positive with rssi_unit 'linear' (the log of the power is "
+                         f"modelled; dBm readings need rssi_unit 'dbm'), row {int(np.flatnonzero(rssi <= 0)[0])}")
     tags = log.world.tags
     if tags.tag.duplicated().any():
         raise ValueError(f"tags.tag: duplicate ids {tags.tag[tags.tag.duplicated()].tolist()[:5]}")
     xmin, xmax, ymin, ymax = log.world.extent
-    for what, xy in (("poses", p[["x", "y"]].to_numpy(float)), ("tags", tags[["x", "y"]].to_numpy(float))):
+    checked = (("poses", p[["x", "y"]].to_numpy(float)),) if known_poses else ()
+    for what, xy in checked + (("tags", tags[["x", "y"]].to_numpy(float)),):
         if len(xy) and (xy[:, 0].min() < xmin or xy[:, 0].max() > xmax or xy[:, 1].min() < ymin
                         or xy[:, 1].max() > ymax):
             raise ValueError(f"map.resolution: the map covers x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m "
@@ -408,14 +501,15 @@ def validate_log(log: RFIDLog) -> RFIDLog:
     cycle = np.clip(np.searchsorted(pt, rt + 1e-9, side="right") - 1, 0, len(pt) - 1)
     readings = r.assign(t=rt, antenna=ra.astype(int), rssi=rssi, tag=r.tag.astype(str)).reset_index(drop=True)
     poses = p.assign(motion_state=ms.astype(int)).reset_index(drop=True)
-    return RFIDLog(readings, poses, np.asarray(log.antennas, float), log.world, cycle)
+    return RFIDLog(readings, poses, np.asarray(log.antennas, float), log.world, cycle, log.rssi_unit)
 
 
-def check_tags_known(readings: pd.DataFrame, tag_ids) -> None:
-    """ValueError when readings name tags that the tag map (at localization time) does not hold."""
+def check_tags_known(readings: pd.DataFrame, tag_ids, tag_map: str = "the tag map") -> None:
+    """ValueError when readings name tags that the tag map (at localization time) does not hold; ``tag_map``
+    names the map (its file, or how it was made) in the message."""
     unknown = sorted(set(readings.tag.astype(str)) - set(map(str, tag_ids)))
     if unknown:
-        raise ValueError(f"readings.tag: {len(unknown)} tag(s) not in the tag map, e.g. {unknown[:5]}")
+        raise ValueError(f"readings.tag: {len(unknown)} tag(s) not in {tag_map}, e.g. {unknown[:5]}")
 
 
 def write_defaults(directory: str | Path | None = None) -> list[Path]:
@@ -432,4 +526,4 @@ def concatenate_logs(logs: list[RFIDLog]) -> RFIDLog:
         poses.append(log.poses.assign(t=log.poses.t + offset - log.poses.t.iloc[0]))
         offset += log.duration + DT
     return validate_log(RFIDLog(pd.concat(readings, ignore_index=True), pd.concat(poses, ignore_index=True),
-                                logs[0].antennas, logs[0].world))
+                                logs[0].antennas, logs[0].world, rssi_unit=logs[0].rssi_unit))

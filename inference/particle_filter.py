@@ -10,7 +10,9 @@ of shape (B, N, d): B independent filters (e.g. one per RFID tag) of N particles
   (Eqs. 3.6-3.10): l_i ~ N(a l_i + (1 - a) mu, h^2 Sigma), a = (3 gamma - 1) / (2 gamma), h^2 = 1 - a^2, which
   keeps the particle mean and covariance while restoring diversity.
 
-``run`` also returns the log-evidence estimate log p(y_{0:T-1}) = sum_t log sum_i W_{t-1,i} g_t(x_{t,i}).
+``run`` also returns the log-evidence estimate log p(y_{0:T-1}) = sum_t log sum_i W_{t-1,i} g_t(x_{t,i}), and,
+with ``trace``, the genealogy of the particles, from which ``ancestral_path`` reads the path of any final
+particle (the smoothed trajectory of the thesis' "most likely particle", Sec. 3.5.2).
 """
 
 from abc import ABC, abstractmethod
@@ -52,6 +54,20 @@ class FilterOutput(NamedTuple):
     log_evidence: np.ndarray  # (B,)
     n_resampled: np.ndarray  # (B,) how many times each filter resampled
     summaries: list  # what ``summarize(t, x, log_w)`` returned at every step (empty without it)
+    history: tuple | None = None  # with ``trace``: (traces (T, B, N, k), ancestors (T, B, N)); ``ancestral_path``
+
+
+def ancestral_path(history: tuple, index: np.ndarray) -> np.ndarray:
+    """The traced states (T, B, k) along the ancestral line of final particle ``index[b]`` of each filter b:
+    the particle itself at T - 1, its ancestor at T - 2, and so on (``run(..., trace=...)``)."""
+    traces, ancestors = history
+    index = np.asarray(index, dtype=np.intp).copy()
+    rows = np.arange(traces.shape[1])
+    out = np.empty((traces.shape[0], traces.shape[1], traces.shape[3]), dtype=traces.dtype)
+    for t in range(traces.shape[0] - 1, -1, -1):
+        out[t] = traces[t, rows, index]
+        index = ancestors[t, rows, index]
+    return out
 
 
 def liu_west_coefficients(gamma: float) -> tuple[float, float]:
@@ -108,12 +124,14 @@ def liu_west_move(rng: np.random.Generator, x_resampled: np.ndarray, mean: np.nd
 def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generator = 0, *,
         ess_fraction: float = 0.5, liu_west_gamma: float = 0.95,
         summarize: Callable[[int, np.ndarray, np.ndarray], object] | None = None,
-        progress: bool = False) -> FilterOutput:
+        trace: Callable[[np.ndarray], np.ndarray] | None = None, progress: bool = False) -> FilterOutput:
     """Filter ``model`` over its ``n_steps`` steps with ``n_particles`` particles per filter.
 
     Step t: (t >= 1) resample the filters whose n_eff < ess_fraction * N (Liu-West move if ``model.static``),
-    propagate by ``transition``, then reweight by ``log_observation``. An interruption (KeyboardInterrupt)
-    returns the state reached so far.
+    propagate by ``transition``, then reweight by ``log_observation``. ``trace(x)`` (B, N, k), when given, is
+    kept at every step together with each particle's ancestor index (memory T * B * N * (k + 1) numbers; trace
+    float32 to halve it): ``FilterOutput.history``. An interruption (KeyboardInterrupt) returns the state reached
+    so far.
     """
     if not isinstance(n_particles, (int, np.integer)) or n_particles < 2:
         raise ValueError(f"n_particles must be an integer >= 2, got {n_particles!r}")
@@ -129,17 +147,24 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
     log_w = np.full((n_batch, n_particles), -np.log(n_particles))
     log_evidence = np.zeros(n_batch)
     n_resampled = np.zeros(n_batch, dtype=int)
-    summaries = []
+    summaries, traces, ancestors = [], [], []
     steps = tqdm(range(model.n_steps), disable=not progress, desc="particle filter", leave=False)
     try:
         for t in steps:
+            parent = np.broadcast_to(np.arange(n_particles, dtype=np.int32), (n_batch, n_particles))
             if t > 0:
                 w = np.exp(log_w)  # normalized
                 need = 1.0 / np.sum(w * w, axis=-1) < ess_fraction * n_particles
                 if need.any():
-                    x, log_w = _resample_rows(rng, model, x, log_w, need, liu_west_gamma)
+                    x, log_w, idx = _resample_rows(rng, model, x, log_w, need, liu_west_gamma)
                     n_resampled += need
+                    if trace is not None:
+                        parent = parent.copy()
+                        parent[need] = idx
                 x = model.transition(rng, t, x)
+            if trace is not None:
+                traces.append(np.asarray(trace(x)))
+                ancestors.append(parent)
             log_g = np.asarray(model.log_observation(t, x), dtype=float)
             log_w = log_w + log_g
             norm = logsumexp(log_w, axis=-1)
@@ -149,7 +174,11 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
                 summaries.append(summarize(t, x, log_w))
     except KeyboardInterrupt:
         pass
-    return FilterOutput(x, log_w, log_evidence, n_resampled, summaries)
+    history = None
+    if trace is not None and traces:
+        steps_done = min(len(traces), len(ancestors))
+        history = (np.stack(traces[:steps_done]), np.stack(ancestors[:steps_done]))
+    return FilterOutput(x, log_w, log_evidence, n_resampled, summaries, history)
 
 
 def _resample_rows(rng, model, x, log_w, need, gamma):
@@ -163,12 +192,12 @@ def _resample_rows(rng, model, x, log_w, need, gamma):
         mean, cov = weighted_mean_cov(x[rows], log_w[rows])
         x_new = liu_west_move(rng, x_new, mean, cov, gamma)
     if len(rows) == len(x):  # every filter resampled (always so for a single one): no copies to patch
-        return x_new, np.full(log_w.shape, -np.log(x.shape[1]))
+        return x_new, np.full(log_w.shape, -np.log(x.shape[1])), idx
     x = x.copy()
     x[rows] = x_new
     log_w = log_w.copy()
     log_w[rows] = -np.log(x.shape[1])
-    return x, log_w
+    return x, log_w, idx
 
 
 def resample_draws(rng: np.random.Generator, particles: np.ndarray, log_w: np.ndarray, n_draws: int) -> np.ndarray:

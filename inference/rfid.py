@@ -32,7 +32,7 @@ def detections(log: RFIDLog, tag_ids) -> Detections:
     index = {str(t): i for i, t in enumerate(tag_ids)}
     r = log.readings
     return Detections(np.asarray(log.cycle, int), r.antenna.to_numpy(int),
-                      np.array([index[t] for t in r.tag.astype(str)], dtype=int), np.log(r.rssi.to_numpy(float)))
+                      np.array([index[t] for t in r.tag.astype(str)], dtype=int), log.log_rssi())
 
 
 def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.DEFAULT_GRID,
@@ -103,6 +103,118 @@ class TagMapping(pf.StateSpaceModel):
         return out.reshape(x.shape[:2])
 
 
+class ReadingsTagMapping(pf.StateSpaceModel):
+    """The tags' posterior of Eq. (3.4) in one importance-sampling step from a proposal built from all of each
+    tag's detections, rows b = replica * G + tag as ``TagMapping`` (``MappingSettings.init = "readings"``).
+
+    The thesis' filter (``TagMapping``) takes the readings one by one from a box around the first detection
+    pose; a tag first read from far away (4.5-8 m, during a spin; issue 13) puts its whole cloud into the
+    antenna's lobe there, resampling empties the true spot and the Liu-West moves, which shrink towards the cloud, never bring
+    it back: the tag ends metres off although the batch likelihood prod_k p(z_k | l) prefers the true spot by
+    hundreds of nats. Because a tag is static, that batch likelihood can be evaluated anywhere at once, so here
+    the prior is uniform over the box of half-width ``max_range`` around all of the tag's detecting antennas and
+    the proposal q is (a) the batch likelihood of the detections on a grid of ``coarse`` cells (skipping cells
+    farther than ``max_range`` from more than half of the detecting antennas), (b) refined to ``fine`` cells on
+    the cells holding 99.9 % of its mass, mixed with (c) a uniform share ``defensive`` over the box. Particles
+    drawn from q get the exact weight prod_k p(z_k | l) / q(l) (detections by the robust likelihood with
+    ``outlier``; with ``negative`` also every non-detection's 1 - p(d | Delta), which q leaves out). q covers every
+    spot the likelihood supports, so no ordering of the readings can strand the cloud.
+    """
+
+    static = True
+    n_steps = 1
+
+    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=7.0,
+                 outlier=0.0, coarse=0.25, refine=5, defensive=0.1):
+        self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
+        self.n_tags, self.replicas, self.negative, self.defensive = n_tags, replicas, negative, defensive
+        self.coarse, self.fine = coarse, coarse / refine
+        self._rows = [np.flatnonzero(det.tag == g) for g in range(n_tags)]
+        if any(len(r) == 0 for r in self._rows):
+            raise ValueError("detections: every mapped tag needs at least one detection")
+        self._proposals = []
+        for rows in self._rows:
+            a = antenna_poses[det.cycle[rows], det.antenna[rows]]
+            lo, hi = a[:, :2].min(0) - max_range, a[:, :2].max(0) + max_range
+            self._proposals.append(self._proposal(a, det.log_rssi[rows], lo, hi, max_range, refine))
+
+    def _detection_ll(self, a, log_rssi, pts, chunk=64):
+        """sum_k log p(z_k | l) of the detections (antenna poses a (K, 3), log-RSSI (K,)) at points (M, 2)."""
+        out = np.zeros(len(pts))
+        for k in range(0, len(a), chunk):
+            rel = relative_position(a[k:k + chunk, None, :], pts[None])
+            out += self.sensor.robust_log_likelihood(rel, log_rssi[k:k + chunk, None], self.outlier).sum(0)
+        return out
+
+    def _proposal(self, a, log_rssi, lo, hi, max_range, refine):
+        """(lo, lattice shape, fine-cell masses on the lattice (nx, ny), kept fine cells (F, 2) and their masses):
+        the grid part of q for one tag."""
+        shape = np.ceil((hi - lo) / self.coarse).astype(int)
+        ix, iy = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+        cells = np.stack([ix.ravel(), iy.ravel()], axis=1)
+        centres = lo + (cells + 0.5) * self.coarse
+        near = np.zeros(len(centres), int)
+        for k in range(0, len(a), 256):
+            near += (np.hypot(centres[:, None, 0] - a[None, k:k + 256, 0],
+                              centres[:, None, 1] - a[None, k:k + 256, 1]) <= max_range).sum(1)
+        keep = near * 2 >= len(a)
+        keep = keep if keep.any() else np.ones(len(keep), bool)
+        cells, centres = cells[keep], centres[keep]
+        ll = self._detection_ll(a, log_rssi, centres)
+        mass = np.exp(ll - ll.max())
+        mass /= mass.sum()
+        order = np.argsort(mass)[::-1]
+        top = order[: max(1, int(np.searchsorted(np.cumsum(mass[order]), 0.999)) + 1)][:400]
+        sub = np.stack(np.meshgrid(np.arange(refine), np.arange(refine), indexing="ij"), -1).reshape(-1, 2)
+        fine_cells = (cells[top, None, :] * refine + sub[None]).reshape(-1, 2)
+        fine_ll = self._detection_ll(a, log_rssi, lo + (fine_cells + 0.5) * self.fine)
+        fine_mass = np.exp(fine_ll - fine_ll.max())
+        fine_mass /= fine_mass.sum()
+        lattice = np.zeros(shape * refine)
+        lattice[fine_cells[:, 0], fine_cells[:, 1]] = fine_mass
+        return lo, lattice, fine_cells, fine_mass
+
+    def _log_q(self, g, pts):
+        """log q(l) of tag g's proposal at points (M, 2)."""
+        lo, lattice, _, _ = self._proposals[g]
+        area = np.prod(np.array(lattice.shape) * self.fine)
+        idx = np.floor((pts - lo) / self.fine).astype(int)
+        inside = np.all((idx >= 0) & (idx < np.array(lattice.shape)), axis=1)
+        m = np.zeros(len(pts))
+        m[inside] = lattice[idx[inside, 0], idx[inside, 1]]
+        return np.log((1.0 - self.defensive) * m / self.fine**2 + self.defensive / area)
+
+    def initial(self, rng, n):
+        x = np.empty((self.replicas, self.n_tags, n, 2))
+        for g, (lo, lattice, cells, mass) in enumerate(self._proposals):
+            m = self.replicas * n
+            uniform = rng.random(m) < self.defensive
+            pick = cells[rng.choice(len(cells), size=m, p=mass)]
+            extent = np.array(lattice.shape) * self.fine
+            pts = np.where(uniform[:, None], lo + rng.random((m, 2)) * extent,
+                           lo + (pick + rng.random((m, 2))) * self.fine)
+            x[:, g] = pts.reshape(self.replicas, n, 2)
+        return x.reshape(self.replicas * self.n_tags, n, 2)
+
+    def log_observation(self, t, x):
+        g = x.reshape(self.replicas, self.n_tags, x.shape[1], 2)
+        out = np.empty(g.shape[:3])
+        n_cycles, n_ant = self.ant.shape[:2]
+        for k, rows in enumerate(self._rows):
+            pts = g[:, k].reshape(-1, 2)
+            a = self.ant[self.det.cycle[rows], self.det.antenna[rows]]
+            ll = self._detection_ll(a, self.det.log_rssi[rows], pts)
+            if self.negative:  # every (cycle, antenna) pair: 1 - p(d | Delta), except where the tag was read
+                hit = np.zeros((n_cycles, n_ant), bool)
+                hit[self.det.cycle[rows], self.det.antenna[rows]] = True
+                miss = self.ant[~hit]
+                for j in range(0, len(miss), 64):
+                    rel = relative_position(miss[j:j + 64, None, :], pts[None])
+                    ll += self.sensor.log_likelihood(rel, 0.0, False, negative=True).sum(0)
+            out[:, k] = (ll - self._log_q(k, pts)).reshape(self.replicas, -1)
+        return out.reshape(x.shape[:2])
+
+
 class TagMap(NamedTuple):
     tag_ids: list  # the mapped (detected) tags
     mean: np.ndarray  # (G, 2) posterior mean of the first replica
@@ -113,7 +225,11 @@ class TagMap(NamedTuple):
 
 @dataclass(frozen=True)
 class MappingSettings:
-    """Settings of ``map_tags``. ``outlier`` (eps in [0, 1); 0 = the thesis' Eq. 3.3, which the NUTS twin also
+    """Settings of ``map_tags``. ``init``: "first" (the thesis, Sec. 3.3: particles uniform over the box of
+    half-width ``max_range`` around the first detection pose, then one reading after the other) or "readings"
+    (``ReadingsTagMapping``: from all of a tag's detections at once; it cannot be stranded by an early, far
+    reading). The defaults are the thesis' (4 m box, as in its experiments); ``fit rfid`` and ``rfid bootstrap``
+    use ``models.rfid.READ_RANGE`` and "readings". ``outlier`` (eps in [0, 1); 0 = the thesis' Eq. 3.3, which the NUTS twin also
     targets): score detections by (1 - eps) p(z | Delta) + eps p_out(z). A tag first detected from far away
     (through a shelf, down an aisle) otherwise pulls the whole cloud of its filter into the antenna's lobe, and
     the Liu-West moves cannot bring it back metres later: in the simulated supermarket 28 of 348 tags ended more
@@ -125,8 +241,11 @@ class MappingSettings:
     max_range: float = 4.0
     liu_west_gamma: float = 0.95
     outlier: float = 0.0
+    init: str = "first"  # "first": the thesis' filter (``TagMapping``); "readings": ``ReadingsTagMapping``
 
     def __post_init__(self):
+        if self.init not in sensor_models.INITS:
+            raise ValueError(f"init must be one of {sensor_models.INITS}, got {self.init!r}")
         if not (isinstance(self.max_range, (int, float)) and self.max_range > 0):
             raise ValueError(f"max_range must be a positive number of metres, got {self.max_range!r}")
         if not (isinstance(self.outlier, (int, float)) and 0.0 <= self.outlier < 1.0):
@@ -147,8 +266,9 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     ids = mapped_tag_ids(log)
     undetected = [t for t in log.world.tags.tag if t not in set(ids)]
     d = detections(log, ids)
-    model = TagMapping(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range,
-                       settings.outlier)
+    kind = TagMapping if settings.init == "first" else ReadingsTagMapping
+    model = kind(sensor, log.antenna_poses(), d, len(ids), replicas, settings.negative, settings.max_range,
+                 settings.outlier)
     out = pf.run(model, settings.n_particles, seed, liu_west_gamma=settings.liu_west_gamma, progress=progress)
     parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
     lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)
@@ -156,8 +276,16 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     return TagMap(ids, mean, parts, lw, undetected)
 
 
+def tag_spreads(tag_map: TagMap) -> np.ndarray:
+    """Per mapped tag, sqrt(trace(Sigma) / 2) (m) of its posterior covariance (first replica)."""
+    _, cov = pf.weighted_mean_cov(tag_map.particles[0], tag_map.log_weights[0])
+    return np.sqrt(np.trace(cov, axis1=1, axis2=2) / 2)
+
+
 def tag_errors(tag_map: TagMap, log: RFIDLog) -> np.ndarray:
     """Euclidean error (m) of each mapped tag's posterior mean against the log's true tags."""
+    if not log.has_true_tags:
+        raise ValueError("tags: the log has no true tag locations (no P_tags.csv) to measure errors against")
     truth = log.world.tags.set_index("tag").loc[tag_map.tag_ids, ["x", "y"]].to_numpy(float)
     return np.linalg.norm(tag_map.mean - truth, axis=1)
 
@@ -232,18 +360,22 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
     """Sec. 3.2.2: start from the plain cone model, then alternate (a) mapping the tags with the current model
     (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the final
     model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the
-    tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model)."""
+    tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model).
+    Needs no true tags: for a log without them (``RFIDLog.has_true_tags`` False) and no ``reference`` the errors
+    and divergences are NaN."""
     from tqdm.auto import tqdm
 
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations!r}")
-    reference = reference or semi_autonomous_model([log], grid)
-    sensor = sensor_models.cone_model(grid, np.log(log.readings.rssi.to_numpy()), kind=kind)
+    if reference is None and log.has_true_tags:
+        reference = semi_autonomous_model([log], grid)
+    sensor = sensor_models.cone_model(grid, log.log_rssi(), kind=kind)
     records = []
     for it in tqdm(range(iterations + 1), disable=not progress, desc=f"bootstrap {kind}", leave=False):
         tm = map_tags(log, sensor.with_kind(kind), settings, seed=seed + it)
-        err = tag_errors(tm, log)
-        kl = sensor_models.symmetric_kl(sensor, reference)
+        err = tag_errors(tm, log) if log.has_true_tags else np.array([np.nan])
+        kl = (sensor_models.symmetric_kl(sensor, reference) if reference is not None
+              else {"detection": np.nan, "rssi": np.nan})
         records.append(BootstrapRecord(it, kind, float(err.mean()), float(np.median(err)), kl["detection"],
                                        kl["rssi"]))
         if it == iterations:
@@ -352,6 +484,7 @@ class Localization(pf.StateSpaceModel):
     def initial(self, rng, n):
         x = np.empty((1, n, 7))
         x[0, :, :3] = self.start + self.start_sd * rng.standard_normal((n, 3))
+        x[0, :, 2] = wrap_angle(x[0, :, 2])
         m = rng.integers(0, 7, n)
         x[0, :, 3:6] = self.motion.velocity_mean[m] + self.motion.velocity_sd[m] * rng.standard_normal((n, 3))
         x[0, :, 6] = m
@@ -435,26 +568,37 @@ class LocalizationResult(NamedTuple):
     best_pose: np.ndarray  # (T, 3) highest-weight particle at each step
     seconds: float
     n_ignored: int  # readings of tags outside the map that were left out (only with unknown_tags="ignore")
+    path_pose: np.ndarray | None = None  # (T, 3) ancestral path of the final most likely particle (``path``)
 
 
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
              seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
-             unknown_tags: str = "error", pose_noise=DEFAULT_POSE_NOISE) -> LocalizationResult:
+             unknown_tags: str = "error", pose_noise=DEFAULT_POSE_NOISE, start=None,
+             path: bool = False) -> LocalizationResult:
     """Track the cart through ``log`` by MCL given a tag map (``tag_ids`` indexes the observation's tags); the
-    filter starts around the log's first true pose. Readings of tags not in the map raise ValueError, or, with
-    ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``. ``pose_noise``: see ``Localization``."""
+    filter starts around ``start`` (x, y, theta; default: the log's first true pose). Readings of tags not in
+    the map raise ValueError, or, with ``unknown_tags="ignore"``, are left out and counted in ``n_ignored``.
+    ``pose_noise``: see ``Localization``. ``path``: also the trajectory of the most likely particle at the end,
+    followed back through its ancestors (the thesis' "trajectory of the most likely particle", a smoothed
+    estimate; keeps 16 bytes per particle and cycle)."""
     import time
 
     if unknown_tags not in ("error", "ignore"):
         raise ValueError(f"unknown_tags must be 'error' or 'ignore', got {unknown_tags!r}")
+    if start is None:
+        if not log.has_true_poses:
+            raise ValueError("start: the log has no true poses; give the start pose (x, y, theta)")
+        start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
+    start = np.asarray(start, float)
+    if start.shape != (3,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"start: must be three finite numbers x, y, theta, got {start!r}")
     n_ignored = 0
     if unknown_tags == "ignore":
         known = log.readings.tag.isin(set(map(str, tag_ids))).to_numpy()
         n_ignored = int((~known).sum())
         log = RFIDLog(log.readings[known].reset_index(drop=True), log.poses, log.antennas, log.world,
-                      np.asarray(log.cycle)[known])
+                      np.asarray(log.cycle)[known], log.rssi_unit)
     det = detections(log, tag_ids)
-    start = log.poses[["x", "y", "theta"]].to_numpy(float)[0]
     model = Localization(observation, motion, log.antennas, log.world, det, len(log.poses), start, start_sd,
                          pose_noise=pose_noise)
 
@@ -466,17 +610,25 @@ def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionMod
         return (xy[0], xy[1], np.arctan2(w @ s, w @ c), best[0], best[1], best[2])
 
     t0 = time.perf_counter()
-    out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress)
+    out = pf.run(model, n_particles, seed, summarize=summarize, progress=progress,
+                 trace=(lambda x: x[..., :3].astype(np.float32)) if path else None)
     seconds = time.perf_counter() - t0
     s = np.array(out.summaries)
-    return LocalizationResult(s[:, :3], s[:, 3:], seconds, n_ignored)
+    ancestral = None
+    if path:
+        ancestral = pf.ancestral_path(out.history, [int(np.argmax(out.log_weights[0]))])[:, 0].astype(float)
+    return LocalizationResult(s[:, :3], s[:, 3:], seconds, n_ignored, ancestral)
 
 
 def localization_errors(result: LocalizationResult, log: RFIDLog) -> dict[str, float]:
-    """Average position (m) and orientation (deg) errors of the mean and best-particle estimates."""
+    """Average position (m) and orientation (deg) errors of the mean and best-particle estimates (and of the
+    most likely particle's ancestral path, where the result has one)."""
     truth = log.poses[["x", "y", "theta"]].to_numpy(float)[: len(result.mean_pose)]
     out = {}
-    for name, est in (("mean", result.mean_pose), ("best", result.best_pose)):
+    estimates = (("mean", result.mean_pose), ("best", result.best_pose))
+    if result.path_pose is not None:
+        estimates += (("path", result.path_pose),)
+    for name, est in estimates:
         out[f"position_error_m_{name}"] = float(np.mean(np.hypot(*(est[:, :2] - truth[:, :2]).T)))
         dth = wrap_angle(est[:, 2] - truth[:, 2])
         out[f"orientation_error_deg_{name}"] = float(np.degrees(np.mean(np.abs(dth))))

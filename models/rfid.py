@@ -30,6 +30,15 @@ from spatialzoo.numeric import wrap_angle
 
 KINDS = ("combined", "detection", "rssi")
 SENSORS = ("semi_autonomous", "cone")
+RSSI_UNITS = ("linear", "dbm")  # as ``data.rfid.RSSI_UNITS``
+INITS = ("readings", "first")  # the tag filters' initial law: see ``inference.rfid.MappingSettings``
+# The default half-width (m) of the region a tag may lie in around the antennas that read it, in ``fit rfid``
+# and ``rfid bootstrap`` alike: the maximum reading range of the antennas (Sec. 3.3: the prior is "bounded by
+# the maximum reading range of the antenna"). 7 m is that of the simulated readers (``data.rfid.
+# simulate_readings``, reads up to 6.4 m in the office log) and of a UHF reader at full power (~6-8 m); a
+# near-field or low-power reader (1-3 m) may set less. A box shorter than the reads misses tags first read from
+# further away (the 4 m box of ``MappingSettings`` misses 3 of the office log's 28 tags).
+READ_RANGE = 7.0
 
 
 @dataclass(frozen=True)
@@ -40,8 +49,11 @@ class RFIDConfig:
     kind: str = "combined"  # combined | detection | rssi
     sensor: str = "semi_autonomous"  # semi_autonomous (from the log's true tags) | cone (plain initial model)
     negative: bool = False  # use non-detections (negative information)
-    max_range: float = 4.0  # half-width (m) of the initial box around the first detection pose
+    max_range: float = READ_RANGE  # m, the tag region around its detections (``READ_RANGE``)
     liu_west_gamma: float = 0.95
+    map_outlier: float = 0.0  # eps of the robust likelihood (as ``rfid bootstrap --map-outlier``; 0 = Eq. 3.3)
+    rssi_unit: str = "linear"  # of the log's readings.rssi: linear (power) | dbm
+    init: str = "readings"  # readings (from all of a tag's detections) | first (the thesis' box, sequential)
 
 
 CONFIG_RULES = {
@@ -51,6 +63,9 @@ CONFIG_RULES = {
     "negative": config_rules.boolean(),
     "max_range": config_rules.number(0.5, 20, what="a number of metres"),
     "liu_west_gamma": config_rules.number(1 / 3, 1, low_open=True),
+    "map_outlier": config_rules.number(0, 1, high_open=True),
+    "rssi_unit": config_rules.one_of(RSSI_UNITS),
+    "init": config_rules.one_of(INITS),
 }
 
 
@@ -268,9 +283,12 @@ def count_events(grid: Grid, antenna_poses: np.ndarray, tag_xy: np.ndarray, det_
 
 
 def learn(grid: Grid, counts: Counts, beta_prior=(0.5, 10.0), rssi_prior_weight: float = 2.0,
-          min_sd: float = 0.05, kind: str = "combined") -> SensorModel:
+          min_sd: float | None = None, kind: str = "combined", min_sd_fraction: float = 0.05) -> SensorModel:
     """The model of Eq. (3.3) from counts: p = (n+ + a) / (n+ + n- + a + b) (Beta posterior mean) and per-cell
-    log-RSSI mean and variance shrunk towards the global ones with ``rssi_prior_weight`` pseudo-observations."""
+    log-RSSI mean and variance shrunk towards the global ones with ``rssi_prior_weight`` pseudo-observations.
+    The spread is floored at ``min_sd`` (log-power units) or, by default, at ``min_sd_fraction`` times the
+    global sd of the log-RSSI, a floor on no particular scale (readings in linear power and in dBm alike;
+    ``data.rfid.RFIDLog.log_rssi``); ValueError when all detections have the same RSSI."""
     a, b = beta_prior
     if a <= 0 or b <= 0:
         raise ValueError(f"beta_prior must be two positive numbers, got {beta_prior!r}")
@@ -280,13 +298,113 @@ def learn(grid: Grid, counts: Counts, beta_prior=(0.5, 10.0), rssi_prior_weight:
     if n_all < 2:
         raise ValueError("counts: fewer than two detections inside the grid; cannot learn the RSSI model")
     m0 = counts.s1.sum() / n_all
-    v0 = max(counts.s2.sum() / n_all - m0 * m0, min_sd**2)
+    v0 = counts.s2.sum() / n_all - m0 * m0
+    if not v0 > 1e-12 * max(1.0, m0 * m0):
+        raise ValueError("counts: every detection has the same RSSI; cannot learn the spread of the RSSI model")
+    min_sd = min_sd_fraction * np.sqrt(v0) if min_sd is None else min_sd
     k0 = rssi_prior_weight
     mean_n = np.divide(counts.s1, n, out=np.full_like(n, m0), where=n > 0)
     ss = np.maximum(counts.s2 - n * mean_n**2, 0.0)
     mu = (counts.s1 + k0 * m0) / (n + k0)
     var = (ss + k0 * v0 + n * k0 / (n + k0) * (mean_n - m0) ** 2) / (n + k0)
     return SensorModel(grid, p, mu, np.sqrt(np.maximum(var, min_sd**2)), kind, counts.n_pos, counts.n_neg)
+
+
+SENSOR_FORMAT = "spatialzoo.rfid.sensor/1"
+
+
+def save_sensor(path, sensor: SensorModel, rssi_unit: str = "linear", motion: "MotionModel | None" = None,
+                note: str = "") -> None:
+    """Write a sensor model (and optionally the motion model learned on the same log) as JSON, format
+    ``SENSOR_FORMAT``::
+
+        {"format": "spatialzoo.rfid.sensor/1", "note": "...", "rssi_unit": "linear" | "dbm",
+         "kind": "combined" | "detection" | "rssi",
+         "grid": {"u_min": -2.0, "u_max": 5.0, "v_min": -3.5, "v_max": 3.5, "cell": 0.25},
+         "p_detect": [[...]], "rssi_mean": [[...]], "rssi_sd": [[...]],     # (nu, nv), [iu][iv]
+         "n_pos": [[...]], "n_neg": [[...]],                                 # optional: the counts
+         "motion": {"dt": 0.1, "transition": (7, 7), "velocity_mean": (7, 3), "velocity_sd": (7, 3)}}  # optional
+
+    Cell [iu][iv] covers u in u_min + cell [iu, iu + 1) (forwards of the antenna, m) and v in v_min + cell
+    [iv, iv + 1) (to its left); p_detect is p(d = 1 | Delta), rssi_mean and rssi_sd the mean and sd of the
+    natural log of the received power (Eq. 3.3) for readings in ``rssi_unit`` (``data.rfid.RFIDLog.log_rssi``),
+    which a log localized with the model must share."""
+    import json
+
+    g = sensor.grid
+    out = {"format": SENSOR_FORMAT, "note": note, "rssi_unit": rssi_unit, "kind": sensor.kind,
+           "grid": {"u_min": g.u_min, "u_max": g.u_max, "v_min": g.v_min, "v_max": g.v_max, "cell": g.cell},
+           "p_detect": sensor.p_detect.tolist(), "rssi_mean": sensor.rssi_mean.tolist(),
+           "rssi_sd": sensor.rssi_sd.tolist()}
+    if sensor.n_pos is not None:
+        out["n_pos"], out["n_neg"] = sensor.n_pos.tolist(), sensor.n_neg.tolist()
+    if motion is not None:
+        out["motion"] = {"dt": motion.dt, "transition": motion.transition.tolist(),
+                         "velocity_mean": motion.velocity_mean.tolist(), "velocity_sd": motion.velocity_sd.tolist()}
+    with open(path, "w") as f:
+        json.dump(out, f)
+
+
+def load_sensor(path) -> tuple[SensorModel, str, "MotionModel | None"]:
+    """(sensor model, rssi unit, motion model or None) from a ``save_sensor`` file; ValueError naming the file
+    and the field for another format or version, a missing field or a bad value."""
+    import json
+
+    where = f"sensor model {str(path)!r}"
+    try:
+        with open(path) as f:
+            raw = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{where}: no such file") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not JSON ({e})") from None
+    if not isinstance(raw, dict) or raw.get("format") != SENSOR_FORMAT:
+        got = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
+        raise ValueError(f"{where}: format: expected {SENSOR_FORMAT!r}, got {got!r}")
+    for key in ("rssi_unit", "kind", "grid", "p_detect", "rssi_mean", "rssi_sd"):
+        if key not in raw:
+            raise ValueError(f"{where}: {key}: missing")
+    if raw["rssi_unit"] not in RSSI_UNITS:
+        raise ValueError(f"{where}: rssi_unit: must be one of {RSSI_UNITS}, got {raw['rssi_unit']!r}")
+    if raw["kind"] not in KINDS:
+        raise ValueError(f"{where}: kind: must be one of {KINDS}, got {raw['kind']!r}")
+    try:
+        grid = Grid(**{k: float(raw["grid"][k]) for k in ("u_min", "u_max", "v_min", "v_max", "cell")})
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{where}: grid: must hold the numbers u_min, u_max, v_min, v_max, cell") from None
+    if not (grid.cell > 0 and min(grid.shape) >= 2):
+        raise ValueError(f"{where}: grid: needs cell > 0 and at least 2 x 2 cells, got {raw['grid']!r}")
+
+    def array(key, shape, low=-np.inf, high=np.inf, low_open=False, high_open=False):
+        try:
+            a = np.asarray(raw[key], float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: {key}: must be an array of numbers") from None
+        if a.shape != shape:
+            raise ValueError(f"{where}: {key}: must have shape {shape}, got {a.shape}")
+        ok = np.isfinite(a) & ((a > low) if low_open else (a >= low)) & ((a < high) if high_open else (a <= high))
+        if not ok.all():
+            raise ValueError(f"{where}: {key}: value out of range at {np.argwhere(~ok)[0].tolist()}")
+        return a
+
+    shape = grid.shape
+    counts = [array(k, shape, 0.0) if k in raw else None for k in ("n_pos", "n_neg")]
+    sensor = SensorModel(grid, array("p_detect", shape, 0.0, 1.0, True, True), array("rssi_mean", shape),
+                         array("rssi_sd", shape, 0.0, low_open=True), raw["kind"], *counts)
+    motion = None
+    if "motion" in raw:
+        m = raw["motion"]
+        if not isinstance(m, dict) or not all(k in m for k in ("dt", "transition", "velocity_mean", "velocity_sd")):
+            raise ValueError(f"{where}: motion: must hold dt, transition, velocity_mean and velocity_sd")
+        raw = {**raw, **{f"motion.{k}": v for k, v in m.items()}}
+        n = np.shape(m["transition"])[0] if np.ndim(m["transition"]) == 2 else 0
+        trans = array("motion.transition", (n, n), 0.0)
+        if n == 0 or not np.allclose(trans.sum(1), 1.0):
+            raise ValueError(f"{where}: motion.transition: must be a square matrix whose rows sum to one")
+        dt = float(array("motion.dt", (), 0.0, low_open=True))
+        motion = MotionModel(trans, array("motion.velocity_mean", (n, 3)),
+                             array("motion.velocity_sd", (n, 3), 0.0, low_open=True), dt)
+    return sensor, raw["rssi_unit"], motion
 
 
 def cone_model(grid: Grid, log_rssi: np.ndarray, p_inside: float = 0.2, p_outside: float = 0.005,

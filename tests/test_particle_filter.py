@@ -149,3 +149,50 @@ def test_ess_and_bad_arguments():
         pf.run(StaticMean(np.zeros((3, 2)), 1, 1, 1), 1)
     with pytest.raises(ValueError, match="liu_west_gamma"):
         pf.run(StaticMean(np.zeros((3, 2)), 1, 1, 1), 10, liu_west_gamma=0.2)
+
+
+def test_systematic_resampling_of_a_single_filter():
+    """The single-filter fast path (B = 1) returns exactly the batched path's answer for the same uniform (the
+    first filter of a batch draws the same uniform from the same generator), counts floor or ceil of N w, and is
+    unbiased."""
+    w = np.array([0.05, 0.3, 0.15, 0.02, 0.48])
+    other = np.full(5, 0.2)
+    for seed in range(50):
+        single = pf.systematic_resample(np.random.default_rng(seed), np.log(w)[None])
+        batched = pf.systematic_resample(np.random.default_rng(seed), np.log(np.stack([w, other])))
+        assert single.shape == (1, 5) and np.array_equal(single[0], batched[0])
+        c = np.bincount(single[0], minlength=5)
+        assert np.all((c == np.floor(5 * w)) | (c == np.ceil(5 * w)))
+    rng = np.random.default_rng(1)
+    counts = sum(np.bincount(pf.systematic_resample(rng, np.log(w)[None], 7)[0], minlength=5) for _ in range(3000))
+    assert np.allclose(counts / (3000 * 7), w, atol=0.01)
+
+
+class Counter(pf.StateSpaceModel):
+    """x_0 = a distinct label per particle, x_t = x_{t-1} + 1, and weights that favour some labels: resampling
+    shuffles the particles, and a correct genealogy gives paths that rise by exactly 1 per step."""
+
+    def __init__(self, n_steps):
+        self.n_steps = n_steps
+
+    def initial(self, rng, n):
+        return (1000.0 * np.arange(n))[None, :, None]
+
+    def transition(self, rng, t, x):
+        return x + 1.0
+
+    def log_observation(self, t, x):
+        return -4.0 * np.sin(x[..., 0] / 1000.0 * (t + 1)) ** 2
+
+
+def test_ancestral_paths_follow_the_genealogy():
+    out = pf.run(Counter(30), 50, seed=0, trace=lambda x: x.copy())
+    assert out.n_resampled[0] >= 3
+    traces, ancestors = out.history
+    assert traces.shape == (30, 1, 50, 1) and ancestors.shape == (30, 1, 50)
+    best = int(np.argmax(out.log_weights[0]))
+    path = pf.ancestral_path(out.history, [best])[:, 0, 0]
+    assert path[-1] == out.particles[0, best, 0]
+    assert np.array_equal(np.diff(path), np.ones(29)) and path[0] % 1000 == 0
+    assert any(not np.array_equal(a[0], np.arange(50)) for a in ancestors)
+    assert out.summaries == [] and pf.run(Counter(3), 5).history is None

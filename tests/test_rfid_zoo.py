@@ -50,7 +50,9 @@ def test_fit_numpyro_maps_tags_close_to_truth(office):
 
 @pytest.mark.parametrize("raw, field", [({"n_particles": 1}, "n_particles"), ({"kind": "both"}, "kind"),
                                         ({"sensor": "magic"}, "sensor"), ({"bogus": 1}, "unknown"),
-                                        ({"negative": "yes"}, "negative"), ({"max_range": 0.1}, "max_range")])
+                                        ({"negative": "yes"}, "negative"), ({"max_range": 0.1}, "max_range"),
+                                        ({"map_outlier": 1.0}, "map_outlier"), ({"rssi_unit": "dB"}, "rssi_unit"),
+                                        ({"init": "box"}, "init")])
 def test_bad_config_refused(raw, field):
     with pytest.raises(ValueError, match=field):
         zoo_rfid.load_config(raw)

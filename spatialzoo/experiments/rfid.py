@@ -7,6 +7,7 @@ function draws on ``ax=`` (``axes=`` for several panels; new axes when None) and
 ``spatialzoo.figures.save`` writes it.
 """
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -18,23 +19,45 @@ from spatialzoo.figures import axes_or_new, figure_of, save
 from spatialzoo.inference import rfid as inference
 from spatialzoo.models import rfid as models
 
-__all__ = ["LOCALIZATION_MODELS", "MAP_OUTLIER", "READ_RANGE", "SupermarketSetup", "bootstrap", "evaluate",
-           "localize", "negative_information_table", "plot_bootstrap", "plot_inverse_sensor_model",
-           "plot_localization", "plot_sensor_model", "plot_tag_estimates", "plot_trajectory", "pose_noise_sd",
-           "posterior_means", "run_bootstrap", "run_localization", "save"]
+__all__ = [
+    "LOCALIZATION_MODELS",
+    "MAP_OUTLIER",
+    "READ_RANGE",
+    "SupermarketSetup",
+    "bootstrap",
+    "evaluate",
+    "localize",
+    "localize_with_map",
+    "negative_information_table",
+    "plot_bootstrap",
+    "plot_inverse_sensor_model",
+    "plot_localization",
+    "plot_sensor_model",
+    "plot_tag_estimates",
+    "plot_trajectory",
+    "pose_noise_sd",
+    "posterior_means",
+    "read_bootstrap_inputs",
+    "run_bootstrap",
+    "run_localization",
+    "save",
+    "write_tag_map",
+]
 
 
 LOCALIZATION_MODELS = ("combined", "detection", "rssi", "gp_point", "gp_pose")
 
 
 MAP_OUTLIER = 0.3  # outlier weight of the robust likelihood when mapping tags (supermarket: issue 5; office)
-READ_RANGE = 7.0  # m, the simulated antennas' maximum reading range (``data.rfid.simulate_readings``)
+READ_RANGE = models.READ_RANGE  # m, the default tag region (the maximum reading range), as in ``fit rfid``
 
 
 def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False,
-                  table=None, map_outlier=MAP_OUTLIER, max_range=READ_RANGE):
+                  table=None, map_outlier=MAP_OUTLIER, max_range=READ_RANGE, init="first"):
     """Bootstrapping on ``log`` for each kind (skipped when ``table`` holds earlier results), plus the
-    semi-autonomous reference errors; returns (table, reference).
+    semi-autonomous reference errors; returns (table, reference). ``init``: the tag filters' initial law
+    (``inference.rfid.MappingSettings``; "first" reproduces the measurements below). A log without true tags
+    gives NaN errors and divergences and no reference (``bootstrap_runs``).
 
     The tags are mapped, in the bootstrap and in the reference alike, (a) from an initial box of half-width
     ``max_range`` (Sec. 3.3: "bounded by the maximum reading range of the antenna"; ``MappingSettings``'
@@ -49,19 +72,32 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
     ends behind RSSI-only: it converges more slowly from the cone model (0.53 m at iteration 0 against 0.32 m,
     still 0.14 m after 50 iterations) to a worse model (mapped by its RSSI part alone: 0.155 m; the RSSI
     bootstrap's model mapped as combined: 0.116 m; 3 seeds each)."""
+    table, reference, _ = bootstrap_runs(log, iterations, n_particles, seed, kinds, progress, table, map_outlier,
+                                         max_range, init)
+    return table, reference
+
+
+def bootstrap_runs(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False, table=None,
+                   map_outlier=MAP_OUTLIER, max_range=READ_RANGE, init="first", grid=models.DEFAULT_GRID):
+    """``run_bootstrap``'s (table, reference) and, per kind bootstrapped here, its final (sensor model, tag map)
+    (Sec. 3.2.2), the models on ``grid``. The reference (semi-autonomous model, Sec. 3.2.1) needs the true tags:
+    {} without them."""
     import pandas as pd
 
-    settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier)
-    reference_model = inference.semi_autonomous_model([log])
-    rows, reference = [], {}
+    settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier,
+                                         init=init)
+    reference_model = inference.semi_autonomous_model([log], grid) if log.has_true_tags else None
+    rows, reference, finals = [], {}, {}
     for kind in kinds:
         if table is None:
-            _, _, records = inference.bootstrap(log, kind, iterations, settings, reference_model, seed=seed,
-                                                progress=progress)
+            sensor, tm, records = inference.bootstrap(log, kind, iterations, settings, reference_model, grid,
+                                                      seed=seed, progress=progress)
             rows += [r._asdict() for r in records]
-        tm = inference.map_tags(log, reference_model.with_kind(kind), settings, seed=seed)
-        reference[kind] = float(inference.tag_errors(tm, log).mean())
-    return (pd.DataFrame(rows) if table is None else table), reference
+            finals[kind] = (sensor.with_kind(kind), tm)
+        if reference_model is not None:
+            tm = inference.map_tags(log, reference_model.with_kind(kind), settings, seed=seed)
+            reference[kind] = float(inference.tag_errors(tm, log).mean())
+    return (pd.DataFrame(rows) if table is None else table), reference, finals
 
 
 def negative_information_table(log, n_particles=300, seed=0):
@@ -112,9 +148,10 @@ class SupermarketSetup:
 
 def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats=1, progress=False,
                      unknown_tags="ignore", pose_noise=inference.DEFAULT_POSE_NOISE,
-                     outlier=inference.DEFAULT_OUTLIER):
+                     outlier=inference.DEFAULT_OUTLIER, path=False):
     """Localize every test log ``repeats`` times with each sensor model; one row per (model, log, repeat).
-    ``pose_noise`` and ``outlier`` (grid models only): see ``inference.rfid.Localization``.
+    ``pose_noise`` and ``outlier`` (grid models only): see ``inference.rfid.Localization``; ``path``: also the
+    most likely particle's ancestral path (``inference.rfid.localize``).
     Readings of tags that the training logs never detected (so the map lacks them) are left out and counted
     (column ignored_readings) unless ``unknown_tags="error"``."""
     import pandas as pd
@@ -125,7 +162,8 @@ def run_localization(setup, names=LOCALIZATION_MODELS, n_particles=2500, repeats
         for k, log in enumerate(setup.test):
             for rep in range(repeats):
                 res = inference.localize(log, obs, setup.tag_ids, setup.motion, n_particles, seed=rep,
-                                         progress=progress, unknown_tags=unknown_tags, pose_noise=pose_noise)
+                                         progress=progress, unknown_tags=unknown_tags, pose_noise=pose_noise,
+                                         path=path)
                 results[(name, k, rep)] = res
                 rows.append({"model": name, "log": k, "repeat": rep, "duration_s": log.duration,
                              "seconds": res.seconds, "ignored_readings": res.n_ignored,
@@ -140,16 +178,48 @@ def pose_noise_sd(sd: float) -> tuple[float, float, float]:
     return (sd, sd, sd / 2)
 
 
+def write_tag_map(path, tag_map) -> Path:
+    """A tag map file: columns id (text), x, y (posterior mean, m) and spread (sqrt of the mean posterior
+    variance per axis, m), one row per mapped tag; ``data.rfid.load_tag_map`` reads it."""
+    import pandas as pd
+
+    pd.DataFrame({"id": tag_map.tag_ids, "x": tag_map.mean[:, 0], "y": tag_map.mean[:, 1],
+                  "spread": inference.tag_spreads(tag_map)}).to_csv(path, index=False, float_format="%.4f")
+    return Path(path)
+
+
+def read_bootstrap_inputs(data_path=None, rssi_unit="linear"):
+    """The log ``rfid bootstrap`` maps: poses, readings, antennas and map needed, true tags (P_tags.csv) not."""
+    return data.load_log(data_path, rssi_unit=rssi_unit, require_tags=False)
+
+
 def bootstrap(out, log, *, kinds=models.KINDS, iterations=25, n_particles=300, seed=0, map_outlier=MAP_OUTLIER,
-              max_range=READ_RANGE, progress=True):
-    """``spatialzoo rfid bootstrap``: ``run_bootstrap`` on ``log``; writes bootstrap.csv and bootstrap.png in
-    ``out``; returns (table, reference)."""
+              max_range=READ_RANGE, init="readings", grid=models.DEFAULT_GRID, progress=True):
+    """``spatialzoo rfid bootstrap``: ``bootstrap_runs`` on ``log`` (true tags optional); writes in ``out``
+    bootstrap.csv (per kind and iteration: errors and divergences, NaN without true tags), bootstrap.png (Fig.
+    3.6; without true tags the estimated tag map), and the result of the first of ``kinds``: tags.csv
+    (``write_tag_map``) and sensor.json (``models.rfid.save_sensor``: the learned sensor model, with the motion
+    model of Sec. 3.4 learned from the log's labelled poses, all ``rfid localize --tags --sensor`` needs); with
+    several kinds also tags_KIND.csv and sensor_KIND.json for each. ``grid``: that of the sensor models (it
+    should cover the readers' reading range). Returns (table, reference)."""
     out = Path(out)
-    table, reference = run_bootstrap(log, iterations, n_particles, seed, kinds, progress=progress,
-                                     map_outlier=map_outlier, max_range=max_range)
+    table, reference, finals = bootstrap_runs(log, iterations, n_particles, seed, kinds, progress=progress,
+                                              map_outlier=map_outlier, max_range=max_range, init=init, grid=grid)
+    motion = models.learn_motion_model([log.poses[["x", "y", "theta", "motion_state"]].to_numpy(float)])
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "bootstrap.csv", index=False)
-    save(plot_bootstrap(table, reference), out / "bootstrap.png")
+    names = [("", kinds[0])] + ([(f"_{k}", k) for k in kinds] if len(kinds) > 1 else [])
+    for suffix, kind in names:
+        sensor, tm = finals[kind]
+        write_tag_map(out / f"tags{suffix}.csv", tm)
+        models.save_sensor(out / f"sensor{suffix}.json", sensor, log.rssi_unit, motion,
+                           note=f"rfid bootstrap, {kind}, {iterations} iterations, {n_particles} particles, seed "
+                                f"{seed}, map_outlier {map_outlier}, max_range {max_range}, init {init}")
+    if log.has_true_tags:
+        save(plot_bootstrap(table, reference), out / "bootstrap.png")
+    else:
+        tm = finals[kinds[0]][1]
+        save(plot_tag_estimates({f"bootstrapped ({kinds[0]})": (tm.tag_ids, tm.mean)}, log), out / "bootstrap.png")
     return table, reference
 
 
@@ -167,18 +237,93 @@ def localize(out, model="combined", *, data_path=None, scale=0.25, particles=250
         # that the training logs read (``map_tags`` on their concatenation)
         log = data.load_log(data_path)
         train = data.supermarket_logs("train", scale, seed)
-        data.check_tags_known(log.readings, inference.mapped_tag_ids(data.concatenate_logs(train)))
+        data.check_tags_known(log.readings, inference.mapped_tag_ids(data.concatenate_logs(train)),
+                              f"the tag map of the simulated supermarket's training logs (scale {scale}, seed {seed}; --tags and --sensor "
+                              "give your own)")
     setup = SupermarketSetup(scale, seed, progress=progress, train=train)
     if log is not None:
         setup.test = [log]
-        data.check_tags_known(log.readings, setup.tag_ids)
+        data.check_tags_known(log.readings, setup.tag_ids,
+                              f"the tag map of the simulated supermarket's training logs (scale {scale}, seed {seed}; --tags and --sensor "
+                              "give your own)")
     table, results = run_localization(setup, (model,), particles, 1, progress=progress,
                                       unknown_tags="error" if data_path is not None else "ignore",
-                                      pose_noise=roughening, outlier=outlier)
+                                      pose_noise=roughening, outlier=outlier, path=True)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "localization.csv", index=False)
+    write_trajectory(out / "trajectory.csv", results[(model, 0, 0)], setup.test[0])
     save(plot_trajectory(results[(model, 0, 0)], setup.test[0]), out / "trajectory.png")
+    return table
+
+
+def write_trajectory(path, result, log) -> Path:
+    """trajectory.csv: per cycle t (s) and the estimated pose x, y (m), theta (rad) as the weighted particle
+    mean, and path_x, path_y, path_theta along the ancestral path of the final most likely particle (the
+    thesis' "trajectory of the most likely particle", smoothed by its genealogy)."""
+    import pandas as pd
+
+    cols = {"t": log.poses.t.to_numpy(float)[: len(result.mean_pose)], "x": result.mean_pose[:, 0],
+            "y": result.mean_pose[:, 1], "theta": result.mean_pose[:, 2]}
+    if result.path_pose is not None:
+        cols |= {"path_x": result.path_pose[:, 0], "path_y": result.path_pose[:, 1],
+                 "path_theta": result.path_pose[:, 2]}
+    pd.DataFrame(cols).to_csv(path, index=False, float_format="%.4f")
+    return Path(path)
+
+
+def localize_with_map(out, model, data_path, tags_path, sensor_path, *, train_path=None, rssi_unit=None,
+                      start=None, particles=2500, seed=0, pose_noise=inference.DEFAULT_POSE_NOISE[0],
+                      outlier=inference.DEFAULT_OUTLIER, progress=True):
+    """``spatialzoo rfid localize --data --tags --sensor``: MCL (Sec. 3.4) of the log ``data_path`` (its map,
+    antennas and readings; its poses only to score the result, or to start from when ``start`` is None) with
+    the tag map ``tags_path`` (``data.rfid.load_tag_map``) and the sensor and motion models of ``sensor_path``
+    (``models.rfid.load_sensor``, as ``rfid bootstrap`` writes them); the GP models (Sec. 3.5.3) are trained on
+    the detections of ``train_path``, a log with known poses of the same tags. ``rssi_unit``: that of the log
+    (default: the sensor model's; they must agree). Every input is checked before anything runs or is written.
+    Writes localization.csv (with errors when the log has true poses), trajectory.csv (``write_trajectory``) and
+    trajectory.png in ``out``; returns the localization table."""
+    import pandas as pd
+
+    if model not in LOCALIZATION_MODELS:
+        raise ValueError(f"model: must be one of {LOCALIZATION_MODELS}, got {model!r}")
+    roughening = pose_noise_sd(pose_noise)
+    sensor, unit, motion = models.load_sensor(sensor_path)
+    if motion is None:
+        raise ValueError(f"sensor model {str(sensor_path)!r}: motion: missing; localization needs the motion model "
+                         "(rfid bootstrap writes it)")
+    if rssi_unit is not None and rssi_unit != unit:
+        raise ValueError(f"rssi_unit: the log's readings are given as {rssi_unit!r}, but the sensor model "
+                         f"{str(sensor_path)!r} was learned from {unit!r} readings")
+    tags = data.load_tag_map(tags_path)
+    prefix = data.log_prefix(data_path)
+    log = data.load_log(prefix, rssi_unit=unit, require_tags=False, require_poses=start is None)
+    data.check_tags_known(log.readings, tags.tag, f"the tag map {str(tags_path)!r} (readings of "
+                                                   f"{prefix + '_readings.csv'!r})")
+    tag_ids, tag_xy = tags.tag.tolist(), tags[["x", "y"]].to_numpy(float)
+    if model in models.KINDS:
+        obs = inference.GridObservation(sensor.with_kind(model), tag_xy, outlier)
+    else:
+        if train_path is None:
+            raise ValueError(f"--train: model {model!r} learns its GP maps from a log with known poses of the "
+                             "mapped tags; give its prefix")
+        train = data.load_log(train_path, rssi_unit=unit, require_tags=False)
+        keep = train.readings.tag.isin(set(tag_ids)).to_numpy()
+        train = data.RFIDLog(train.readings[keep].reset_index(drop=True), train.poses, train.antennas, train.world,
+                             np.asarray(train.cycle)[keep], unit)
+        obs = inference.GPObservation(inference.gp_maps_from_logs([train], tag_ids, model.split("_")[1]))
+    res = inference.localize(log, obs, tag_ids, motion, particles, seed=seed, progress=progress,
+                             unknown_tags="error", pose_noise=roughening, start=start, path=True)
+    row = {"model": model, "duration_s": log.duration, "seconds": res.seconds, "ignored_readings": res.n_ignored}
+    if log.has_true_poses:
+        row |= inference.localization_errors(res, log)
+    table = pd.DataFrame([row])
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "localization.csv", index=False)
+    write_trajectory(out / "trajectory.csv", res, log)
+    world = dataclasses.replace(log.world, tags=tags[["tag", "x", "y"]])
+    save(plot_trajectory(res, dataclasses.replace(log, world=world)), out / "trajectory.png")
     return table
 
 
@@ -358,11 +503,16 @@ def plot_localization(table, axes=None):
 
 
 def plot_trajectory(result, log: data.RFIDLog, ax=None):
-    """Fig. 3.7: estimated (black) versus ground-truth (red) trajectory."""
+    """Fig. 3.7: estimated (black; blue: the most likely particle's ancestral path, where the result has it)
+    versus ground-truth (red, where the log has true poses) trajectory."""
     ax = axes_or_new(ax, figsize=(9, 6))
     draw_map(ax, log.world)
-    ax.plot(log.poses.x, log.poses.y, color="tab:red", lw=1.2, label="ground truth")
+    if log.has_true_poses:
+        ax.plot(log.poses.x, log.poses.y, color="tab:red", lw=1.2, label="ground truth")
     ax.plot(result.best_pose[:, 0], result.best_pose[:, 1], color="k", lw=0.8, label="estimate (best particle)")
+    if result.path_pose is not None:
+        ax.plot(result.path_pose[:, 0], result.path_pose[:, 1], color="tab:blue", lw=0.8,
+                label="most likely particle's path")
     ax.scatter(log.world.tags.x, log.world.tags.y, s=3, color="tab:green", label="tags")
     ax.set_aspect("equal")
     ax.legend(fontsize=8)

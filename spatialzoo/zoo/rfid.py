@@ -1,9 +1,13 @@
 """Zoo adapter for Chapter 3: mapping the RFID tags of a log from known poses (Sec. 3.3).
 
-Samplers: ``pf`` (one particle filter per tag, Liu-West moves; chains are independent filters, draws are
-resampled particles) and ``numpyro`` (NUTS over all tag locations at once, bilinear grid sensor model). Both use
-the sensor model of Eq. (3.3) learned semi-autonomously (Sec. 3.2.1) from the log's true tags, or the plain cone
-model. Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
+Samplers: ``pf`` (one particle filter per tag; config ``init`` "readings", the default, draws each tag's
+particles from all of its detections at once and weights them by Eq. 3.4, ``inference.rfid.ReadingsTagMapping``;
+"first" is the thesis' sequential filter with Liu-West moves; chains are independent filters, draws are resampled
+particles) and ``numpyro`` (NUTS over all tag locations at once, bilinear grid sensor model). Both use the sensor
+model of Eq. (3.3) learned semi-autonomously (Sec. 3.2.1) from the log's true tags, or the plain cone model.
+Config keys (``models.rfid.RFIDConfig``): ``max_range`` (default ``READ_RANGE`` = 7 m, as ``rfid bootstrap``),
+``map_outlier`` (the robust likelihood, pf only; ``rfid bootstrap --map-outlier``), ``rssi_unit`` (linear or
+dbm). Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
 (the experiments live in ``spatialzoo.experiments.rfid``; this module holds config, dispatch and the fit).
 """
 
@@ -34,18 +38,34 @@ from spatialzoo.zoo import RunSettings, ZooModel
 
 
 def load_data(path: str | None) -> data.RFIDLog:
-    """The log with file prefix ``path`` (P_readings.csv, ...); None: the shipped office log."""
-    return data.load_log(path)
+    """The log with file prefix ``path`` (P_readings.csv, ...); None: the shipped office log. The CLI loads the
+    data before the config, so the RSSI are checked here only for being finite numbers (read as "dbm", which
+    takes any sign); ``fit`` and ``plot`` read them in the config's ``rssi_unit`` (``in_unit``)."""
+    return data.load_log(path, rssi_unit="dbm")
+
+
+def in_unit(log: data.RFIDLog, cfg: RFIDConfig) -> data.RFIDLog:
+    """``log`` with its RSSI read in ``cfg.rssi_unit`` (linear: ValueError for a reading <= 0)."""
+    import dataclasses
+
+    return data.validate_log(dataclasses.replace(log, rssi_unit=cfg.rssi_unit))
 
 
 def sensor_for(log: data.RFIDLog, cfg: RFIDConfig) -> models.SensorModel:
+    """The sensor model ``cfg.sensor`` of ``log`` (its RSSI read in ``cfg.rssi_unit``: ``in_unit``)."""
     if cfg.sensor == "cone":
-        return models.cone_model(models.Grid(), np.log(log.readings.rssi.to_numpy()), kind=cfg.kind)
+        return models.cone_model(models.Grid(), log.log_rssi(), kind=cfg.kind)
     return inference.semi_autonomous_model([log]).with_kind(cfg.kind)
 
 
+def mapping_settings(cfg: RFIDConfig) -> inference.MappingSettings:
+    """The tag filters' settings of a ``fit rfid`` config."""
+    return inference.MappingSettings(cfg.n_particles, cfg.negative, cfg.max_range, cfg.liu_west_gamma,
+                                     cfg.map_outlier, cfg.init)
+
+
 def _pf_draws(log, sensor, cfg: RFIDConfig, settings: RunSettings, n_tags: int) -> Draws:
-    mapping = inference.MappingSettings(cfg.n_particles, cfg.negative, cfg.max_range, cfg.liu_west_gamma)
+    mapping = mapping_settings(cfg)
     start = time.perf_counter()
     tm = inference.map_tags(log, sensor, mapping, seed=settings.seed, replicas=settings.chains,
                             progress=settings.progress)
@@ -64,6 +84,10 @@ def _pf_draws(log, sensor, cfg: RFIDConfig, settings: RunSettings, n_tags: int) 
 def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings):
     if sampler not in MODEL.samplers:
         raise ValueError(f"sampler: rfid has samplers {', '.join(MODEL.samplers)}, not {sampler!r}")
+    if sampler == "numpyro" and cfg.map_outlier > 0:
+        raise ValueError("config.map_outlier: the numpyro twin targets the plain Eq. (3.3); set 0 or use "
+                         "--sampler pf")
+    log = in_unit(log, cfg)
     sensor = sensor_for(log, cfg)
     ids = [t for t in log.world.tags.tag if t in set(log.readings.tag)]
     ids += sorted(set(log.readings.tag) - set(ids))
@@ -78,9 +102,10 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
     dims = {"tag_x": ["tag"], "tag_y": ["tag"], "final_ess": ["tag"], "reading_tag": ["reading"],
             "reading_antenna": ["reading"], "reading_rssi": ["reading"]}
     return result.to_inference_data(
-        observed_data={"reading_tag": det.tag, "reading_antenna": det.antenna, "reading_rssi": np.exp(det.log_rssi)},
+        observed_data={"reading_tag": det.tag, "reading_antenna": det.antenna,
+                       "reading_rssi": log.readings.rssi.to_numpy(float)},
         dims=dims, coords={"tag": np.array(ids), "reading": np.arange(len(det.tag))},
-        attrs={"kind": cfg.kind, "sensor": cfg.sensor, "negative": int(cfg.negative)})
+        attrs={"kind": cfg.kind, "sensor": cfg.sensor, "negative": int(cfg.negative), "rssi_unit": cfg.rssi_unit})
 
 
 def tag_error_table(idatas: Mapping, log: data.RFIDLog):
@@ -112,7 +137,7 @@ def plot(idatas, log, cfg, out_dir: Path) -> list[Path]:
     inverse for two RSSI levels (Fig. 3.2)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    sensor = sensor_for(log, cfg)
+    sensor = sensor_for(in_unit(log, cfg), cfg)
     estimates = {k: experiments.posterior_means(v) for k, v in idatas.items()}
     return [save(experiments.plot_tag_estimates(estimates, log), out_dir / "rfid_tags.png"),
             save(experiments.plot_sensor_model(sensor), out_dir / "rfid_sensor_model.png"),
@@ -121,24 +146,55 @@ def plot(idatas, log, cfg, out_dir: Path) -> list[Path]:
 
 # ------------------------------------------------------------------------------------------- chapter verbs
 def _cmd_bootstrap(args, models_) -> int:
-    log = data.load_log(args.data)
+    grid = _grid(args.grid)
+    log = experiments.read_bootstrap_inputs(args.data, args.rssi_unit)
     kinds = models.KINDS if args.kind == "all" else (args.kind,)
     table, reference = experiments.bootstrap(args.out, log, kinds=kinds, iterations=args.iterations,
                                              n_particles=args.particles, seed=args.seed,
-                                             map_outlier=args.map_outlier, max_range=args.max_range)
+                                             map_outlier=args.map_outlier, max_range=args.max_range,
+                                             init=args.init, grid=grid)
     last = table[table.iteration == table.iteration.max()]
-    print(last.to_string(index=False))
-    print("semi-autonomous reference error [m]:", {k: round(v, 3) for k, v in reference.items()})
-    print(f"wrote {args.out / 'bootstrap.csv'} and {args.out / 'bootstrap.png'}")
+    if log.has_true_tags:
+        print(last.to_string(index=False))
+        print("semi-autonomous reference error [m]:", {k: round(v, 3) for k, v in reference.items()})
+    else:
+        print(f"no true tags (no {data.log_prefix(args.data)}_tags.csv): {len(last)} kind(s) bootstrapped, "
+              "errors not measured")
+    extra = ", tags_KIND.csv, sensor_KIND.json" if len(kinds) > 1 else ""
+    print(f"wrote {args.out / 'bootstrap.csv'}, {args.out / 'bootstrap.png'}, {args.out / 'tags.csv'} and "
+          f"{args.out / 'sensor.json'} ({kinds[0]}{extra})")
     return 0
 
 
+def _grid(extent) -> models.Grid:
+    """The sensor grid of ``--grid U_MIN U_MAX V_MIN V_MAX`` (m, 0.25 m cells); ValueError for an empty one."""
+    u_min, u_max, v_min, v_max = extent
+    if not (u_min < 0 < u_max and v_min < 0 < v_max and min(u_max - u_min, v_max - v_min) >= 0.5):
+        raise ValueError(f"--grid: needs U_MIN < 0 < U_MAX and V_MIN < 0 < V_MAX, at least 0.5 m each way, got "
+                         f"{list(extent)}")
+    return models.Grid(u_min, u_max, v_min, v_max)
+
+
 def _cmd_localize(args, models_) -> int:
-    table = experiments.localize(args.out, args.model, data_path=args.data, scale=args.scale,
-                                 particles=args.particles, seed=args.seed, pose_noise=args.pose_noise,
-                                 outlier=args.outlier)
+    if (args.tags is None) != (args.sensor is None):
+        raise ValueError("--tags and --sensor: give both (a tag map and a sensor model, e.g. from rfid bootstrap) "
+                         "or neither (the simulated supermarket)")
+    if args.tags is not None:
+        if args.data is None:
+            raise ValueError("--data: give the log to localize with --tags and --sensor")
+        table = experiments.localize_with_map(
+            args.out, args.model, args.data, args.tags, args.sensor, train_path=args.train,
+            rssi_unit=args.rssi_unit, start=args.start, particles=args.particles, seed=args.seed,
+            pose_noise=args.pose_noise, outlier=args.outlier)
+    else:
+        for flag in ("train", "rssi_unit", "start"):
+            if getattr(args, flag) is not None:
+                raise ValueError(f"--{flag.replace('_', '-')}: only with --tags and --sensor")
+        table = experiments.localize(args.out, args.model, data_path=args.data, scale=args.scale,
+                                     particles=args.particles, seed=args.seed, pose_noise=args.pose_noise,
+                                     outlier=args.outlier)
     print(table.to_string(index=False))
-    print(f"wrote {args.out / 'localization.csv'} and {args.out / 'trajectory.png'}")
+    print(f"wrote {args.out / 'localization.csv'}, {args.out / 'trajectory.csv'} and {args.out / 'trajectory.png'}")
     return 0
 
 
@@ -163,7 +219,15 @@ def add_commands(subparsers) -> None:
     rfid = subparsers.add_parser("rfid", help="Chapter 3 jobs: bootstrap, localize, evaluate")
     sub = rfid.add_subparsers(dest="rfid_command", required=True)
     boot = sub.add_parser("bootstrap", help="bootstrap the sensor model on a log (Fig. 3.6)")
-    boot.add_argument("--data", default=None, help="log file prefix; default: the shipped office log")
+    boot.add_argument("--data", default=None,
+                      help="log file prefix (P_readings.csv, P_poses.csv, P_antennas.csv, P_map.npz; P_tags.csv, the "
+                           "true tags, optional: with it the errors and the semi-autonomous reference are reported); "
+                           "default: the shipped office log")
+    boot.add_argument("--rssi-unit", default="linear", choices=models.RSSI_UNITS,
+                      help="unit of readings.rssi: linear (received power, positive) or dbm")
+    boot.add_argument("--init", default="readings", choices=models.INITS,
+                      help="tag filters' initial law: readings (all of a tag's detections; cannot be stranded by "
+                           "an early far reading) or first (the thesis: box around the first detection)")
     boot.add_argument("--kind", default="all", choices=("all",) + models.KINDS)
     boot.add_argument("--iterations", type=int, default=25)
     boot.add_argument("--particles", type=int, default=300)
@@ -171,12 +235,34 @@ def add_commands(subparsers) -> None:
     boot.add_argument("--map-outlier", type=float, default=experiments.MAP_OUTLIER,
                       help="outlier weight of the robust likelihood when mapping the tags; 0 = the thesis' Eq. 3.3")
     boot.add_argument("--max-range", type=float, default=experiments.READ_RANGE,
-                      help="half-width (m) of each tag filter's initial box around its first detection pose")
+                      help="half-width (m) of each tag's region around the antennas that read it (init first: "
+                           "around its first detection): the readers' maximum reading range; default "
+                           f"{experiments.READ_RANGE:g} m, as fit rfid's max_range (UHF at full power; less for "
+                           "near-field readers)")
+    g = models.DEFAULT_GRID
+    boot.add_argument("--grid", type=float, nargs=4, default=(g.u_min, g.u_max, g.v_min, g.v_max),
+                      metavar=("U_MIN", "U_MAX", "V_MIN", "V_MAX"),
+                      help="extent (m) of the sensor model's grid around the antenna, u forwards, v to the left "
+                           f"(0.25 m cells); default {g.u_min:g} {g.u_max:g} {g.v_min:g} {g.v_max:g} (Fig. 3.1); "
+                           "it should cover the reading range")
     boot.add_argument("--out", type=Path, required=True)
     boot.set_defaults(func=_cmd_bootstrap)
-    loc = sub.add_parser("localize", help="MCL on the supermarket test logs (or --data) with mapped tags")
+    loc = sub.add_parser("localize", help="MCL of a log (--data) with a tag map and sensor model (--tags, "
+                                          "--sensor), or of the simulated supermarket's test logs")
     loc.add_argument("--model", default="combined", help=f"one of {', '.join(experiments.LOCALIZATION_MODELS)}")
-    loc.add_argument("--data", default=None, help="log prefix to localize instead of the first test log")
+    loc.add_argument("--data", default=None, help="log prefix to localize instead of the first test log (with "
+                                                  "--tags: P_readings.csv, P_antennas.csv, P_map.npz; P_poses.csv "
+                                                  "optional with --start, and used for errors when present)")
+    loc.add_argument("--tags", type=Path, default=None, help="tag map CSV (id, x, y[, spread]), e.g. rfid bootstrap's "
+                                                             "tags.csv")
+    loc.add_argument("--sensor", type=Path, default=None,
+                     help="sensor model JSON (format spatialzoo.rfid.sensor/1), e.g. rfid bootstrap's sensor.json")
+    loc.add_argument("--train", default=None, help="with --tags, for gp_point and gp_pose: prefix of a log with "
+                                                   "known poses of the mapped tags to learn the GP maps from")
+    loc.add_argument("--rssi-unit", default=None, choices=models.RSSI_UNITS,
+                     help="unit of the log's readings.rssi (default: the sensor model's; must agree with it)")
+    loc.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
+                     help="start pose (m, m, rad); default: the log's first true pose")
     loc.add_argument("--scale", type=float, default=0.25, help="length of the simulated supermarket logs")
     loc.add_argument("--particles", type=int, default=2500)
     loc.add_argument("--seed", type=int, default=0)
