@@ -3,6 +3,10 @@
 The simulator draws from three fixed 2-D Gaussians and keeps only points inside [-0.1, 0.1]^2 (rejection), so it
 is a finite, truncated mixture — not the DP mixture under test. ``python -m spatialzoo.data.dpgmm`` rewrites the
 shipped default ``default/dpgmm.csv`` (300 points, seed 2013).
+
+``simulate_benchmark`` is the scaling benchmark's generator, the DPMM papers' protocol (DPMMSubClusters'
+``generate_gaussian_data``, Dinari et al. 2019): K components with Dirichlet(1) weights, means ~ N(0, 100 I) and
+covariances ~ InvWishart(d + 2, I) — a finite mixture, again not the model under test.
 """
 
 import csv
@@ -31,6 +35,18 @@ def simulate(rng: np.random.Generator, n: int = 300) -> np.ndarray:
         if np.all(np.abs(p) <= 0.1):
             points.append(p)
     return np.array(points)
+
+
+def simulate_benchmark(rng: np.random.Generator, n: int, d: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(points (n, d), true component (n,)) from the DPMM benchmark mixture described above."""
+    from scipy.stats import invwishart
+
+    weights = rng.dirichlet(np.ones(k))
+    labels = rng.choice(k, size=n, p=weights)
+    means = rng.normal(scale=10.0, size=(k, d))
+    covs = np.reshape(invwishart(df=d + 2, scale=np.eye(d)).rvs(size=k, random_state=rng), (k, d, d))
+    noise = np.einsum("nij,nj->ni", np.linalg.cholesky(covs)[labels], rng.standard_normal((n, d)))
+    return means[labels] + noise, labels
 
 
 def load(path: str | Path | None = None) -> np.ndarray:

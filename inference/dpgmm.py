@@ -1,20 +1,28 @@
 """Posterior inference for the DP Gaussian mixture (thesis Sec. 2.5.1): the hand-written collapsed Gibbs sampler
-over the Chinese-restaurant representation, and NUTS on the truncated stick-breaking twin.
+over the Chinese-restaurant representation, and NUTS on the truncated stick-breaking twin. The sub-cluster
+split/merge sampler lives in ``spatialzoo.inference.dpgmm_subcluster`` and shares this module's state and runner.
 
 Collapsed Gibbs (Eq. 2.82). A sweep visits the points in a random order; point i leaves its cluster and rejoins
 an occupied cluster k with probability proportional to n_k t(x_i | x[k]) or a new one with probability
 proportional to alpha t(x_i | prior), the t densities being the normal-Wishart predictives of Eq. A.7. The state
 keeps, per cluster slot, the sufficient statistics (n, sum x, sum x x^T) and the inverse Cholesky factor of
-the predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates all slots in one vectorized
-matrix-vector product. There are N slots, so a new cluster always has room and the kernel is exact. Empty slots all carry
-the prior predictive; only the first empty slot is offered as "the new cluster".
+the predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates every slot in one vectorized
+matrix-vector product. There are ``capacity`` slots, a few more than the occupied clusters, so a point costs
+O(K d^2), not O(N d^2). Empty slots carry the prior predictive and only the first empty one is offered as "the
+new cluster". A point that finds no empty slot marks the state ``overflow``; the runner then doubles the
+capacity and repeats the block from the same keys. Each point's draw inverts the CDF of its conditional with one
+uniform, and empty slots past the last occupied one weigh nothing, so the draws do not depend on the capacity:
+the repeated block is the block an unbounded sampler would have run, and the kernel stays exact.
 
-The sampler follows blackjax's shape: ``build_kernel(config, n, d)`` returns ``init(x, assignment) -> GibbsState``
-and ``step(key, state) -> (GibbsState, GibbsInfo)``; chains are vmapped and sweeps run in jitted blocks.
+The sampler follows blackjax's shape: ``build_kernel(config, n, d, capacity)`` returns ``init(x, assignment) ->
+GibbsState`` and ``step(key, state) -> (GibbsState, GibbsInfo)``; chains are vmapped and sweeps run in jitted
+blocks (``run_chains``, compiled ahead of time so that ``compile_seconds`` is reported apart).
 """
 
 import functools
+import os
 import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -26,8 +34,56 @@ from numpyro.infer import MCMC, NUTS
 from tqdm.auto import tqdm
 
 from spatialzoo.models import dpgmm as model
-from spatialzoo.models.conjugate import nw_predictive
+from spatialzoo.models.conjugate import NormalWishart, nw_predictive
 from spatialzoo.models.processes import crp_sample, relabel_by_first_appearance
+
+
+class Predictive(NamedTuple):
+    """The Eq. A.7 predictive t of each slot, factored for repeated evaluation (leading axes: slots)."""
+
+    df: jnp.ndarray  # degrees of freedom
+    loc: jnp.ndarray  # (..., d) location
+    whiten: jnp.ndarray  # (..., d, d) inverse Cholesky factor W of the scale: maha = |W (x - loc)|^2
+    log_norm: jnp.ndarray  # the x-independent part of log t (Eq. A.8)
+
+
+def predictive_cache(prior: NormalWishart, counts, sx, sxx) -> Predictive:
+    """The A.7 predictive of clusters with statistics (counts, sx, sxx), batched over leading axes."""
+    d = prior.dim
+    df, loc, scale = nw_predictive(prior, counts, sx, sxx)
+    chol = jnp.linalg.cholesky(scale)
+    whiten = solve_triangular(chol, jnp.broadcast_to(jnp.eye(d), chol.shape), lower=True)
+    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
+    return Predictive(df, loc, whiten, log_norm)
+
+
+def log_predictive(pred: Predictive, x):
+    """log t(x | cluster) (Eq. A.8) for x broadcasting against ``pred.loc``."""
+    white = jnp.einsum("...ij,...j->...i", pred.whiten, x - pred.loc)
+    d = pred.loc.shape[-1]
+    return pred.log_norm - 0.5 * (pred.df + d) * jnp.log1p(jnp.sum(white**2, axis=-1) / pred.df)
+
+
+def log_predictive_points(pred: Predictive, x):
+    """log t(x_n | cluster k) (Eq. A.8) of every point x (N, d) under every cluster of ``pred`` (K,): (N, K), the
+    whitening done as one matrix product."""
+    white = jnp.einsum("nj,kij->nki", x, pred.whiten) - jnp.einsum("kij,kj->ki", pred.whiten, pred.loc)
+    d = pred.loc.shape[-1]
+    return pred.log_norm - 0.5 * (pred.df + d) * jnp.log1p(jnp.sum(white**2, axis=-1) / pred.df)
+
+
+def categorical_inverse_cdf(u, logits):
+    """The category k whose CDF interval holds u in (0, 1), for unnormalized ``logits`` (batched over leading
+    axes). Slots of weight zero (-inf) appended at the end change no draw."""
+    weights = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    cdf = jnp.cumsum(weights, axis=-1)
+    return jnp.sum(cdf < u[..., None] * cdf[..., -1:], axis=-1).astype(jnp.int32)
+
+
+def uniform(key, shape=()):
+    """Uniform draws in (0, 1), as ``categorical_inverse_cdf`` needs."""
+    return jax.random.uniform(key, shape, minval=jnp.finfo(jnp.float64).tiny)
 
 
 class GibbsState(NamedTuple):
@@ -36,10 +92,8 @@ class GibbsState(NamedTuple):
     counts: jnp.ndarray  # (K,) points per slot
     sx: jnp.ndarray  # (K, d) sum of points per slot
     sxx: jnp.ndarray  # (K, d, d) sum of outer products per slot
-    df: jnp.ndarray  # (K,) predictive degrees of freedom (Eq. A.7)
-    loc: jnp.ndarray  # (K, d) predictive location
-    whiten: jnp.ndarray  # (K, d, d) inverse Cholesky factor W of the predictive scale: maha = |W (x - loc)|^2
-    log_norm: jnp.ndarray  # (K,) the x-independent part of log t (Eq. A.8)
+    pred: Predictive  # per slot
+    overflow: jnp.ndarray  # () a point found no empty slot: the block must be repeated with more slots
 
 
 class GibbsInfo(NamedTuple):
@@ -49,45 +103,34 @@ class GibbsInfo(NamedTuple):
 
 
 class GibbsKernel(NamedTuple):
-    init: callable  # (x (N, d), assignment (N,)) -> GibbsState
-    step: callable  # (key, GibbsState) -> (GibbsState, GibbsInfo): one sweep in random order
-    point_conditional: callable  # (GibbsState, i) -> normalized log p(c_i = slot | c_-i, x) of Eq. 2.82
+    init: Callable  # (x (N, d), assignment (N,)) -> GibbsState
+    step: Callable  # (key, GibbsState) -> (GibbsState, GibbsInfo): one sweep in random order
+    point_conditional: Callable  # (GibbsState, i) -> normalized log p(c_i = slot | c_-i, x) of Eq. 2.82
+    visit: Callable  # (key, GibbsState, order (M,)) -> (GibbsState, GibbsInfo): Eq. 2.82 for the points in order
 
 
-def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
-    """The collapsed Gibbs kernel of Eq. 2.82 for N = ``n`` points in d = ``d`` dimensions (the data live in
-    the state, so a joint-distribution test can regenerate them between sweeps)."""
+def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None = None) -> GibbsKernel:
+    """The collapsed Gibbs kernel of Eq. 2.82 for N = ``n`` points in d = ``d`` dimensions over ``capacity``
+    cluster slots (default n: never overflows). The data live in the state, so a joint-distribution test can
+    regenerate them between sweeps."""
+    capacity = n if capacity is None else capacity
     prior = config.prior(d)
     log_alpha = jnp.log(config.alpha)
-
-    def predictive_cache(counts, sx, sxx):
-        df, loc, scale = nw_predictive(prior, counts, sx, sxx)
-        chol = jnp.linalg.cholesky(scale)
-        eye = jnp.broadcast_to(jnp.eye(d), chol.shape)
-        whiten = solve_triangular(chol, eye, lower=True)
-        half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
-        log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
-        return df, loc, whiten, log_norm
 
     def init(x, assignment) -> GibbsState:
         x = jnp.asarray(x, dtype=jnp.float64)
         assignment = jnp.asarray(assignment, dtype=jnp.int32)
-        counts, sx, sxx = model.cluster_stats(x, assignment, n)
-        return GibbsState(x, assignment, counts, sx, sxx, *predictive_cache(counts, sx, sxx))
+        counts, sx, sxx = model.cluster_stats(x, assignment, capacity)
+        return GibbsState(x, assignment, counts, sx, sxx, predictive_cache(prior, counts, sx, sxx),
+                          jnp.asarray(False))
 
     def refresh(state: GibbsState, k, sign, xi) -> GibbsState:
         counts = state.counts.at[k].add(sign)
         sx = state.sx.at[k].add(sign * xi)
         sxx = state.sxx.at[k].add(sign * jnp.outer(xi, xi))
-        df, loc, whiten, log_norm = predictive_cache(counts[k], sx[k], sxx[k])
-        return state._replace(counts=counts, sx=sx, sxx=sxx, df=state.df.at[k].set(df),
-                              loc=state.loc.at[k].set(loc), whiten=state.whiten.at[k].set(whiten),
-                              log_norm=state.log_norm.at[k].set(log_norm))
-
-    def log_predictive(state: GibbsState, xi):
-        white = jnp.einsum("kij,kj->ki", state.whiten, xi - state.loc)
-        maha = jnp.sum(white**2, axis=-1)
-        return state.log_norm - 0.5 * (state.df + d) * jnp.log1p(maha / state.df)
+        slot = predictive_cache(prior, counts[k], sx[k], sxx[k])
+        pred = jax.tree_util.tree_map(lambda a, v: a.at[k].set(v), state.pred, slot)
+        return state._replace(counts=counts, sx=sx, sxx=sxx, pred=pred)
 
     def conditional_logits(state: GibbsState, xi):
         """Unnormalized log p(c_i = k | c_-i, x) of Eq. 2.82 over all slots (state without point i)."""
@@ -95,7 +138,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
         first_empty = jnp.argmin(occupied)
         prior_term = jnp.where(occupied, jnp.log(jnp.maximum(state.counts, 1.0)), -jnp.inf)
         prior_term = prior_term.at[first_empty].set(log_alpha)
-        return prior_term + log_predictive(state, xi)
+        return prior_term + log_predictive(state.pred, xi)
 
     def update_point(i, carry):
         state, key, info = carry
@@ -103,12 +146,12 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
         xi = state.x[i]
         old = state.assignment[i]
         state = refresh(state, old, -1.0, xi)
+        full = jnp.all(state.counts > 0)
         died = state.counts[old] == 0
-        logits = conditional_logits(state, xi)
-        new = jax.random.categorical(sub, logits).astype(state.assignment.dtype)
+        new = categorical_inverse_cdf(uniform(sub), conditional_logits(state, xi))
         born = state.counts[new] == 0
         state = refresh(state, new, 1.0, xi)
-        state = state._replace(assignment=state.assignment.at[i].set(new))
+        state = state._replace(assignment=state.assignment.at[i].set(new), overflow=state.overflow | full)
         # a singleton re-seated alone in another empty slot keeps the partition: a relabelling, not a move
         moved = (new != old) & ~(died & born)
         info = GibbsInfo(info.n_changed + moved, info.n_births + (born & moved), info.n_deaths + (died & moved))
@@ -119,79 +162,111 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int) -> GibbsKernel:
         logits = conditional_logits(removed, state.x[i])
         return logits - jax.scipy.special.logsumexp(logits)
 
-    def step(key, state: GibbsState):
-        key_order, key_points = jax.random.split(key)
-        order = jax.random.permutation(key_order, n)
+    def visit(key, state: GibbsState, order):
         zero = jnp.zeros((), dtype=jnp.int32)
 
         def body(j, carry):
             return update_point(order[j], carry)
 
-        state, _, info = jax.lax.fori_loop(0, n, body, (state, key_points, GibbsInfo(zero, zero, zero)))
+        state, _, info = jax.lax.fori_loop(0, order.shape[0], body, (state, key, GibbsInfo(zero, zero, zero)))
         return state, info
 
-    return GibbsKernel(init, step, point_conditional)
+    def step(key, state: GibbsState):
+        key_order, key_points = jax.random.split(key)
+        return visit(key_points, state, jax.random.permutation(key_order, n))
+
+    return GibbsKernel(init, step, point_conditional, visit)
+
+
+def grow(states: GibbsState, capacity: int, prior: NormalWishart) -> GibbsState:
+    """Chain-batched states with empty slots appended up to ``capacity`` (statistics kept as accumulated)."""
+    chains, old = states.counts.shape
+    d = prior.dim
+    extra = (chains, capacity - old)
+    counts = jnp.zeros(extra)
+    sx, sxx = jnp.zeros(extra + (d,)), jnp.zeros(extra + (d, d))
+    empty = predictive_cache(prior, counts, sx, sxx)
+
+    def cat(a, b):
+        return jnp.concatenate([a, b], axis=1)
+
+    return states._replace(counts=cat(states.counts, counts), sx=cat(states.sx, sx), sxx=cat(states.sxx, sxx),
+                           pred=jax.tree_util.tree_map(cat, states.pred, empty))
 
 
 def log_joint_of_state(state: GibbsState, config: model.DPGMMConfig):
-    """Collapsed log p(x, c) at a Gibbs state, from its incremental statistics."""
+    """Collapsed log p(x, c) at a state, from its statistics."""
     prior = config.prior(state.sx.shape[-1])
     return model.log_joint_from_stats(state.counts, state.sx, state.sxx, config.alpha, prior)
 
 
-def _n_clusters(state: GibbsState):
-    return jnp.sum(state.counts > 0)
+@functools.lru_cache(maxsize=16)
+def _compiled_block(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, block: int,
+                    chains: int, options: tuple):
+    """The kernel ``build(config, n, d, capacity, **options)`` and its ahead-of-time compiled function running
+    ``block`` iterations of every chain, with the compile seconds (cached: a repeated run does not recompile)."""
+    kernel = build(config, n, d, capacity, **dict(options))
 
-
-@functools.lru_cache(maxsize=8)
-def _block_runner(config: model.DPGMMConfig, n: int, d: int, block: int):
-    """The kernel and a jitted function running ``block`` sweeps of every chain (cached: repeated runs on data
-    of the same shape do not recompile)."""
-    kernel = build_kernel(config, n, d)
-
-    def one_sweep(carry, _):
+    def one_iteration(carry, _):
         key, state = carry
         key, sub = jax.random.split(key)
         state, info = kernel.step(sub, state)
-        record = (state.assignment, _n_clusters(state), log_joint_of_state(state, config), info)
+        record = (state.assignment, jnp.sum(state.counts > 0), log_joint_of_state(state, config), info)
         return (key, state), record
 
-    @jax.jit
     def run_block(keys, states):
         def per_chain(key, state):
-            return jax.lax.scan(one_sweep, (key, state), None, length=block)
+            return jax.lax.scan(one_iteration, (key, state), None, length=block)
 
         (keys, states), records = jax.vmap(per_chain)(keys, states)
         return keys, states, records
 
-    return kernel, run_block
-
-
-def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
-                 block=25, initial_assignment=None):
-    """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps.
-
-    Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
-    ``initial_assignment`` (chains, N) is given. Returns a dict of (chain, draw, ...) numpy arrays:
-    assignment (relabelled by first appearance), n_clusters, log_joint, and the GibbsInfo fields; plus
-    ``sampling_seconds``. A KeyboardInterrupt stops at the end of the current block and keeps the draws made.
-    """
-    x = np.asarray(x, dtype=float)
-    n = x.shape[0]
-    kernel, run_block = _block_runner(config, n, x.shape[1], block)
-    rng = np.random.default_rng(seed)
-    if initial_assignment is None:
-        initial_assignment = np.stack([crp_sample(rng, n, config.alpha) for _ in range(chains)])
-    states = jax.vmap(kernel.init, in_axes=(None, 0))(jnp.asarray(x), jnp.asarray(initial_assignment))
-    keys = jax.random.split(jax.random.PRNGKey(seed), chains)
-    total = warmup + draws
-    kept = []
+    x = jax.ShapeDtypeStruct((n, d), jnp.float64)
+    assignment = jax.ShapeDtypeStruct((chains, n), jnp.int32)
+    states = jax.eval_shape(jax.vmap(kernel.init, in_axes=(None, 0)), x, assignment)
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), chains))
     start = time.perf_counter()
-    bar = tqdm(total=total, desc=f"collapsed Gibbs ({chains} chains)", unit="sweep", disable=not progress)
-    done = 0
+    compiled = jax.jit(run_block).lower(keys, states).compile()
+    return kernel, compiled, time.perf_counter() - start
+
+
+def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment, *, warmup: int, draws: int,
+               seed: int, block: int, capacity: int, progress: bool, desc: str, options: tuple = ()):
+    """Run the chains of the kernel ``build`` makes (from ``initial_assignment`` (chains, N)) for ``warmup`` +
+    ``draws`` iterations in blocks; the capacity doubles when a block overflows (the block is repeated from
+    its start with the same keys) and ahead of time when fewer than max(8, K / 4) slots are free.
+
+    Returns the kept (assignment (relabelled by first appearance), n_clusters, log_joint, info) as numpy arrays
+    (chain, draw, ...), and sampling_seconds, compile_seconds and the final capacity. A KeyboardInterrupt stops
+    at the end of the current block and keeps the draws made.
+    """
+    x = jnp.asarray(x, dtype=jnp.float64)
+    n, d = x.shape
+    initial_assignment = jnp.asarray(initial_assignment, dtype=jnp.int32)
+    chains = initial_assignment.shape[0]
+    capacity = max(capacity, int(initial_assignment.max()) + 2)
+    kernel, run, compile_seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
+    states = jax.vmap(kernel.init, in_axes=(None, 0))(x, initial_assignment)
+    keys = jax.random.split(jax.random.PRNGKey(seed), chains)
+    prior = config.prior(d)
+    total = warmup + draws
+    kept, done, recompiling = [], 0, 0.0
+    start = time.perf_counter()
+    bar = tqdm(total=total, desc=desc, unit="iteration", disable=not progress)
     try:
         while done < total:
-            keys, states, records = run_block(keys, states)
+            new_keys, new_states, records = run(keys, states)
+            n_clusters = int(np.max(records[1]))
+            if bool(np.any(new_states.overflow)) or n_clusters + max(8, n_clusters // 4) > capacity:
+                capacity *= 2
+                kernel, run, seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
+                compile_seconds += seconds
+                recompiling += seconds
+                if bool(np.any(new_states.overflow)):
+                    states = grow(states, capacity, prior)
+                    continue
+                new_states = grow(new_states, capacity, prior)
+            keys, states = new_keys, new_states
             records = jax.tree_util.tree_map(np.asarray, records)
             first_kept = max(warmup - done, 0)
             if first_kept < block:
@@ -202,7 +277,7 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
         bar.write("interrupted: keeping the draws made so far")
     finally:
         bar.close()
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - start - recompiling
     if not kept:
         raise KeyboardInterrupt("interrupted before the first draw after warm-up")
     assignment, n_clusters, log_joint, info = jax.tree_util.tree_map(
@@ -214,7 +289,56 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
         "log_joint": log_joint,
         **info._asdict(),
         "sampling_seconds": seconds,
+        "compile_seconds": compile_seconds,
+        "capacity": capacity,
     }
+
+
+def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
+                 block=25, initial_assignment=None, capacity=16):
+    """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps (``run_chains``).
+
+    Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
+    ``initial_assignment`` (chains, N) is given; ``capacity`` is the initial number of cluster slots. Returns a
+    dict of (chain, draw, ...) numpy arrays: assignment (relabelled by first appearance), n_clusters, log_joint,
+    and the GibbsInfo fields; plus ``sampling_seconds``, ``compile_seconds`` and ``capacity``.
+    """
+    x = np.asarray(x, dtype=float)
+    if initial_assignment is None:
+        rng = np.random.default_rng(seed)
+        initial_assignment = np.stack([crp_sample(rng, x.shape[0], config.alpha) for _ in range(chains)])
+    return run_chains(build_kernel, x, config, initial_assignment, warmup=warmup, draws=draws, seed=seed,
+                      block=block, capacity=capacity, progress=progress,
+                      desc=f"collapsed Gibbs ({chains} chains)")
+
+
+def memory_bytes_needed(sampler: str, n: int, d: int, chains: int, draws: int, truncation: int,
+                        capacity: int = 64) -> int:
+    """A rough upper estimate of the memory a run needs: the kept assignments (int64, and their relabelled
+    copy), and the largest per-iteration arrays (N x slots log-densities for the sub-cluster sampler, the
+    (chain, draw, N, T) assignment conditionals for NUTS)."""
+    kept = 2 * 8 * chains * draws * n
+    state = 8 * chains * (n * d + capacity * d * d * 3)
+    work = {
+        "exact": 0,
+        "subcluster": 8 * chains * n * (4 * capacity + 3 * d * d),
+        "numpyro": 8 * 3 * chains * draws * n * truncation,
+    }[sampler]
+    return kept + state + work
+
+
+def memory_bytes_available() -> int:
+    """Physical memory of this machine."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(sampler: str, n: int, d: int, chains: int, draws: int, truncation: int) -> None:
+    """ValueError, before any sampling, when ``memory_bytes_needed`` exceeds 80 % of the machine's memory."""
+    need, have = memory_bytes_needed(sampler, n, d, chains, draws, truncation), memory_bytes_available()
+    if need > 0.8 * have:
+        raise ValueError(f"data: {n} points in {d} dimensions with {chains} chains and {draws} draws need about "
+                         f"{need / 2**30:.1f} GiB for sampler {sampler!r}, more than this machine's "
+                         f"{have / 2**30:.1f} GiB allow; use fewer chains or draws, or a subset of the points")
 
 
 def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=500, seed=0, progress=True,

@@ -8,7 +8,7 @@ joint of data x and assignments c is
 where CRP(c | alpha) is the product of the seating probabilities of Eq. 2.81 and p(x[k] | NW) the marginal
 likelihood of cluster k's points under the normal-inverse-Wishart prior of Appendix A.1 (the product of the
 Eq. A.7 predictives). This is the density the collapsed Gibbs sampler of ``spatialzoo.inference.dpgmm`` targets
-(its conditionals are Eq. 2.82) and the scale on which both samplers report ``log_joint``.
+(its conditionals are Eq. 2.82) and the scale on which every sampler reports ``log_joint``.
 
 Declarative twin (``dpgmm``). The DP is truncated at ``truncation`` atoms by stick-breaking (Eqs. 2.86-2.88,
 Beta(1, alpha) sticks, the last stick set to one), each atom a Gaussian with precision Lambda ~ Wishart(nu0, T0^-1)
@@ -27,7 +27,7 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import gammaln
 
-from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive
+from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive, nw_posterior
 
 CONFIG_KEYS = ("alpha", "mu0", "kappa0", "nu0", "T0", "truncation")
 
@@ -99,34 +99,34 @@ def load_config(raw: Mapping | None) -> DPGMMConfig:
     return config
 
 
-def crp_log_prob_from_counts(counts, alpha):
-    """log CRP(c | alpha) from the cluster sizes ``counts`` (zeros = empty slots ignored), batched."""
+def cluster_log_score(counts, sx, sxx, alpha, prior: NormalWishart):
+    """Each cluster's factor of the collapsed joint, log alpha + log Gamma(n_k) + log p(x[k] | NW) (the CRP of
+    Eq. 2.81 and the marginal likelihood of App. A.1); 0 for empty slots. log p(x, c) is their sum plus
+    log Gamma(alpha) - log Gamma(alpha + N), so a split or merge changes only the clusters it touches."""
     counts = jnp.asarray(counts)
-    occupied = counts > 0
-    n = jnp.sum(counts, axis=-1)
-    k = jnp.sum(occupied, axis=-1)
-    return (
-        k * jnp.log(alpha)
-        + jnp.sum(jnp.where(occupied, gammaln(jnp.maximum(counts, 1)), 0.0), axis=-1)
-        + gammaln(alpha)
-        - gammaln(alpha + n)
-    )
+    per_cluster = jnp.log(alpha) + gammaln(jnp.maximum(counts, 1)) + nw_log_marginal(prior, counts, sx, sxx)
+    return jnp.where(counts > 0, per_cluster, 0.0)
 
 
 def log_joint_from_stats(counts, sx, sxx, alpha, prior: NormalWishart):
     """Collapsed log p(x, c) from per-cluster sufficient statistics (leading axes batch; axis -1 of counts is
     the cluster slot). Empty slots contribute nothing (their marginal likelihood is 1)."""
-    per_cluster = nw_log_marginal(prior, counts, sx, sxx)
-    return crp_log_prob_from_counts(counts, alpha) + jnp.sum(jnp.where(counts > 0, per_cluster, 0.0), axis=-1)
+    n = jnp.sum(counts, axis=-1)
+    return jnp.sum(cluster_log_score(counts, sx, sxx, alpha, prior), axis=-1) + gammaln(alpha) - gammaln(alpha + n)
 
 
 def cluster_stats(x, assignment, n_slots: int):
-    """(counts, sums, sums of outer products) per cluster slot for integer ``assignment`` (..., N) < n_slots."""
-    one_hot = jax.nn.one_hot(assignment, n_slots, dtype=x.dtype)  # (..., N, K)
-    counts = jnp.sum(one_hot, axis=-2)
-    sx = jnp.einsum("...nk,nd->...kd", one_hot, x)
-    sxx = jnp.einsum("...nk,nd,ne->...kde", one_hot, x, x)
-    return counts, sx, sxx
+    """(counts, sums, sums of outer products) per cluster slot for integer ``assignment`` (..., N) < n_slots,
+    as segment sums: O(N d^2) whatever the number of slots."""
+    assignment = jnp.asarray(assignment)
+    outer = x[:, :, None] * x[:, None, :]
+
+    def one(labels):
+        counts = jax.ops.segment_sum(jnp.ones(labels.shape, x.dtype), labels, n_slots)
+        return counts, jax.ops.segment_sum(x, labels, n_slots), jax.ops.segment_sum(outer, labels, n_slots)
+
+    stats = jax.vmap(one)(assignment.reshape((-1, assignment.shape[-1])))
+    return tuple(s.reshape(assignment.shape[:-1] + s.shape[1:]) for s in stats)
 
 
 def log_joint(x, assignment, config: DPGMMConfig):
@@ -136,6 +136,27 @@ def log_joint(x, assignment, config: DPGMMConfig):
     prior = config.prior(x.shape[-1])
     counts, sx, sxx = cluster_stats(x, assignment, int(assignment.max()) + 1)
     return log_joint_from_stats(counts, sx, sxx, config.alpha, prior)
+
+
+def nw_posterior_sample(key, prior: NormalWishart, counts, sx, sxx, shape_extra=None):
+    """One draw (mean, precision_tril) of a cluster's Gaussian from its normal-Wishart posterior (Eqs. A.3-A.6):
+    Lambda ~ Wishart(nu_n, T_n^-1) (the ``precision_tril`` site of ``dpgmm`` with T_n for T0), by Bartlett's
+    decomposition Lambda = (C A)(C A)^T with C C^T = T_n^-1, A lower triangular, A_jj^2 ~ chi^2(nu_n - j) and
+    standard normals below the diagonal; and mu | Lambda ~ N(mu_n, (kappa_n Lambda)^-1). One cluster (vmap it).
+
+    ``shape_extra``: further Gamma(shape, 1) variates drawn in the same call (a sampler's Dirichlet weights),
+    returned third; one gamma call site keeps compilation short."""
+    mu_n, kappa_n, nu_n, T_n = nw_posterior(prior, counts, sx, sxx)
+    d = prior.dim
+    key_g, key_a, key_z = jax.random.split(key, 3)
+    extra = jnp.zeros((0,)) if shape_extra is None else jnp.atleast_1d(shape_extra)
+    gammas = jax.random.gamma(key_g, jnp.concatenate([(nu_n - jnp.arange(d)) / 2, extra]))
+    below = jnp.tril(jax.random.normal(key_a, (d, d), dtype=mu_n.dtype), -1)
+    bartlett = below + jnp.diag(jnp.sqrt(2 * gammas[:d]))
+    tril = jnp.linalg.cholesky(jnp.linalg.inv(T_n)) @ bartlett
+    z = jax.random.normal(key_z, mu_n.shape, dtype=mu_n.dtype)
+    mean = mu_n + _solve_upper(tril, z) / jnp.sqrt(kappa_n)
+    return (mean, tril) if shape_extra is None else (mean, tril, gammas[d:])
 
 
 def predictive_grid(x, assignment, config: DPGMMConfig, points):
@@ -197,8 +218,10 @@ def _solve_upper(tril, z):
 
 def assignment_log_probs(x, weights, mean, precision_tril):
     """log p(c_i = k | weights, means, precisions, x_i), normalized over k: shape (..., N, T) for parameter
-    arrays with leading batch axes (...,)."""
-    precision = precision_tril @ jnp.swapaxes(precision_tril, -1, -2)
-    components = dist.MultivariateNormal(mean[..., None, :, :], precision_matrix=precision[..., None, :, :, :])
-    logits = jnp.log(weights)[..., None, :] + components.log_prob(x[:, None, :])
+    arrays with leading batch axes (...,). With Lambda = L L^T, log N(x | mu, Lambda^-1) = sum_j log L_jj
+    - |L^T (x - mu)|^2 / 2 + const (the constant cancels in the normalization)."""
+    white = (jnp.einsum("nj,...kji->...nki", x, precision_tril)
+             - jnp.einsum("...kj,...kji->...ki", mean, precision_tril)[..., None, :, :])
+    half_logdet = jnp.sum(jnp.log(jnp.diagonal(precision_tril, axis1=-2, axis2=-1)), axis=-1)
+    logits = jnp.log(weights)[..., None, :] + half_logdet[..., None, :] - 0.5 * jnp.sum(white**2, axis=-1)
     return logits - jax.scipy.special.logsumexp(logits, axis=-1, keepdims=True)

@@ -13,7 +13,7 @@ from spatialzoo.data import dpgmm as data
 def test_list_names_dpgmm_and_its_samplers(capsys):
     assert cli.main(["list"]) == 0
     line = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("dpgmm"))
-    assert "exact" in line and "numpyro" in line
+    assert "exact" in line and "numpyro" in line and "subcluster" in line
 
 
 def test_fit_exact_writes_inference_data_and_run_json(tmp_path):
@@ -35,9 +35,35 @@ def test_fit_exact_writes_inference_data_and_run_json(tmp_path):
     run = json.loads((out / "run.json").read_text())
     assert run["seed"] == 1 and run["config"]["alpha"] == 1.0 and "numpyro" in run["versions"]
     assert run["wall_seconds"]["exact"] > 0
+    assert post.attrs["sampling_seconds"] > 0 and post.attrs["compile_seconds"] > 0
 
 
-def test_compare_runs_both_samplers_on_the_same_data(tmp_path, capsys):
+def test_fit_subcluster_reports_the_same_variables(tmp_path):
+    small = tmp_path / "small.csv"
+    data.write(small, data.load()[::10])
+    out = tmp_path / "run"
+    args = ["fit", "dpgmm", "--sampler", "subcluster", "--data", str(small), "--chains", "2", "--draws", "15",
+            "--warmup", "5", "--seed", "1", "--no-progress", "--out", str(out)]
+    assert cli.main(args) == 0
+    idata = az.from_netcdf(out / "subcluster.nc")
+    post = idata.posterior
+    assert post["assignment"].shape == (2, 15, 30)
+    assert np.all(post["assignment"].values.max(axis=-1) + 1 == post["n_clusters"].values)
+    assert {"n_moved", "n_blocked", "n_splits", "n_merges", "n_changed"} <= set(idata.sample_stats.data_vars)
+    assert post.attrs["sampling_seconds"] > 0 and post.attrs["compile_seconds"] > 0
+
+
+def test_a_run_too_large_for_memory_is_refused(tmp_path, capsys, monkeypatch):
+    from spatialzoo.inference import dpgmm as inference
+
+    monkeypatch.setattr(inference, "memory_bytes_available", lambda: 2**20)
+    code = cli.main(["fit", "dpgmm", "--sampler", "exact", "--chains", "4", "--out", str(tmp_path / "out")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "GiB" in err and "fewer chains" in err
+
+
+def test_compare_runs_the_three_samplers_on_the_same_data(tmp_path, capsys):
     small = tmp_path / "small.csv"
     data.write(small, data.load()[::30])
     config = _write(tmp_path / "c.json", json.dumps({"truncation": 8}))
@@ -46,17 +72,20 @@ def test_compare_runs_both_samplers_on_the_same_data(tmp_path, capsys):
             "--warmup", "40", "--no-progress", "--out", str(out)]
     assert cli.main(args) == 0
     table = np.genfromtxt(out / "summary.csv", delimiter=",", names=True, dtype=None, encoding=None)
-    assert set(table["sampler"]) == {"exact", "numpyro"}
+    assert set(table["sampler"]) == {"exact", "numpyro", "subcluster"}
     assert set(table["variable"]) == {"n_clusters", "log_joint"}
     for column in ("mean", "sd", "ess_bulk", "ess_tail", "r_hat", "wall_seconds", "ess_bulk_per_second"):
         assert np.all(np.isfinite(table[column].astype(float))), column
-    for name in ("exact.nc", "numpyro.nc", "trace_exact.png", "rank_numpyro.png", "forest.png",
+    for name in ("exact.nc", "numpyro.nc", "subcluster.nc", "trace_exact.png", "rank_numpyro.png",
+                 "trace_subcluster.png", "forest.png",
                  "dpgmm_predictive.png", "dpgmm_n_clusters.png", "run.json"):
         assert (out / name).exists(), name
     nuts = az.from_netcdf(out / "numpyro.nc")
     assert {"diverging", "acceptance_rate", "energy"} <= set(nuts.sample_stats.data_vars)
     assert nuts.posterior["assignment"].shape == (2, 40, 10)
     assert "ess_bulk" in capsys.readouterr().out
+    notes = (out / "notes.md").read_text()
+    assert "numpyro differ from exact's" in notes and "subcluster differ from exact's" in notes
 
 
 def _write(path, text):

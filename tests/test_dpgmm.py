@@ -1,4 +1,8 @@
-"""Correctness of the DP Gaussian mixture's two samplers (thesis Sec. 2.5.1).
+"""Correctness of the DP Gaussian mixture's collapsed Gibbs and NUTS samplers (thesis Sec. 2.5.1); the
+sub-cluster sampler's are in test_dpgmm_subcluster.py and share this module's enumeration check.
+
+The six-point problem runs at alpha = 1.7: at alpha = 1, log(alpha) = 0 and a sampler that drops alpha from the
+new-cluster weight would pass.
 
 Bounds: an empirical frequency p_hat of an event with exact probability p, estimated from a chain whose
 indicator has effective sample size ESS (arviz), has standard error sqrt(p (1 - p) / ESS). Each comparison
@@ -24,7 +28,7 @@ FLOOR = 0.005
 
 X6 = np.array([[-0.03, -0.02], [-0.02, -0.005], [-0.01, -0.03], [0.03, 0.02], [0.02, 0.035], [0.005, 0.005]])
 CONFIG6 = model.load_config(
-    {"alpha": 1.0, "kappa0": 0.2, "nu0": 3.0, "T0": [[0.0004, 0.0], [0.0, 0.0004]], "truncation": 12}
+    {"alpha": 1.7, "kappa0": 0.2, "nu0": 3.0, "T0": [[0.0004, 0.0], [0.0, 0.0004]], "truncation": 12}
 )
 
 
@@ -85,6 +89,18 @@ def test_log_joint_is_the_chain_rule_of_crp_and_predictives():
         total += np.log(seat / (CONFIG6.alpha + i))
         total += float(nw_log_predictive(prior, x[i], n_k, members.sum(axis=0), members.T @ members))
     assert np.isclose(float(model.log_joint(x, c, CONFIG6)), total, rtol=0, atol=1e-9)
+
+
+def test_cached_predictives_are_eq_a_7():
+    """The factored t densities of the samplers equal conjugate.nw_log_predictive, per slot and per point."""
+    rng = np.random.default_rng(2)
+    x = rng.normal(scale=0.03, size=(9, 2))
+    prior = CONFIG6.prior(2)
+    counts, sx, sxx = model.cluster_stats(x, rng.integers(0, 3, size=9), 4)
+    pred = inference.predictive_cache(prior, counts, sx, sxx)
+    exact = np.asarray(nw_log_predictive(prior, x[:, None, :], counts, sx, sxx))
+    assert np.allclose(inference.log_predictive_points(pred, x), exact, rtol=0, atol=1e-9)
+    assert np.allclose(inference.log_predictive(pred, x[:, None, :]), exact, rtol=0, atol=1e-9)
 
 
 def test_point_conditional_is_eq_2_82():
@@ -199,6 +215,18 @@ def test_geweke_detects_a_wrong_sampler():
     wrong = model.load_config({"alpha": 1.5, "kappa0": 0.05, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
     k_score, _ = geweke_scores(*geweke(wrong, config), config)
     assert k_score > Z
+
+
+def test_capacity_does_not_change_the_draws():
+    """Two initial slots (the runner doubles them to 16, repeating the blocks that overflow) give the draws of
+    16 slots from the start."""
+    small = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=40, warmup=0, seed=5, progress=False, block=10,
+                                   initial_assignment=np.zeros((2, 6), int), capacity=2)
+    large = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=40, warmup=0, seed=5, progress=False, block=10,
+                                   initial_assignment=np.zeros((2, 6), int), capacity=16)
+    assert small["capacity"] == large["capacity"] == 16
+    assert np.array_equal(small["assignment"], large["assignment"])
+    assert np.allclose(small["log_joint"], large["log_joint"], rtol=0, atol=1e-9)
 
 
 def test_same_seed_same_draws():

@@ -28,8 +28,9 @@ class Entry(NamedTuple):
 
 
 REGISTRY: dict[str, Entry] = {
-    "dpgmm": Entry("spatialzoo.zoo.dpgmm", ("exact", "numpyro"),
-                   "Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs vs truncated NUTS"),
+    "dpgmm": Entry("spatialzoo.zoo.dpgmm", ("exact", "numpyro", "subcluster"),
+                   "Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs, sub-cluster "
+                   "split/merge and truncated NUTS"),
     "rfid": Entry("spatialzoo.zoo.rfid", ("pf", "numpyro"),
                   "RFID tag mapping from known poses (Ch. 3): per-tag particle filters vs NUTS",
                   (("rfid", "Chapter 3 jobs: bootstrap, localize, evaluate"),)),

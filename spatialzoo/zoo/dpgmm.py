@@ -1,14 +1,14 @@
-"""Zoo adapter for the DP Gaussian mixture (thesis Sec. 2.5.1): data, config, both samplers, figures."""
+"""Zoo adapter for the DP Gaussian mixture (thesis Sec. 2.5.1): data, config, the three samplers, figures."""
 
 from collections.abc import Mapping
 from pathlib import Path
 
 import arviz as az
-import matplotlib.pyplot as plt
 import numpy as np
 
 from spatialzoo.data import dpgmm as data
 from spatialzoo.inference import dpgmm as inference
+from spatialzoo.inference import dpgmm_subcluster
 from spatialzoo.inference.arviz_bridge import to_inference_data
 from spatialzoo.models import dpgmm as model
 from spatialzoo.zoo import RunSettings, ZooModel
@@ -16,20 +16,32 @@ from spatialzoo.zoo import RunSettings, ZooModel
 POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
 
 
+SAMPLERS = {
+    "exact": inference.sample_gibbs,
+    "numpyro": inference.sample_nuts,
+    "subcluster": dpgmm_subcluster.sample_subcluster,
+}
+
+
 def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSettings) -> az.InferenceData:
-    """Run ``exact`` (collapsed Gibbs) or ``numpyro`` (NUTS on the truncated twin); same posterior variables."""
+    """Run ``exact`` (collapsed Gibbs), ``numpyro`` (NUTS on the truncated twin) or ``subcluster`` (the
+    sub-cluster split/merge sampler); same posterior variables. ValueError before sampling when the run would
+    not fit in memory."""
     check(x, config)
-    run = inference.sample_gibbs if sampler == "exact" else inference.sample_nuts
-    draws = run(x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
-                seed=settings.seed, progress=settings.progress)
-    seconds = draws.pop("sampling_seconds")
+    inference.check_memory(sampler, *x.shape, settings.chains, settings.draws, config.truncation)
+    draws = SAMPLERS[sampler](x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
+                              seed=settings.seed, progress=settings.progress)
+    attrs = {"sampling_seconds": draws.pop("sampling_seconds"), "sampler": sampler}
+    for key in ("compile_seconds", "capacity"):
+        if key in draws:
+            attrs[key] = draws.pop(key)
     posterior = {name: draws.pop(name) for name in POSTERIOR_VARS}
     return to_inference_data(
         posterior,
         sample_stats=draws,
         observed_data={"x": x},
         dims={"assignment": ["point"], "x": ["point", "dim"]},
-        attrs={"sampling_seconds": seconds, "sampler": sampler},
+        attrs=attrs,
     )
 
 
@@ -48,6 +60,8 @@ def co_assignment(idata: az.InferenceData) -> np.ndarray:
 def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=120):
     """Fig. 2.5's two panels for one state: the posterior predictive density of a new point given (x, c), and
     the most likely cluster of a new point (red: a new cluster)."""
+    import matplotlib.pyplot as plt
+
     lo, hi = x.min(axis=0) - 0.02, x.max(axis=0) + 0.02
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], resolution), np.linspace(lo[1], hi[1], resolution))
     grid = np.column_stack([gx.ravel(), gy.ravel()])
@@ -67,6 +81,8 @@ def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=12
 
 def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> list[Path]:
     """Per sampler, the Fig. 2.5 panels at its highest-log_joint draw; and the n_clusters posteriors."""
+    import matplotlib.pyplot as plt
+
     out_dir = Path(out_dir)
     fig, axes = plt.subplots(len(idatas), 2, figsize=(8, 4 * len(idatas)), squeeze=False)
     for row, (sampler, idata) in enumerate(idatas.items()):
@@ -105,23 +121,30 @@ def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
         values, counts = np.unique(idata.posterior["n_clusters"].values, return_counts=True)
         probs = ", ".join(f"{v}: {c / counts.sum():.2f}" for v, c in zip(values, counts))
         lines.append(f"- {sampler}: {probs}")
-    if len(idatas) == 2:
-        a, b = (co_assignment(idata) for idata in idatas.values())
-        lines += ["", (f"Pairwise co-assignment probabilities differ between the samplers by at most "
-                      f"{np.abs(a - b).max():.3f} (mean {np.abs(a - b).mean():.4f}).")]
+    if "exact" in idatas:
+        reference = co_assignment(idatas["exact"])
+        lines.append("")
+        for sampler, idata in idatas.items():
+            if sampler != "exact":
+                gap = np.abs(co_assignment(idata) - reference)
+                lines.append(f"Pairwise co-assignment probabilities of {sampler} differ from exact's by at most "
+                             f"{gap.max():.3f} (mean {gap.mean():.4f}).")
     return "\n".join(lines)
 
 
 MODEL = ZooModel(
     name="dpgmm",
-    summary="Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs vs truncated NUTS",
-    samplers=("exact", "numpyro"),
+    summary=("Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs, sub-cluster split/merge "
+             "and truncated NUTS"),
+    samplers=tuple(SAMPLERS),
     load_data=data.load,
     load_config=model.load_config,
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
     plot=plot,
-    demo_settings=RunSettings(chains=4, draws=300, warmup=200, seed=0),
+    demo_settings={"exact": RunSettings(chains=4, draws=300, warmup=200, seed=0),
+                   "subcluster": RunSettings(chains=4, draws=300, warmup=200, seed=0),
+                   "numpyro": RunSettings(chains=4, draws=100, warmup=100, seed=0)},
     check=check,
     describe=describe,
 )

@@ -1,0 +1,131 @@
+"""Correctness of the sub-cluster split/merge sampler of the DP Gaussian mixture (after Chang & Fisher 2013).
+
+The same six-point enumeration (alpha = 1.7) and Geweke checks as the collapsed Gibbs sampler, with the bounds
+of test_dpgmm.py; the enumeration runs the restricted Gibbs and split/merge kernels alone (no collapsed Gibbs
+visits), so their exactness is tested on its own.
+"""
+
+import jax
+import numpy as np
+import pytest
+from test_dpgmm import CONFIG6, X6, Z, _regenerate, check_against_enumeration, geweke_scores
+
+from spatialzoo.inference import dpgmm as collapsed
+from spatialzoo.inference import dpgmm_subcluster as subcluster
+from spatialzoo.models import dpgmm as model
+from spatialzoo.models.processes import crp_sample
+
+GEWEKE_CONFIG = model.load_config({"alpha": 1.5, "kappa0": 0.5, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
+
+
+@pytest.fixture(scope="module")
+def draws_x6():
+    return subcluster.sample_subcluster(X6, CONFIG6, chains=4, draws=3000, warmup=100, seed=3, progress=False,
+                                        block=500, gibbs_fraction=0.0)
+
+
+def test_restricted_gibbs_and_split_merge_match_exact_enumeration(draws_x6):
+    scores = check_against_enumeration(draws_x6["assignment"], X6, CONFIG6)
+    assert max(scores.values()) < Z, scores
+    assert draws_x6["n_splits"].sum() > 100 and draws_x6["n_merges"].sum() > 100
+
+
+def test_log_joint_matches_its_assignments(draws_x6):
+    lj = np.asarray(model.log_joint(X6, draws_x6["assignment"][:, :50], CONFIG6))
+    assert np.allclose(lj, draws_x6["log_joint"][:, :50], atol=1e-8)
+
+
+def test_split_and_merge_target_ratios_are_the_joint_ratios():
+    """For every proposal from a three-cluster state, log_target_ratio is log p(c') - log p(c) of the exact
+    model, and the proposal ratio is the one of the module docstring: log 2 - log(K + 1) - log q for a split,
+    log(K / 2) + log q for a merge, with 0 < q <= 1."""
+    kernel = subcluster.build_kernel(CONFIG6, 6, 2, 8)
+    c = np.array([0, 0, 1, 1, 2, 0])
+    state = kernel.init(X6, c)
+    props = jax.jit(jax.vmap(kernel.propose, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 400),
+                                                                   state)
+    valid = np.asarray(props.valid)
+    is_split = np.asarray(props.is_split)
+    assert valid[is_split].sum() > 20 and valid[~is_split].sum() > 20
+    before = float(model.log_joint(X6, c, CONFIG6))
+    after = np.asarray(model.log_joint(X6, np.asarray(props.assignment)[valid], CONFIG6))
+    assert np.allclose(np.asarray(props.log_target_ratio)[valid], after - before, rtol=0, atol=1e-9)
+    k = 3
+    log_q = np.where(is_split, np.log(2) - np.log(k + 1) - np.asarray(props.log_proposal_ratio),
+                     np.asarray(props.log_proposal_ratio) - np.log(k / 2))[valid]
+    assert np.all(log_q <= 1e-12) and np.all(np.isfinite(log_q))
+    counts = np.asarray(props.counts)[valid]
+    assert np.array_equal(np.sum(counts > 0, axis=1), np.where(is_split[valid], k + 1, k - 1))
+
+
+def test_restricted_gibbs_keeps_every_cluster_and_moves_points():
+    """The restricted step never empties or opens a cluster; it refuses exactly the blocks that would."""
+    kernel = subcluster.build_kernel(CONFIG6, 6, 2, 8, blocks=2)
+    c = np.array([0, 0, 1, 1, 3, 0])
+    state = kernel.init(X6, c)
+    out, n_moved, n_blocked = jax.jit(jax.vmap(kernel.restricted_gibbs, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(1), 300), state)
+    out = np.asarray(out)
+    assert np.all(np.isin(out, [0, 1, 3]))
+    assert all(set(row) == {0, 1, 3} for row in out)
+    assert np.array_equal(np.asarray(n_moved), np.sum(out != c, axis=1))
+    assert np.asarray(n_moved).sum() > 0 and np.asarray(n_blocked).sum() > 0
+
+
+def test_capacity_does_not_change_the_trajectory():
+    """A kernel with 6 slots and one with 12 (empty slots appended) take the same steps from the same keys."""
+    small, large = (subcluster.build_kernel(CONFIG6, 6, 2, cap) for cap in (6, 12))
+    states = [k.init(X6, np.zeros(6, int)) for k in (small, large)]
+    steps = [jax.jit(k.step) for k in (small, large)]
+    most = 1
+    for i in range(30):
+        key = jax.random.PRNGKey(i)
+        states = [step(key, s)[0] for step, s in zip(steps, states)]
+        assert np.array_equal(states[0].assignment, states[1].assignment)
+        most = max(most, len(np.unique(states[0].assignment)))
+    assert most > 2
+
+
+def test_same_seed_same_draws(draws_x6):
+    """The fixture's first 400 draws again (same compiled block), and other draws for another seed."""
+    again, other = (subcluster.sample_subcluster(X6, CONFIG6, chains=4, draws=400, warmup=100, seed=seed,
+                                                 progress=False, block=500, gibbs_fraction=0.0) for seed in (3, 4))
+    assert np.array_equal(again["assignment"], draws_x6["assignment"][:, :400])
+    assert not np.array_equal(other["assignment"], draws_x6["assignment"][:, :400])
+
+
+def geweke(sampler_config, prior_config, n=4, d=2, chains=200, iterations=150, seed=0):
+    """test_dpgmm.geweke with the sub-cluster kernel (collapsed visits included): n_clusters and x[0, 0]."""
+    rng = np.random.default_rng(seed)
+    kernel = subcluster.build_kernel(sampler_config, n, d)
+    assignment = np.stack([crp_sample(rng, n, prior_config.alpha) for _ in range(chains)])
+    x = _regenerate(rng, assignment, prior_config, d)
+    step = jax.jit(jax.vmap(lambda key, x, c: kernel.step(key, kernel.init(x, c))[0].assignment))
+    keys = jax.random.split(jax.random.PRNGKey(seed), iterations * chains).reshape(iterations, chains, -1)
+    n_clusters, x00 = [], []
+    for it in range(iterations):
+        assignment = np.asarray(step(keys[it], x, assignment))
+        x = _regenerate(rng, assignment, prior_config, d)
+        n_clusters.append([len(np.unique(row)) for row in assignment])
+        x00.append(x[:, 0, 0])
+    return np.array(n_clusters).T, np.array(x00).T
+
+
+def test_geweke_joint_distribution():
+    k_score, x_score = geweke_scores(*geweke(GEWEKE_CONFIG, GEWEKE_CONFIG), GEWEKE_CONFIG)
+    assert k_score < Z and x_score < Z, (k_score, x_score)
+
+
+@pytest.mark.slow
+def test_geweke_detects_a_wrong_sampler():
+    """Negative control: a sampler that believes alpha is 4x smaller drifts away from the prior."""
+    wrong = model.load_config({"alpha": 1.5 / 4, "kappa0": 0.5, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
+    k_score, _ = geweke_scores(*geweke(wrong, GEWEKE_CONFIG), GEWEKE_CONFIG)
+    assert k_score > Z
+
+
+def test_memory_estimate_refuses_a_run_too_large(monkeypatch):
+    monkeypatch.setattr(collapsed, "memory_bytes_available", lambda: 2**30)
+    collapsed.check_memory("subcluster", 1000, 2, 4, 1000, 20)
+    with pytest.raises(ValueError, match="GiB"):
+        collapsed.check_memory("subcluster", 100_000, 2, 4, 1000, 20)
