@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
+from spatialzoo.inference.runner import numpy_seeds
 from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
 
@@ -864,7 +865,7 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     every completed draw, cut to the shortest chain."""
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    rngs = [np.random.default_rng(ss) for ss in np.random.SeedSequence(seed).spawn(chains)]
+    rngs = [np.random.default_rng(ss) for ss in numpy_seeds(seed, chains)]
     states = list(init_states) if init_states is not None else [empty_state(problem)] * chains
     if len(states) != chains:
         raise ValueError(f"init_states: expected {chains} states, got {len(states)}")

@@ -201,10 +201,10 @@ def demo(out: Path, models: Mapping[str, ZooModel], workers: int | None = None) 
         start = time.perf_counter()
         table = compare(model, settings[name], out / name)
         seconds = time.perf_counter() - start
-        print(table.to_string(index=False), flush=True)
         lines = verdict(table)
         verdicts += [f"- **{name}** ({seconds:.0f} s): " + "; ".join(f"{k}: {v}" for k, v in lines.items())]
         shown = _page_table(table)
+        print("\n".join(f"{k}: {v}" for k, v in lines.items()), shown.to_string(index=False), sep="\n", flush=True)
         sections += [f"## {name}", "", model.summary, "", _settings_line(settings[name]), "",
                      markdown_table(shown), ""]
         if len(shown) < len(table):
