@@ -171,14 +171,14 @@ def _regenerate(rng, assignment, config, d):
     return mu[rows, assignment] + eps
 
 
-def geweke(sampler_config, prior_config, n=4, d=2, chains=200, iterations=150, seed=0):
-    """Successive-conditional simulator: start each chain from the exact joint, then alternate a Gibbs sweep
-    (with ``sampler_config``) and x ~ p(x | c) (with ``prior_config``). Returns n_clusters and x[0, 0] as
-    (chain, iteration) arrays."""
+def geweke(sampler_config, prior_config, n=4, d=2, chains=200, iterations=150, seed=0, build_kernel=None):
+    """Successive-conditional simulator: start each chain from the exact joint, then alternate a sweep of the
+    kernel of ``build_kernel`` (default: collapsed Gibbs; with ``sampler_config``) and x ~ p(x | c) (with
+    ``prior_config``). Returns n_clusters and x[0, 0] as (chain, iteration) arrays."""
     import jax
 
     rng = np.random.default_rng(seed)
-    kernel = inference.build_kernel(sampler_config, n, d)
+    kernel = (build_kernel or inference.build_kernel)(sampler_config, n, d)
     assignment = np.stack([crp_sample(rng, n, prior_config.alpha) for _ in range(chains)])
     x = _regenerate(rng, assignment, prior_config, d)
     step = jax.jit(jax.vmap(lambda key, x, c: kernel.step(key, kernel.init(x, c))[0].assignment))

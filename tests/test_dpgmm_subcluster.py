@@ -8,12 +8,12 @@ visits), so their exactness is tested on its own.
 import jax
 import numpy as np
 import pytest
-from test_dpgmm import CONFIG6, X6, Z, _regenerate, check_against_enumeration, geweke_scores
+from test_dpgmm import CONFIG6, X6, Z, check_against_enumeration, geweke_scores
+from test_dpgmm import geweke as dpgmm_geweke
 
 from spatialzoo.inference import dpgmm as collapsed
 from spatialzoo.inference import dpgmm_subcluster as subcluster
 from spatialzoo.models import dpgmm as model
-from spatialzoo.models.processes import crp_sample
 
 GEWEKE_CONFIG = model.load_config({"alpha": 1.5, "kappa0": 0.5, "nu0": 4.0, "T0": [[1.0, 0.3], [0.3, 0.5]]})
 
@@ -94,21 +94,9 @@ def test_same_seed_same_draws(draws_x6):
     assert not np.array_equal(other["assignment"], draws_x6["assignment"][:, :400])
 
 
-def geweke(sampler_config, prior_config, n=4, d=2, chains=200, iterations=150, seed=0):
+def geweke(sampler_config, prior_config, **kwargs):
     """test_dpgmm.geweke with the sub-cluster kernel (collapsed visits included): n_clusters and x[0, 0]."""
-    rng = np.random.default_rng(seed)
-    kernel = subcluster.build_kernel(sampler_config, n, d)
-    assignment = np.stack([crp_sample(rng, n, prior_config.alpha) for _ in range(chains)])
-    x = _regenerate(rng, assignment, prior_config, d)
-    step = jax.jit(jax.vmap(lambda key, x, c: kernel.step(key, kernel.init(x, c))[0].assignment))
-    keys = jax.random.split(jax.random.PRNGKey(seed), iterations * chains).reshape(iterations, chains, -1)
-    n_clusters, x00 = [], []
-    for it in range(iterations):
-        assignment = np.asarray(step(keys[it], x, assignment))
-        x = _regenerate(rng, assignment, prior_config, d)
-        n_clusters.append([len(np.unique(row)) for row in assignment])
-        x00.append(x[:, 0, 0])
-    return np.array(n_clusters).T, np.array(x00).T
+    return dpgmm_geweke(sampler_config, prior_config, build_kernel=subcluster.build_kernel, **kwargs)
 
 
 def test_geweke_joint_distribution():

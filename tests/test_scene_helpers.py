@@ -96,3 +96,36 @@ def trained_state(n_scenes: int, sweeps: int, moves=None):
     for _ in range(sweeps):
         state = I.sweep(rng, problem, state, moves=I.MOVES if moves is None else moves)
     return problem, state
+
+
+def log_integrated_single_cover(problem, state, obj: int, ref_pose) -> float:
+    """log of ``state``'s joint with the pose of its cover holding only object ``obj`` of scene 0 (a new part
+    of its own type, at ``ref_pose`` in ``state``) integrated over the table on a grid."""
+    from spatialzoo.inference import scene as I
+
+    scene = problem.data.scenes[0]
+    w, d = scene.width, scene.depth
+    gx, gy, gt = np.meshgrid(np.linspace(-w / 2, w / 2, 121), np.linspace(-d / 2, d / 2, 101),
+                             np.linspace(-math.pi, math.pi, 36, endpoint=False), indexing="ij")
+    poses = np.stack([gx.ravel(), gy.ravel(), gt.ravel()], 1)
+
+    def u_of(p):
+        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        off = scene.xy[obj] - p[:, :2]
+        return np.stack([c * off[:, 0] + s * off[:, 1], -s * off[:, 0] + c * off[:, 1]], 1)
+
+    delta = I.log_pred_new(problem, u_of(poses)) - I.log_pred_new(problem, u_of(np.array([ref_pose])))[0]
+    cell = (w / 120) * (d / 100) * (2 * math.pi / 36)
+    return state.log_joint + I.logsumexp(delta) + math.log(cell)
+
+
+def assert_time_odds(hits, log_odds: float, blocks: int = 20):
+    """The chain's time in set A (hits == 1) against set B (hits == 2) has the exact odds exp(log_odds), judged
+    over ``blocks`` batches (4 standard errors plus 0.01)."""
+    hits = np.asarray(hits)
+    in_a = np.array([np.mean(b == 1) for b in np.array_split(hits, blocks)])
+    in_b = np.array([np.mean(b == 2) for b in np.array_split(hits, blocks)])
+    p_a = 1 / (1 + math.exp(-log_odds))
+    frac = in_a / (in_a + in_b)
+    se = frac.std(ddof=1) / math.sqrt(blocks)
+    assert abs(frac.mean() - p_a) < 4 * se + 0.01, f"P(A | A or B) {frac.mean():.3f} vs exact {p_a:.3f} (se {se:.3f})"

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from test_scene_helpers import empty_scene_exact, trained_state
+from test_scene_helpers import assert_time_odds, empty_scene_exact, log_integrated_single_cover, trained_state
 
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
@@ -340,18 +340,7 @@ def test_detach_attach_keep_the_exact_odds_of_the_two_explanations():
     ref_pose = (0.1, 0.05, 0.3)
     state_b = I.state_from_structure(problem, [[{"pose": pose0, "type": 0, "parts": {0: 0}},
                                                  {"pose": ref_pose, "type": 1, "parts": {0: 1}}]])
-    gx, gy, gt = np.meshgrid(np.linspace(-0.3, 0.3, 121), np.linspace(-0.25, 0.25, 101),
-                             np.linspace(-math.pi, math.pi, 36, endpoint=False), indexing="ij")
-    poses = np.stack([gx.ravel(), gy.ravel(), gt.ravel()], 1)
-
-    def u_of(p):
-        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        d = data.scenes[0].xy[1] - p[:, :2]
-        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
-
-    delta = I.log_pred_new(problem, u_of(poses)) - I.log_pred_new(problem, u_of(np.array([ref_pose])))[0]
-    cell = (0.6 / 120) * (0.5 / 100) * (2 * math.pi / 36)
-    log_odds = state_a.log_joint - (state_b.log_joint + I.logsumexp(delta) + math.log(cell))
+    log_odds = state_a.log_joint - log_integrated_single_cover(problem, state_b, 1, ref_pose)
     rng = np.random.default_rng(12)
     state, hits, counts = state_a, [], {}
     for _ in range(30000):
@@ -359,11 +348,5 @@ def test_detach_attach_keep_the_exact_odds_of_the_two_explanations():
         insts = state.scenes[0].instances
         objs = sorted(tuple(sorted(i for _, i in inst.parts)) for inst in insts)
         hits.append(1 if objs == [(0, 1)] else (2 if objs == [(0,), (1,)] and len(state.types) == 2 else 0))
-    hits = np.array(hits)
     assert counts["detach"][1] > 200 and counts["attach"][1] > 200
-    in_a = np.array([np.mean(b == 1) for b in np.array_split(hits, 20)])
-    in_b = np.array([np.mean(b == 2) for b in np.array_split(hits, 20)])
-    p_a = 1 / (1 + math.exp(-log_odds))
-    frac = in_a / (in_a + in_b)
-    se = frac.std(ddof=1) / math.sqrt(20)
-    assert abs(frac.mean() - p_a) < 4 * se + 0.01, f"P(A | A or B) {frac.mean():.3f} vs exact {p_a:.3f} (se {se:.3f})"
+    assert_time_odds(hits, log_odds)
