@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln
-from numpyro.infer import MCMC, NUTS
-from tqdm.auto import tqdm
+from numpyro.infer import NUTS
 
+from spatialzoo.inference.runner import run_blocks, run_kernel
 from spatialzoo.models import dpgmm as model
 from spatialzoo.models.conjugate import NormalWishart, nw_predictive
 from spatialzoo.models.processes import crp_sample, relabel_by_first_appearance
@@ -249,48 +249,38 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
     states = jax.vmap(kernel.init, in_axes=(None, 0))(x, initial_assignment)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
     prior = config.prior(d)
-    total = warmup + draws
-    kept, done, recompiling = [], 0, 0.0
-    start = time.perf_counter()
-    bar = tqdm(total=total, desc=desc, unit="iteration", disable=not progress)
-    try:
-        while done < total:
-            new_keys, new_states, records = run(keys, states)
+    grown = {"run": run, "capacity": capacity, "compile": compile_seconds, "recompiling": 0.0}
+
+    def advance(carry):
+        keys, states = carry
+        while True:
+            new_keys, new_states, records = grown["run"](keys, states)
             n_clusters = int(np.max(records[1]))
-            if bool(np.any(new_states.overflow)) or n_clusters + max(8, n_clusters // 4) > capacity:
-                capacity *= 2
-                kernel, run, seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
-                compile_seconds += seconds
-                recompiling += seconds
-                if bool(np.any(new_states.overflow)):
-                    states = grow(states, capacity, prior)
+            overflow = bool(np.any(new_states.overflow))
+            if overflow or n_clusters + max(8, n_clusters // 4) > grown["capacity"]:
+                grown["capacity"] *= 2
+                _, grown["run"], seconds = _compiled_block(build, config, n, d, grown["capacity"], block, chains,
+                                                          options)
+                grown["compile"] += seconds
+                grown["recompiling"] += seconds
+                if overflow:  # repeat the block from its start, same keys
+                    states = grow(states, grown["capacity"], prior)
                     continue
-                new_states = grow(new_states, capacity, prior)
-            keys, states = new_keys, new_states
-            records = jax.tree_util.tree_map(np.asarray, records)
-            first_kept = max(warmup - done, 0)
-            if first_kept < block:
-                kept.append(jax.tree_util.tree_map(lambda a, s=first_kept: a[:, s:], records))
-            bar.update(min(block, total - done))
-            done += block
-    except KeyboardInterrupt:
-        bar.write("interrupted: keeping the draws made so far")
-    finally:
-        bar.close()
-    seconds = time.perf_counter() - start - recompiling
-    if not kept:
-        raise KeyboardInterrupt("interrupted before the first draw after warm-up")
-    assignment, n_clusters, log_joint, info = jax.tree_util.tree_map(
-        lambda *parts: np.concatenate(parts, axis=1)[:, :draws], *kept
-    )
+                new_states = grow(new_states, grown["capacity"], prior)
+            return (new_keys, new_states), records
+
+    out = run_blocks(advance, (keys, states), warmup=warmup, draws=draws, block=block, desc=desc, unit="iteration",
+                     progress=progress)
+    assignment, n_clusters, log_joint, info = out.records
     return {
         "assignment": relabel_by_first_appearance(assignment),
         "n_clusters": n_clusters,
         "log_joint": log_joint,
         **info._asdict(),
-        "sampling_seconds": seconds,
-        "compile_seconds": compile_seconds,
-        "capacity": capacity,
+        "sampling_seconds": out.seconds - grown["recompiling"],
+        "compile_seconds": grown["compile"],
+        "capacity": grown["capacity"],
+        "interrupted": int(out.interrupted),
     }
 
 
@@ -342,59 +332,33 @@ def check_memory(sampler: str, n: int, d: int, chains: int, draws: int, truncati
 
 
 def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=500, seed=0, progress=True,
-                chunk=None):
-    """NUTS on the truncated stick-breaking model, then the assignments from their conditional per draw.
-
-    Chains run vectorized; after warm-up the draws are taken in chunks (a KeyboardInterrupt keeps the finished
-    chunks). Returns the same variables as ``sample_gibbs`` (log_joint on the exact collapsed scale) plus
-    NUTS' own statistics: diverging, n_steps, acceptance_rate, energy, step_size.
+                block=50):
+    """NUTS on the truncated stick-breaking model (``runner.run_kernel``: chains vectorized, blocks of ``block``
+    iterations compiled ahead of time, a KeyboardInterrupt keeps the finished blocks), then the assignments from
+    their conditional per draw. Returns the same variables as ``sample_gibbs`` (log_joint on the exact collapsed
+    scale) plus NUTS' own statistics as ``az.from_numpyro`` names them (``runner.numpyro_stats``):
+    acceptance_rate, step_size, tree_depth, n_steps, diverging, energy and lp; and sampling_seconds,
+    compile_seconds, interrupted.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
     _n, d = x.shape
     prior = config.prior(d)
-    kernel = NUTS(model.dpgmm)
-    chunk = chunk or max(1, min(draws, 250))
-    mcmc = MCMC(kernel, num_warmup=warmup, num_samples=chunk, num_chains=chains, chain_method="vectorized",
-                progress_bar=progress)
-    kwargs = {"alpha": config.alpha, "prior": prior, "truncation": config.truncation}
-    fields = ("diverging", "num_steps", "accept_prob", "energy", "adapt_state.step_size")
-    key, key_assign = jax.random.split(jax.random.PRNGKey(seed))
+    key_assign = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    out = run_kernel(NUTS(model.dpgmm), chains=chains, draws=draws, warmup=warmup, seed=seed, model_args=(x,),
+                     model_kwargs={"alpha": config.alpha, "prior": prior, "truncation": config.truncation},
+                     progress=progress, block=block, desc=f"NUTS ({chains} chains)")
     start = time.perf_counter()
-    mcmc.warmup(key, x, extra_fields=fields, **kwargs)
-    samples, extras = [], []
-    bar = tqdm(total=draws, desc=f"NUTS draws ({chains} chains)", unit="draw", disable=not progress)
-    try:
-        taken = 0
-        while taken < draws:
-            mcmc.num_samples = min(chunk, draws - taken)
-            mcmc.run(mcmc.post_warmup_state.rng_key, x, extra_fields=fields, **kwargs)
-            mcmc.post_warmup_state = mcmc.last_state
-            samples.append(mcmc.get_samples(group_by_chain=True))
-            extras.append(mcmc.get_extra_fields(group_by_chain=True))
-            taken += mcmc.num_samples
-            bar.update(mcmc.num_samples)
-    except KeyboardInterrupt:
-        bar.write("interrupted: keeping the draws made so far")
-    finally:
-        bar.close()
-    if not samples:
-        raise KeyboardInterrupt("interrupted before the first NUTS draw")
-    samples = {k: jnp.concatenate([s[k] for s in samples], axis=1) for k in samples[0]}
-    extras = {k: np.concatenate([np.asarray(e[k]) for e in extras], axis=1) for k in extras[0]}
-    assignment = np.asarray(_conditional_assignments(key_assign, x, samples))
-    seconds = time.perf_counter() - start
+    assignment = np.asarray(_conditional_assignments(key_assign, x, out.posterior))
     counts, sx, sxx = model.cluster_stats(x, jnp.asarray(assignment), config.truncation)
     log_joint = model.log_joint_from_stats(counts, sx, sxx, config.alpha, prior)
     return {
         "assignment": relabel_by_first_appearance(assignment),
         "n_clusters": np.asarray(jnp.sum(counts > 0, axis=-1)),
         "log_joint": np.asarray(log_joint),
-        "diverging": extras["diverging"],
-        "n_steps": extras["num_steps"],
-        "acceptance_rate": extras["accept_prob"],
-        "energy": extras["energy"],
-        "step_size": extras["adapt_state.step_size"],
-        "sampling_seconds": seconds,
+        **out.sample_stats,
+        "sampling_seconds": out.attrs["sampling_seconds"] + time.perf_counter() - start,
+        "compile_seconds": out.attrs["compile_seconds"],
+        "interrupted": out.attrs["interrupted"],
     }
 
 

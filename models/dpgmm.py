@@ -27,6 +27,7 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import gammaln
 
+from spatialzoo.models import processes
 from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive, nw_posterior
 
 CONFIG_KEYS = ("alpha", "mu0", "kappa0", "nu0", "T0", "truncation")
@@ -180,14 +181,6 @@ def predictive_grid(x, assignment, config: DPGMMConfig, points):
     return jax.scipy.special.logsumexp(terms, axis=1), jnp.where(best == n_slots, -1, best)
 
 
-def stick_breaking(v):
-    """Truncated DP weights from T-1 sticks (Eq. 2.88), the last weight taking the remaining stick."""
-    one = jnp.ones(v.shape[:-1] + (1,), dtype=v.dtype)
-    v = jnp.concatenate([v, one], axis=-1)
-    remaining = jnp.cumprod(1.0 - v, axis=-1)
-    return v * jnp.concatenate([one, remaining[..., :-1]], axis=-1)
-
-
 def dpgmm(x, *, alpha, prior: NormalWishart, truncation):
     """The truncated stick-breaking DP Gaussian mixture (numpyro model; assignments summed out).
 
@@ -198,7 +191,7 @@ def dpgmm(x, *, alpha, prior: NormalWishart, truncation):
     """
     with numpyro.plate("sticks_plate", truncation - 1):
         sticks = numpyro.sample("sticks", dist.Beta(1.0, alpha))
-    weights = numpyro.deterministic("weights", stick_breaking(sticks))
+    weights = numpyro.deterministic("weights", processes.truncated_stick_breaking_weights(sticks, jnp))
     d = prior.mu0.shape[-1]
     with numpyro.plate("components", truncation):
         precision_tril = numpyro.sample("precision_tril", dist.WishartCholesky(prior.nu0, rate_matrix=prior.T0))

@@ -45,7 +45,7 @@ def main() -> None:
     rows = []
     for name, run, rate, extra in (("exact", gibbs, gibbs_rate, (f"first-call (compile + 25 sweeps) "
                                                                  f"{gibbs_compile:.1f} s")),
-                                   ("numpyro", nuts, nuts_rate, "compile included in sampling seconds")):
+                                   ("numpyro", nuts, nuts_rate, f"compile {nuts['compile_seconds']:.1f} s not in sampling seconds")):
         ess = {v: float(az.ess(run[v].astype(float))) for v in ("n_clusters", "log_joint")}
         rows.append((name, run["sampling_seconds"], rate, ess, extra))
         print(f"{name:8s} sampling {run['sampling_seconds']:7.1f} s  {rate:8.1f} iterations/s (all chains)  "

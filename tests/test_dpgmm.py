@@ -239,8 +239,10 @@ def test_same_seed_same_draws():
 
 def test_interrupt_keeps_the_draws_made(monkeypatch):
     """A KeyboardInterrupt during the third block returns the draws of the blocks finished before it."""
+    from tqdm.auto import tqdm  # the progress bar of the shared block runner (inference.runner.run_blocks)
+
     calls = {"n": 0}
-    original = inference.tqdm.update
+    original = tqdm.update
 
     def interrupting_update(self, k=1):
         calls["n"] += 1
@@ -248,7 +250,7 @@ def test_interrupt_keeps_the_draws_made(monkeypatch):
             raise KeyboardInterrupt
         return original(self, k)
 
-    monkeypatch.setattr(inference.tqdm, "update", interrupting_update)
+    monkeypatch.setattr(tqdm, "update", interrupting_update)
     draws = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=100, warmup=0, seed=0, progress=False, block=10)
     assert draws["assignment"].shape == (2, 30, 6)
     assert draws["n_clusters"].shape == (2, 30)

@@ -32,7 +32,7 @@ def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSet
     draws = SAMPLERS[sampler](x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
                               seed=settings.seed, progress=settings.progress)
     attrs = {"sampling_seconds": draws.pop("sampling_seconds"), "sampler": sampler}
-    for key in ("compile_seconds", "capacity"):
+    for key in ("compile_seconds", "capacity", "interrupted"):
         if key in draws:
             attrs[key] = draws.pop(key)
     posterior = {name: draws.pop(name) for name in POSTERIOR_VARS}
