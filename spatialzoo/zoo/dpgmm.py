@@ -142,9 +142,9 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
     plot=plot,
-    demo_settings={"exact": RunSettings(chains=4, draws=300, warmup=200, seed=0),
-                   "subcluster": RunSettings(chains=4, draws=300, warmup=200, seed=0),
-                   "numpyro": RunSettings(chains=4, draws=100, warmup=100, seed=0)},
+    demo_settings={"exact": RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False),
+                   "subcluster": RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False),
+                   "numpyro": RunSettings(chains=4, draws=100, warmup=100, seed=0, progress=False)},
     check=check,
     describe=describe,
 )
