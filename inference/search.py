@@ -237,7 +237,7 @@ class Fusion:
 
     def __post_init__(self):
         if self.method == "maxent":
-            sm._check_kind(self.kind)
+            sm.check_kind(self.kind)
             if self.weights is None or len(self.weights) != sm.n_features(self.kind):
                 raise ValueError(f"weights: maxent with {self.kind!r} features needs "
                                  f"{sm.n_features(self.kind)} weights")

@@ -260,18 +260,19 @@ def local_probabilities(relations, observed, log_odds, attr_onehot):
 
 # ===================================================================== features and fusion (Eq. 4.11)
 def n_features(kind: str) -> int:
-    _check_kind(kind)
+    check_kind(kind)
     return len(MODEL_NAMES) * (N_BINS if kind == "discr" else 1)
 
 
-def _check_kind(kind):
+def check_kind(kind) -> None:
+    """ValueError unless ``kind`` names one of the feature kinds (``FEATURES``)."""
     if kind not in FEATURES:
         raise ValueError(f"feature: must be one of {', '.join(FEATURES)}, got {kind!r}")
 
 
 def features(probs, kind: str):
     """MaxEnt features from local outputs: the probabilities, four equally sized bins (one-hot), or logs."""
-    _check_kind(kind)
+    check_kind(kind)
     if kind == "cont":
         return probs
     if kind == "log":
