@@ -249,24 +249,23 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
     states = jax.vmap(kernel.init, in_axes=(None, 0))(x, initial_assignment)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
     prior = config.prior(d)
-    grown = {"run": run, "capacity": capacity, "compile": compile_seconds, "recompiling": 0.0}
+    grown = {"run": run, "recompiling": 0.0}  # the block compiled for the current capacity; its compile seconds
 
     def advance(carry):
         keys, states = carry
         while True:
+            capacity = states.counts.shape[1]
             new_keys, new_states, records = grown["run"](keys, states)
             n_clusters = int(np.max(records[1]))
             overflow = bool(np.any(new_states.overflow))
-            if overflow or n_clusters + max(8, n_clusters // 4) > grown["capacity"]:
-                grown["capacity"] *= 2
-                _, grown["run"], seconds = _compiled_block(build, config, n, d, grown["capacity"], block, chains,
-                                                          options)
-                grown["compile"] += seconds
+            if overflow or n_clusters + max(8, n_clusters // 4) > capacity:
+                capacity *= 2
+                _, grown["run"], seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
                 grown["recompiling"] += seconds
                 if overflow:  # repeat the block from its start, same keys
-                    states = grow(states, grown["capacity"], prior)
+                    states = grow(states, capacity, prior)
                     continue
-                new_states = grow(new_states, grown["capacity"], prior)
+                new_states = grow(new_states, capacity, prior)
             return (new_keys, new_states), records
 
     out = run_blocks(advance, (keys, states), warmup=warmup, draws=draws, block=block, desc=desc, unit="iteration",
@@ -278,8 +277,8 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
         "log_joint": log_joint,
         **info._asdict(),
         "sampling_seconds": out.seconds - grown["recompiling"],
-        "compile_seconds": grown["compile"],
-        "capacity": grown["capacity"],
+        "compile_seconds": compile_seconds + grown["recompiling"],
+        "capacity": int(out.state[1].counts.shape[1]),
         "interrupted": int(out.interrupted),
     }
 
@@ -302,11 +301,14 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
                       desc=f"collapsed Gibbs ({chains} chains)")
 
 
-def memory_bytes_needed(sampler: str, n: int, d: int, chains: int, draws: int, truncation: int,
-                        capacity: int = 64) -> int:
+MEMORY_SLOTS = 64  # the cluster slots ``memory_bytes_needed`` allows for (the samplers start at 16-32 and grow)
+
+
+def memory_bytes_needed(sampler: str, n: int, d: int, chains: int, draws: int, truncation: int) -> int:
     """A rough upper estimate of the memory a run needs: the kept assignments (int64, and their relabelled
-    copy), and the largest per-iteration arrays (N x slots log-densities for the sub-cluster sampler, the
-    (chain, draw, N, T) assignment conditionals for NUTS)."""
+    copy), and the largest per-iteration arrays (N x ``MEMORY_SLOTS`` log-densities for the sub-cluster
+    sampler, the (chain, draw, N, T) assignment conditionals for NUTS)."""
+    capacity = MEMORY_SLOTS
     kept = 2 * 8 * chains * draws * n
     state = 8 * chains * (n * d + capacity * d * d * 3)
     work = {

@@ -20,7 +20,7 @@ from sklearn.metrics import adjusted_rand_score
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
-from spatialzoo.runner import format_cell, markdown_table
+from spatialzoo.runner import RHAT_FAIR, format_cell, markdown_table
 
 GLOBAL_VARS = ("n_types", "log_joint", "total_covers")
 DIFFERENCE = 0.5  # posterior mean covers of a scene that differ by more than this count as a merge or a split
@@ -301,7 +301,7 @@ def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, ha
                         _table(glob), "Covers per scene:", scene_markdown(variables), paragraph])
 
 
-RHAT_LIMIT = 1.05
+RHAT_LIMIT = RHAT_FAIR  # the demo's 'fair' flag (spatialzoo.runner)
 
 
 def convergence_verdict(variables: pd.DataFrame) -> str:

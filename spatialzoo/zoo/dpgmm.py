@@ -132,6 +132,8 @@ def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
     return "\n".join(lines)
 
 
+DEMO_MCMC = RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False)  # exact and subcluster
+
 MODEL = ZooModel(
     name="dpgmm",
     summary=("Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs, sub-cluster split/merge "
@@ -142,8 +144,7 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
     plot=plot,
-    demo_settings={"exact": RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False),
-                   "subcluster": RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False),
+    demo_settings={"exact": DEMO_MCMC, "subcluster": DEMO_MCMC,
                    "numpyro": RunSettings(chains=4, draws=100, warmup=100, seed=0, progress=False)},
     check=check,
     describe=describe,

@@ -243,10 +243,6 @@ def _exact_text(idata) -> str:
     return "\n".join(lines)
 
 
-def _after_comparison(comparison_markdown: str, text: str) -> str:
-    return f"{comparison_markdown}\n\n### Exact sampler: moves\n\n{text}"
-
-
 def report(idatas, data, config, out_dir: Path) -> Report:
     """The exact run's figures (Figs. 5.5, 5.7, 5.9 style) and its types, covers, parts and move acceptance;
     given the run's data, also the comparison of all samplers (``scene_compare``, with completion where the
@@ -256,23 +252,16 @@ def report(idatas, data, config, out_dir: Path) -> Report:
     out_dir.mkdir(parents=True, exist_ok=True)
     figures, text = _exact_figures(idatas["exact"], out_dir), _exact_text(idatas["exact"])
     if data is not None:
-        result = comparison(idatas, data, config)
+        result = C.build(idatas, data, _completion_scores(idatas, data, config))
         figures += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
         C.write(result, out_dir)
-        text = _after_comparison(result.markdown, text)
+        text = f"{result.markdown}\n\n### Exact sampler: moves\n\n{text}"
     return Report(figures, text)
 
 
 def plot(idatas, data, config, out_dir: Path) -> list[Path]:
     """The figures of ``report`` (which also writes the comparison tables when ``data`` are given)."""
     return report(idatas, data, config, out_dir).figures
-
-
-def describe(idatas, data, config) -> str:
-    """The text of ``report`` without its figures: the exact run's summary, after the comparison of all samplers
-    when ``data`` are given."""
-    text = _exact_text(idatas["exact"])
-    return text if data is None else _after_comparison(comparison(idatas, data, config).markdown, text)
 
 
 # --- the comparison of the samplers ----------------------------------------------------------------------------
@@ -305,11 +294,6 @@ def _completion_scores(idatas, data: SceneData, config) -> dict:
             continue
         scores[name] = C.plates_recovered(entries, truth)
     return scores
-
-
-def comparison(idatas, data: SceneData, config) -> C.Comparison:
-    """``scene_compare.build`` of the samplers' runs on ``data``, with completion where the truth is known."""
-    return C.build(idatas, data, _completion_scores(idatas, data, config))
 
 
 # --- the parse and complete verbs ------------------------------------------------------------------------------
@@ -422,7 +406,6 @@ MODEL = ZooModel(
     demo_settings={"exact": RunSettings(chains=4, draws=40, warmup=40, seed=0, progress=False),
                    "numpyro": RunSettings(chains=4, draws=12, warmup=20, seed=0, progress=False)},
     demo_first=True,
-    describe=describe,
     report=report,
     add_commands=add_commands,
 )
