@@ -150,11 +150,8 @@ def format_cell(v, digits: int = 4) -> str:
 
 def markdown_table(table: pd.DataFrame, digits: int = 4) -> str:
     """A pandas table as GitHub markdown (no extra dependency), cells by ``format_cell``."""
-    def cell(v):
-        return format_cell(v, digits)
-
     lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    lines += ["| " + " | ".join(format_cell(v, digits) for v in row) + " |" for row in table.itertuples(index=False)]
     return "\n".join(lines)
 
 

@@ -86,7 +86,7 @@ def test_cli_localize_refuses_unmapped_tags_before_the_setup(tmp_path, monkeypat
     def no_setup(*args, **kwargs):
         raise AssertionError("the expensive setup ran before the tag check")
 
-    monkeypatch.setattr(zoo_rfid, "SupermarketSetup", no_setup)
+    monkeypatch.setattr(zoo_rfid.experiments, "SupermarketSetup", no_setup)
     rc = cli.main(["rfid", "localize", "--data", str(tmp_path / "odd"), "--scale", "0.05",
                    "--out", str(tmp_path / "out")])
     assert rc == 2

@@ -243,9 +243,6 @@ def localize(out, model="combined", *, data_path=None, scale=0.25, particles=250
     setup = SupermarketSetup(scale, seed, progress=progress, train=train)
     if log is not None:
         setup.test = [log]
-        data.check_tags_known(log.readings, setup.tag_ids,
-                              f"the tag map of the simulated supermarket's training logs (scale {scale}, seed {seed}; --tags and --sensor "
-                              "give your own)")
     table, results = run_localization(setup, (model,), particles, 1, progress=progress,
                                       unknown_tags="error" if data_path is not None else "ignore",
                                       pose_noise=roughening, outlier=outlier, path=True)

@@ -89,8 +89,7 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
                          "--sampler pf")
     log = in_unit(log, cfg)
     sensor = sensor_for(log, cfg)
-    ids = [t for t in log.world.tags.tag if t in set(log.readings.tag)]
-    ids += sorted(set(log.readings.tag) - set(ids))
+    ids = inference.mapped_tag_ids(log)
     det = inference.detections(log, ids)
     if sampler == "pf":
         result = _pf_draws(log, sensor, cfg, settings, len(ids))
@@ -294,6 +293,7 @@ MODEL = ZooModel(
     compare_vars=("tag_x", "tag_y"),
     plot=plot,
     demo_settings=RunSettings(chains=2, draws=200, warmup=200, seed=0, progress=False),
+    check=in_unit,  # the readings in the config's RSSI unit, refused before any output is written
     describe=describe,
     add_commands=add_commands,
 )

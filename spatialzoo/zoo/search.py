@@ -154,8 +154,6 @@ def _cmd_evaluate(args, models) -> int:
         print(tables[name].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(experiments.headline(tables))
     print(experiments.training_note(args.held_out))
-    if note:
-        print(f"note: {note}")
     print(f"wrote {Path(args.out) / 'tables.md'} with figures")
     return 0
 
