@@ -38,7 +38,7 @@ from spatialzoo.numeric import wrap_angle
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
-         "detach", "attach", "single_birth", "single_death")
+         "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb")
 
 
 class Instance(NamedTuple):
@@ -637,11 +637,18 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
     proposal (``scene_pose``), the Gibbs association of every existing part (5.20) and a new-part +/- move
     (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
-    part merge-or-split and one part detach-or-attach (``scene_singletons``) per ``MERGE_SPLIT_PER_INSTANCES``
-    instances (at least one; "merge" and "split" name one move, as do "part_merge" and "part_split", "detach"
-    and "attach") and a frame move of every type (``scene_merge``).
+    part merge-or-split, one part detach-or-attach (``scene_singletons``) and one collective group shed-or-absorb
+    (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
+    move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
+    (``scene_merge``).
     ``counts`` accumulates [proposed, accepted] per move."""
-    from spatialzoo.inference import scene_merge, scene_pose, scene_retype, scene_singletons  # built on this
+    from spatialzoo.inference import (  # built on this module
+        scene_groups,
+        scene_merge,
+        scene_pose,
+        scene_retype,
+        scene_singletons,
+    )
 
     counts = {} if counts is None else counts
 
@@ -706,6 +713,12 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             run(*scene_merge.propose_part_merge_split(rng, problem, state))
         if "detach" in moves or "attach" in moves:
             run(*scene_singletons.propose_detach_attach(rng, problem, state))
+        if "group_shed" in moves or "group_absorb" in moves:
+            if rng.random() < 0.5:
+                if "group_shed" in moves:
+                    run("group_shed", scene_groups.propose_group_shed(rng, problem, state))
+            elif "group_absorb" in moves:
+                run("group_absorb", scene_groups.propose_group_absorb(rng, problem, state))
     if "type_frame" in moves:
         for t in sorted(state.types):
             run("type_frame", scene_merge.propose_type_frame(rng, problem, state, t))

@@ -50,8 +50,7 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     """q(type, association, pose | objects) on ``state`` (which holds them as noise). Samples (rng) or scores
     ``target`` = (type id or NEW, {object: part id or NEW}, pose). Returns (Instance with NEW markers, log q)."""
     cfg = problem.config
-    scene = problem.data.scenes[s]
-    labels = scene.labels[objects]
+    labels = problem.data.scenes[s].labels[objects]
     types = sorted(state.types)
     total = sum(ts.n_instances for ts in state.types.values())
     logw = []
@@ -69,7 +68,17 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw -= I.logsumexp(logw)
     options = types + [I.NEW]
     c = I.categorical(rng, logw) if rng is not None else options.index(target[0])
-    log_q, t = float(logw[c]), options[c]
+    inst, log_q = _typed_as(problem, state, s, objects, options[c], rng=rng, target=target)
+    return inst, float(logw[c]) + log_q
+
+
+def _typed_as(problem, state, s, objects, t, rng=None, target=None):
+    """Steps (2) and (3) of ``_typed`` for a given type t (an id of ``state`` or NEW): q(association, pose | t,
+    objects). ``target`` as for ``_typed`` (its type is not read). Returns (Instance with NEW markers, log q)."""
+    cfg = problem.config
+    scene = problem.data.scenes[s]
+    labels = scene.labels[objects]
+    log_q = 0.0
     ts = state.types.get(t)
     n_t = ts.n_instances if ts is not None else 0
     ids, n, sx, _, counts = I.type_arrays(problem, ts) if ts is not None else ([], np.zeros(0), None, None, None)

@@ -77,14 +77,16 @@ def _prior(rng, n):
     return {k: np.array([o[k] for o in out], dtype=float) for k in out[0]}
 
 
-def _successive(rng, n_chains, n_steps):
+def _successive(rng, n_chains, n_steps, moves=I.MOVES, sweeps=1):
     means = []
     for _ in range(n_chains):
         data, st = M.sample_prior(rng, TABLES, LABELS, CONFIG)
         rec = []
         for _ in range(n_steps):
             problem = I.make_problem(data, CONFIG)
-            state = I.sweep(rng, problem, I.state_from_structure(problem, st))
+            state = I.state_from_structure(problem, st)
+            for _ in range(sweeps):
+                state = I.sweep(rng, problem, state, moves=moves)
             st = I.structure_of(state)
             rec.append(_with_squares(_stats(st, data)))
             data = M.sample_objects(rng, st, data, CONFIG)
@@ -92,10 +94,10 @@ def _successive(rng, n_chains, n_steps):
     return {k: np.array([m[k] for m in means]) for k in means[0]}
 
 
-def _check(n_prior, n_chains, n_steps, seed, limit=4.0):
+def _check(n_prior, n_chains, n_steps, seed, limit=4.0, moves=I.MOVES, sweeps=1):
     rng = np.random.default_rng(seed)
     prior = _prior(rng, n_prior)
-    sc = _successive(rng, n_chains, n_steps)
+    sc = _successive(rng, n_chains, n_steps, moves, sweeps)
     z = {}
     for k in sc:
         se = math.sqrt(np.var(sc[k], ddof=1) / n_chains + np.var(prior[k], ddof=1) / n_prior)
@@ -107,6 +109,12 @@ def _check(n_prior, n_chains, n_steps, seed, limit=4.0):
 
 def test_geweke_short():
     _check(n_prior=3000, n_chains=120, n_steps=15, seed=11)
+
+
+def test_geweke_group_moves():
+    """The collective shed / absorb alone (``scene_groups``), several proposals per step: the structure they
+    change (covers, parts, noise-free groupings) must keep the prior's statistics."""
+    _check(n_prior=3000, n_chains=150, n_steps=15, seed=13, moves=("group_shed", "group_absorb"), sweeps=6)
 
 
 @pytest.mark.slow

@@ -101,6 +101,12 @@ def trained_state(n_scenes: int, sweeps: int, moves=None):
 def log_integrated_single_cover(problem, state, obj: int, ref_pose) -> float:
     """log of ``state``'s joint with the pose of its cover holding only object ``obj`` of scene 0 (a new part
     of its own type, at ``ref_pose`` in ``state``) integrated over the table on a grid."""
+    return state.log_joint + log_pose_integral(problem, [obj], ref_pose)
+
+
+def log_pose_integral(problem, objects, ref_pose) -> float:
+    """log of the integral over the pose of a cover of scene 0 holding ``objects``, each the only member of a
+    part of the cover's type (its own type), of the joint's ratio to the joint at ``ref_pose``; on a grid."""
     from spatialzoo.inference import scene as I
 
     scene = problem.data.scenes[0]
@@ -109,14 +115,18 @@ def log_integrated_single_cover(problem, state, obj: int, ref_pose) -> float:
                              np.linspace(-math.pi, math.pi, 36, endpoint=False), indexing="ij")
     poses = np.stack([gx.ravel(), gy.ravel(), gt.ravel()], 1)
 
-    def u_of(p):
+    def log_pred(p):
         c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        off = scene.xy[obj] - p[:, :2]
-        return np.stack([c * off[:, 0] + s * off[:, 1], -s * off[:, 0] + c * off[:, 1]], 1)
+        out = 0.0
+        for obj in objects:
+            off = scene.xy[obj] - p[:, :2]
+            out = out + I.log_pred_new(problem, np.stack([c * off[:, 0] + s * off[:, 1],
+                                                           -s * off[:, 0] + c * off[:, 1]], 1))
+        return out
 
-    delta = I.log_pred_new(problem, u_of(poses)) - I.log_pred_new(problem, u_of(np.array([ref_pose])))[0]
+    delta = log_pred(poses) - log_pred(np.array([ref_pose]))[0]
     cell = (w / 120) * (d / 100) * (2 * math.pi / 36)
-    return state.log_joint + I.logsumexp(delta) + math.log(cell)
+    return I.logsumexp(delta) + math.log(cell)
 
 
 def assert_time_odds(hits, log_odds: float, blocks: int = 20):
