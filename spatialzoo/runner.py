@@ -85,9 +85,10 @@ def fit(model: ZooModel, sampler: str, settings: RunSettings, out: Path, data_pa
 
 
 def compare(model: ZooModel, settings: RunSettings | Mapping[str, RunSettings], out: Path,
-            data_path: str | None = None, config_path: str | None = None) -> pd.DataFrame:
+            data_path: str | None = None, config_path: str | None = None, quick: bool = False) -> pd.DataFrame:
     """Run every sampler of ``model`` on the same data and seed (``settings``: one for all samplers, or per
-    sampler); write netCDFs, summary.csv (with the R-hat flag of ``convergence``), figures, notes.md, run.json."""
+    sampler); write netCDFs, summary.csv (with the R-hat flag of ``convergence``), figures, notes.md, run.json.
+    ``quick`` (the demo) lets the model's report leave out extra runs it would make (``ZooModel.make_report``)."""
     per_sampler = {sampler: settings_for(settings, sampler) for sampler in model.samplers}
     data, config = load(model, data_path, config_path)
     out = Path(out)
@@ -103,7 +104,7 @@ def compare(model: ZooModel, settings: RunSettings | Mapping[str, RunSettings], 
     table["converged"] = [convergence(r) for r in table["r_hat"]]
     table.to_csv(out / "summary.csv", index=False)
     arviz_bridge.plot_diagnostics(idatas, list(model.compare_vars), out)
-    report = model.make_report(idatas, data, config, out)
+    report = model.make_report(idatas, data, config, out, quick=quick)
     (out / "notes.md").write_text(report.markdown)
     _write_run_json(out, model, walls, per_sampler, data_path, config, idata_by_sampler=idatas)
     return table
@@ -196,7 +197,7 @@ def demo(out: Path, models: Mapping[str, ZooModel], workers: int | None = None) 
     for name, model in sorted(models.items(), key=lambda item: not item[1].demo_first):
         print(f"== {name}: {model.summary}", flush=True)
         start = time.perf_counter()
-        table = compare(model, settings[name], out / name)
+        table = compare(model, settings[name], out / name, quick=True)
         seconds = time.perf_counter() - start
         lines = verdict(table)
         verdicts += [f"- **{name}** ({seconds:.0f} s): " + "; ".join(f"{k}: {v}" for k, v in lines.items())]

@@ -15,7 +15,7 @@ from spatialzoo.data.scene import SceneData
 from spatialzoo.experiments import scene_compare as C
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.models import scene as M
-from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import Report, RunSettings, ZooModel
 from spatialzoo.zoo import scene as Z
 
 N_SCENES = 3
@@ -167,6 +167,26 @@ def test_demo_puts_the_demo_first_model_first(tmp_path):
     index = runner.demo(tmp_path, {"a": model("a", False), "b": model("b", True), "c": model("c", False)})
     headings = [line for line in index.read_text().splitlines() if line.startswith("## ")]
     assert headings == ["## b", "## a", "## c"]
+
+
+def test_demo_asks_reports_to_be_quick_and_compare_does_not(tmp_path):
+    """The demo's reports leave out extra sampler runs (the scene twin's completion); compare keeps them."""
+    seen = []
+
+    def fit(sampler, data, config, settings):
+        rng = np.random.default_rng(settings.seed)
+        return arviz_bridge.to_inference_data({"v": rng.normal(size=(2, 20))}, attrs={"sampling_seconds": 1.0})
+
+    def report(idatas, data, config, out_dir, quick=False):
+        seen.append(quick)
+        return Report([], "")
+
+    model = ZooModel(name="m", summary="model m", samplers=("exact",), load_data=lambda path: None,
+                     load_config=lambda raw: None, fit=fit, compare_vars=("v",), plot=lambda *args: [],
+                     demo_settings=RunSettings(2, 20, 0, 0, False), report=report)
+    runner.demo(tmp_path / "demo", {"m": model})
+    runner.compare(model, RunSettings(2, 20, 0, 0, False), tmp_path / "cmp")
+    assert seen == [True, False]
 
 
 def _compare_files(out):

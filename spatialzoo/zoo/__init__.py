@@ -89,9 +89,9 @@ class ZooModel:
     check(data, config): optional; validates data and config together (e.g. dimensions), raising ValueError,
         before any output is written or sampling starts.
     describe(idatas, data, config) -> markdown: optional extra report text (model-specific metrics).
-    report(idatas, data, config, out_dir) -> Report: optional; the one hook ``compare`` calls for the model's
-        own figures and text, for adapters whose figures and text share work (default: ``plot`` then
-        ``describe``).
+    report(idatas, data, config, out_dir, quick=False) -> Report: optional; the one hook ``compare`` calls for
+        the model's own figures and text, for adapters whose figures and text share work (default: ``plot``
+        then ``describe``); ``quick`` (set by ``demo``) leaves out extra sampler runs, saying so in the text.
     add_commands(subparsers): optional hook adding chapter-specific subcommands.
     """
 
@@ -110,10 +110,11 @@ class ZooModel:
     add_commands: Callable[[Any], None] | None = None
     report: Callable[[Mapping[str, Any], Any, Any, Path], Report] | None = None
 
-    def make_report(self, idatas: Mapping[str, Any], data, config, out_dir: Path) -> Report:
-        """The model's figures and text for ``compare``: ``report`` when given, else ``plot`` and ``describe``."""
+    def make_report(self, idatas: Mapping[str, Any], data, config, out_dir: Path, quick: bool = False) -> Report:
+        """The model's figures and text for ``compare``: ``report`` when given (``quick``, the demo's: without
+        the extra sampler runs a report may make), else ``plot`` and ``describe``."""
         if self.report is not None:
-            return self.report(idatas, data, config, out_dir)
+            return self.report(idatas, data, config, out_dir, quick=quick)
         figures = self.plot(idatas, data, config, out_dir)
         return Report(list(figures), self.describe(idatas, data, config) if self.describe else "")
 

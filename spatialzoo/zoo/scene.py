@@ -243,19 +243,24 @@ def _exact_text(idata) -> str:
     return "\n".join(lines)
 
 
-def report(idatas, data, config, out_dir: Path) -> Report:
+def report(idatas, data, config, out_dir: Path, quick: bool = False) -> Report:
     """The exact run's figures (Figs. 5.5, 5.7, 5.9 style) and its types, covers, parts and move acceptance;
     given the run's data, also the comparison of all samplers (``scene_compare``, with completion where the
     truth is known), computed once: side-by-side arviz trace and rank plots, a forest of the covers per scene,
-    the tables as CSV and markdown (written to ``out_dir``), and its markdown leading the text."""
+    the tables as CSV and markdown (written to ``out_dir``), and its markdown leading the text. ``quick`` (the
+    demo) leaves out the twin's completion, a second HMCGibbs fit (``_completion_scores``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures, text = _exact_figures(idatas["exact"], out_dir), _exact_text(idatas["exact"])
     if data is not None:
-        result = C.build(idatas, data, _completion_scores(idatas, data, config))
+        scores = _completion_scores(idatas, data, config, samplers=("exact",) if quick else ("exact", "numpyro"))
+        result = C.build(idatas, data, scores)
         figures += C.plot_side_by_side(idatas, C.GLOBAL_VARS, out_dir)
         C.write(result, out_dir)
-        text = f"{result.markdown}\n\n### Exact sampler: moves\n\n{text}"
+        skipped = ("\n\nThe twin's plates recovered is not scored here (the demo leaves out its second fit on "
+                   "the training and incomplete scenes); `spatialzoo compare scene` scores it."
+                   if quick and "numpyro" in idatas and C.default_truth(data) is not None else "")
+        text = f"{result.markdown}{skipped}\n\n### Exact sampler: moves\n\n{text}"
     return Report(figures, text)
 
 
@@ -269,11 +274,12 @@ def plot(idatas, data, config, out_dir: Path) -> list[Path]:
 COMPLETION_SEED = 1
 
 
-def _completion_scores(idatas, data: SceneData, config) -> dict:
-    """Plates recovered (``scene_compare.plates_recovered``) on the default incomplete set per sampler, when the
-    run's data are the default training set (else None): the exact sampler parses the incomplete scenes with each
-    chain's learned types held fixed, for twice the run's number of draws, and averages completion over the second
-    half (``posterior_completion``); the twin runs ``complete_twin`` with the run's chains for as many sweeps and
+def _completion_scores(idatas, data: SceneData, config, samplers=("exact", "numpyro")) -> dict:
+    """Plates recovered (``scene_compare.plates_recovered``) on the default incomplete set per sampler in
+    ``samplers`` ("exact", "numpyro"; the others None), when the run's data are the default training set (else
+    None): the exact sampler parses the incomplete scenes with each chain's learned types held fixed, for twice
+    the run's number of draws, and averages completion over the second half (``posterior_completion``); the twin
+    runs ``complete_twin`` with the run's chains for as many sweeps and
     completes from each chain's final draw (it converts every kept draw to an exact structure, which costs time,
     so one draw is kept)."""
     if C.default_truth(data) is None:
@@ -283,15 +289,15 @@ def _completion_scores(idatas, data: SceneData, config) -> dict:
     scores = {}
     for name, idata in idatas.items():
         draws = idata.posterior.sizes["draw"]
+        if name not in samplers:
+            scores[name] = None
+            continue
         if name == "exact":
             _, _, res = parse(idata, new, draws, draws, COMPLETION_SEED, progress=False, complete=True)
             entries = posterior_completion(res)
-        elif name == "numpyro":
+        else:
             _, entries = T.complete_twin(data, new, config, idata.posterior.sizes["chain"], 1, 2 * draws - 1,
                                          COMPLETION_SEED, progress=False)
-        else:
-            scores[name] = None
-            continue
         scores[name] = C.plates_recovered(entries, truth)
     return scores
 
