@@ -21,7 +21,7 @@ Shed from state S (``propose_group_shed``):
 Absorb from state S' (``propose_group_absorb``, the reverse):
 (1) a uniform type A (1 / n_T') and a uniform other type B (1 / (n_T' - 1));
 (2) E = the instances of B owning objects in scenes that hold an instance of A owning objects, in (scene,
-    position) order; m ~ P(m) proportional to 2^-m on 1..min(``MAX_GROUP``, |E|), and a uniform m-subset of E
+    position) order; m ~ P(m) uniform on 1..min(``MAX_GROUP``, |E|), and a uniform m-subset of E
     (1 / C(|E|, m)), taken in E's order; each chosen c picks a uniform instance a of A in its scene not yet
     picked (1 / avail);
 (3) in that order, c leaves and its objects join a's parts or new parts (``scene_retype._absorb``, at a's
@@ -105,8 +105,8 @@ def _eligible(state, a, b) -> list:
 
 
 def _log_size(m: int, n_max: int) -> float:
-    """log P(m), P(m) proportional to 2^-m on 1..n_max."""
-    return -m * math.log(2.0) - math.log1p(-(0.5**n_max))
+    """log P(m), P uniform on 1..n_max (large groups, e.g. a clutter part held by many covers, stay likely)."""
+    return -math.log(n_max) if 1 <= m <= n_max else -math.inf
 
 
 def _release(problem, state, groups):
@@ -120,7 +120,8 @@ def _release(problem, state, groups):
 
 def _shed_path(problem, state, shed: _Shed, rng=None, target=None):
     """Step (3) of the shed from S = ``state``: returns (S', log q of the C's). Samples (rng), or
-    scores ``target`` = {(scene, objects D): the C instance owning them in S'} (each C then put last)."""
+    scores ``target`` = {(scene, objects D): (the C instance owning them in S', its position there)}, S' then
+    rebuilt in the target's order."""
     cur = _release(problem, state, shed.groups)
     b, log_q = shed.b, 0.0
     fresh = b not in cur.types  # then every part of b is created anew, and ids of ``target`` mean nothing here
@@ -131,7 +132,7 @@ def _shed_path(problem, state, shed: _Shed, rng=None, target=None):
             inst, lq = R._typed_as(problem, cur, s, objects, b, rng=rng)
             pos = int(rng.integers(len(cur.scenes[s].instances) + 1))
         else:
-            c = target[s, d]
+            c = target[s, d][0]
             parts = {i: ids.get(k, k if not fresh and k in cur.types[b].parts else I.NEW) for k, i in c.parts}
             inst, lq = R._typed_as(problem, cur, s, objects, b if b in cur.types else I.NEW,
                                    target=(None, parts, c.pose))
@@ -144,7 +145,25 @@ def _shed_path(problem, state, shed: _Shed, rng=None, target=None):
             ids.update((k, k2) for (k, _), (k2, _) in zip(sorted(c.parts, key=lambda p: p[1]),
                                                           sorted(placed.parts, key=lambda p: p[1])))
         b = placed.type
+    if target is not None:
+        cur = _in_target_order(cur, shed.groups, target)
     return cur, log_q
+
+
+def _in_target_order(state, groups, target):
+    """``state`` (the C's of ``groups`` last in their scenes, in J's order) with each C moved to its position
+    in ``target`` (the others keep their order; the joint does not depend on it)."""
+    scenes = list(state.scenes)
+    for s in {s for s, _, _ in groups}:
+        mine = [(target[s, d][1], d) for s2, _, d in groups if s2 == s]
+        insts = list(scenes[s].instances)
+        tail = insts[len(insts) - len(mine):]  # the C's, in J's order
+        insts = insts[: len(insts) - len(mine)]
+        by_objects = {_objects(inst): inst for inst in tail}
+        for pos, d in sorted(mine):
+            insts.insert(pos, by_objects[d])
+        scenes[s] = scenes[s]._replace(instances=tuple(insts))
+    return state._replace(scenes=tuple(scenes))
 
 
 def _absorb_path(problem, state, a, pairs, rng=None, target=None):
@@ -235,8 +254,7 @@ def propose_group_absorb(rng, problem: I.Problem, state: I.State):
     n_max = min(MAX_GROUP, len(e))
     if n_max == 0:
         return None
-    sizes = np.arange(1, n_max + 1)
-    m = int(rng.choice(sizes, p=np.exp([_log_size(int(x), n_max) for x in sizes])))
+    m = int(rng.integers(1, n_max + 1))  # ``_log_size``
     chosen = sorted(rng.choice(len(e), size=m, replace=False))
     pairs, taken = [], set()
     for idx in chosen:
@@ -260,7 +278,7 @@ def _absorb_move(problem, state, a, b, pairs, rng=None, target=None):
     log_choice = _log_part_choice(problem, new, a, groups)
     if not np.isfinite(log_choice):
         return None  # the shed could not propose this state back
-    c_of = {(s, c_obj): next(inst for inst in state.scenes[s].instances if _objects(inst) == c_obj)
+    c_of = {(s, c_obj): (state.scenes[s].instances[_position(state, s, c_obj)], _position(state, s, c_obj))
             for s, c_obj, _ in pairs}
     _, log_fwd = _shed_path(problem, new, _Shed(a, groups, b), target=c_of)
     log_fwd += -2 * math.log(len(new.types)) + log_choice

@@ -55,6 +55,11 @@ def _same(x: I.State, y: I.State) -> bool:
             and x.log_joint == pytest.approx(y.log_joint, abs=1e-8))
 
 
+def _order(state):
+    """Per scene the instances' (pose, objects) in list order."""
+    return [[(inst.pose, G._objects(inst)) for inst in sc.instances] for sc in state.scenes]
+
+
 def _changed(old, new, s, keep_pose: bool):
     """Object sets of scene s's instances present in ``new`` but not in ``old``, with a pose of ``old``'s
     instances (the holders of a shed, the absorbers) or without (the shed covers)."""
@@ -116,11 +121,13 @@ def test_shed_and_absorb_undo_each_other_with_opposite_ratios(composite, start):
                     c_obj = next(G._objects(i) for i in state.scenes[s].instances
                                  if G._objects(i) < joined and i.pose != pose)
                     groups.append((s, G._position(new, s, joined), c_obj))
-                    c_of[s, c_obj] = next(i for i in state.scenes[s].instances if G._objects(i) == c_obj)
+                    c_of[s, c_obj] = (state.scenes[s].instances[G._position(state, s, c_obj)],
+                                      G._position(state, s, c_obj))
             a = new.scenes[groups[0][0]].instances[groups[0][1]].type
-            b = next(iter(c_of.values())).type
+            b = next(iter(c_of.values()))[0].type
             back, log_back = G._shed_move(problem, new, G._Shed(a, sorted(groups), b), target=c_of)
-            assert _same(back, state) and log_back == pytest.approx(-log_r, abs=1e-9)
+            assert _same(back, state) and _order(back) == _order(state)
+            assert log_back == pytest.approx(-log_r, abs=1e-9)
             done["absorb"] += 1
     assert done["shed"] >= 5 and done["absorb"] >= (3 if start == "composite" else 1)
 
@@ -137,12 +144,12 @@ def test_absorb_choices_follow_their_density(composite, monkeypatch):
     for _ in range(n):
         G.propose_group_absorb(rng, problem, clean)
     assert len(seen) > 20
-    total = 0.0
     for (a, b, pairs), hits in seen.most_common(12):
         p = math.exp(G._log_pairs(clean, a, b, list(pairs)))
-        total += p
         assert hits / n == pytest.approx(p, abs=4 * math.sqrt(p * (1 - p) / n) + 1e-4)
-    assert 0.3 < total <= 1.0
+    # the choices seen carry the probability of the proposals that got as far (none is left unscored)
+    total = sum(math.exp(G._log_pairs(clean, a, b, list(pairs))) for a, b, pairs in seen)
+    assert total == pytest.approx(sum(seen.values()) / n, abs=0.01)
 
 
 def test_group_moves_keep_the_exact_odds_of_one_cover_and_two():
