@@ -28,49 +28,26 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
-from jax.scipy.special import gammaln
 from numpyro.infer import NUTS
 
 from spatialzoo.inference.runner import run_blocks, run_kernel
+from spatialzoo.models import conjugate
 from spatialzoo.models import dpgmm as model
-from spatialzoo.models.conjugate import NormalWishart, nw_predictive
+from spatialzoo.models.conjugate import FactoredT, NormalWishart
 from spatialzoo.models.processes import crp_sample, relabel_by_first_appearance
 
 
-class Predictive(NamedTuple):
-    """The Eq. A.7 predictive t of each slot, factored for repeated evaluation (leading axes: slots)."""
-
-    df: jnp.ndarray  # degrees of freedom
-    loc: jnp.ndarray  # (..., d) location
-    whiten: jnp.ndarray  # (..., d, d) inverse Cholesky factor W of the scale: maha = |W (x - loc)|^2
-    log_norm: jnp.ndarray  # the x-independent part of log t (Eq. A.8)
+def predictive_cache(prior: NormalWishart, counts, sx, sxx) -> FactoredT:
+    """The A.7 predictive t of clusters with statistics (counts, sx, sxx), factored for repeated evaluation
+    (``conjugate.factor_t``; batched over leading axes: slots)."""
+    return conjugate.factor_t(*conjugate.nw_predictive(prior, counts, sx, sxx))
 
 
-def predictive_cache(prior: NormalWishart, counts, sx, sxx) -> Predictive:
-    """The A.7 predictive of clusters with statistics (counts, sx, sxx), batched over leading axes."""
-    d = prior.dim
-    df, loc, scale = nw_predictive(prior, counts, sx, sxx)
-    chol = jnp.linalg.cholesky(scale)
-    whiten = solve_triangular(chol, jnp.broadcast_to(jnp.eye(d), chol.shape), lower=True)
-    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
-    log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
-    return Predictive(df, loc, whiten, log_norm)
-
-
-def log_predictive(pred: Predictive, x):
-    """log t(x | cluster) (Eq. A.8) for x broadcasting against ``pred.loc``."""
-    white = jnp.einsum("...ij,...j->...i", pred.whiten, x - pred.loc)
-    d = pred.loc.shape[-1]
-    return pred.log_norm - 0.5 * (pred.df + d) * jnp.log1p(jnp.sum(white**2, axis=-1) / pred.df)
-
-
-def log_predictive_points(pred: Predictive, x):
+def log_predictive_points(pred: FactoredT, x):
     """log t(x_n | cluster k) (Eq. A.8) of every point x (N, d) under every cluster of ``pred`` (K,): (N, K), the
     whitening done as one matrix product."""
     white = jnp.einsum("nj,kij->nki", x, pred.whiten) - jnp.einsum("kij,kj->ki", pred.whiten, pred.loc)
-    d = pred.loc.shape[-1]
-    return pred.log_norm - 0.5 * (pred.df + d) * jnp.log1p(jnp.sum(white**2, axis=-1) / pred.df)
+    return conjugate.t_logpdf_whitened(pred, white)
 
 
 def categorical_inverse_cdf(u, logits):
@@ -92,7 +69,7 @@ class GibbsState(NamedTuple):
     counts: jnp.ndarray  # (K,) points per slot
     sx: jnp.ndarray  # (K, d) sum of points per slot
     sxx: jnp.ndarray  # (K, d, d) sum of outer products per slot
-    pred: Predictive  # per slot
+    pred: FactoredT  # the Eq. A.7 predictive per slot
     overflow: jnp.ndarray  # () a point found no empty slot: the block must be repeated with more slots
 
 
@@ -138,7 +115,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
         first_empty = jnp.argmin(occupied)
         prior_term = jnp.where(occupied, jnp.log(jnp.maximum(state.counts, 1.0)), -jnp.inf)
         prior_term = prior_term.at[first_empty].set(log_alpha)
-        return prior_term + log_predictive(state.pred, xi)
+        return prior_term + conjugate.factored_t_logpdf(state.pred, xi)
 
     def update_point(i, carry):
         state, key, info = carry
@@ -178,6 +155,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
     return GibbsKernel(init, step, point_conditional, visit)
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def grow(states: GibbsState, capacity: int, prior: NormalWishart) -> GibbsState:
     """Chain-batched states with empty slots appended up to ``capacity`` (statistics kept as accumulated)."""
     chains, old = states.counts.shape
@@ -246,7 +224,7 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
     chains = initial_assignment.shape[0]
     capacity = max(capacity, int(initial_assignment.max()) + 2)
     kernel, run, compile_seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
-    states = jax.vmap(kernel.init, in_axes=(None, 0))(x, initial_assignment)
+    states = jax.jit(jax.vmap(kernel.init, in_axes=(None, 0)))(x, initial_assignment)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
     prior = config.prior(d)
     grown = {"run": run, "recompiling": 0.0}  # the block compiled for the current capacity; its compile seconds
@@ -284,7 +262,7 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
 
 
 def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
-                 block=25, initial_assignment=None, capacity=16):
+                 block=25, initial_assignment=None, capacity=32):
     """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps (``run_chains``).
 
     Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
@@ -301,7 +279,7 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
                       desc=f"collapsed Gibbs ({chains} chains)")
 
 
-MEMORY_SLOTS = 64  # the cluster slots ``memory_bytes_needed`` allows for (the samplers start at 16-32 and grow)
+MEMORY_SLOTS = 64  # the cluster slots ``memory_bytes_needed`` allows for (the samplers start at 32 and grow)
 
 
 def memory_bytes_needed(sampler: str, n: int, d: int, chains: int, draws: int, truncation: int) -> int:
@@ -333,30 +311,38 @@ def check_memory(sampler: str, n: int, d: int, chains: int, draws: int, truncati
                          f"{have / 2**30:.1f} GiB allow; use fewer chains or draws, or a subset of the points")
 
 
+NUTS_MAX_TREE_DEPTH = (6, 10)
+"""NUTS' largest tree depth during warm-up and after it. Until warm-up's first mass-matrix window closes the
+mass matrix is the identity, and the coordinates of occupied and empty components differ in posterior scale by
+one to two orders of magnitude, so uncapped trees take hundreds of leapfrog steps (up to 2^10) per iteration for
+draws that are discarded. Capped at 2^6 (63 steps) the warm-up still adapts: on the default data the kept
+draws then take 30-50 steps on average, at numpyro's default depth limit of 10."""
+
+
 def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=500, seed=0, progress=True,
                 block=50):
     """NUTS on the truncated stick-breaking model (``runner.run_kernel``: chains vectorized, blocks of ``block``
-    iterations compiled ahead of time, a KeyboardInterrupt keeps the finished blocks), then the assignments from
-    their conditional per draw. Returns the same variables as ``sample_gibbs`` (log_joint on the exact collapsed
-    scale) plus NUTS' own statistics as ``az.from_numpyro`` names them (``runner.numpyro_stats``):
-    acceptance_rate, step_size, tree_depth, n_steps, diverging, energy and lp; and sampling_seconds,
-    compile_seconds, interrupted.
+    iterations compiled ahead of time, a KeyboardInterrupt keeps the finished blocks; trees as deep as
+    ``NUTS_MAX_TREE_DEPTH``), then the assignments from their conditional per draw. Returns the same variables
+    as ``sample_gibbs`` (log_joint on the exact collapsed scale) plus NUTS' own statistics as ``az.from_numpyro``
+    names them (``runner.numpyro_stats``): acceptance_rate, step_size, tree_depth, n_steps, diverging, energy
+    and lp; and sampling_seconds, compile_seconds, interrupted.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
     _n, d = x.shape
     prior = config.prior(d)
     key_assign = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-    out = run_kernel(NUTS(model.dpgmm), chains=chains, draws=draws, warmup=warmup, seed=seed, model_args=(x,),
+    out = run_kernel(NUTS(model.dpgmm, max_tree_depth=NUTS_MAX_TREE_DEPTH), chains=chains, draws=draws,
+                     warmup=warmup, seed=seed, model_args=(x,),
                      model_kwargs={"alpha": config.alpha, "prior": prior, "truncation": config.truncation},
                      progress=progress, block=block, desc=f"NUTS ({chains} chains)")
     start = time.perf_counter()
-    assignment = np.asarray(_conditional_assignments(key_assign, x, out.posterior))
-    counts, sx, sxx = model.cluster_stats(x, jnp.asarray(assignment), config.truncation)
-    log_joint = model.log_joint_from_stats(counts, sx, sxx, config.alpha, prior)
+    assignment, n_clusters, log_joint = (np.asarray(a) for a in
+                                         _conditional_assignments(key_assign, x, out.posterior, config))
     return {
         "assignment": relabel_by_first_appearance(assignment),
-        "n_clusters": np.asarray(jnp.sum(counts > 0, axis=-1)),
-        "log_joint": np.asarray(log_joint),
+        "n_clusters": n_clusters,
+        "log_joint": log_joint,
         **out.sample_stats,
         "sampling_seconds": out.attrs["sampling_seconds"] + time.perf_counter() - start,
         "compile_seconds": out.attrs["compile_seconds"],
@@ -364,7 +350,12 @@ def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=50
     }
 
 
-@jax.jit
-def _conditional_assignments(key, x, samples):
+@functools.partial(jax.jit, static_argnums=3)
+def _conditional_assignments(key, x, samples, config: model.DPGMMConfig):
+    """Per draw of the twin's parameters: the assignments drawn from their conditional, the occupied clusters
+    and the collapsed log p(x, c) of the exact model."""
     logp = model.assignment_log_probs(x, samples["weights"], samples["mean"], samples["precision_tril"])
-    return jax.random.categorical(key, logp, axis=-1)
+    assignment = jax.random.categorical(key, logp, axis=-1)
+    counts, sx, sxx = model.cluster_stats(x, assignment, config.truncation)
+    prior = config.prior(x.shape[-1])
+    return assignment, jnp.sum(counts > 0, axis=-1), model.log_joint_from_stats(counts, sx, sxx, config.alpha, prior)

@@ -17,8 +17,10 @@ One iteration (``step``) is three kernels, each leaving the collapsed posterior 
    (or, for a merge, the union of the pair) get two sub-clusters with Dir(alpha/2, alpha/2) weights, started at
    two random anchor points and refined by ``launch_sweeps`` sweeps of assignment to the likelier sub-cluster
    (weight (m_h + alpha/2) times the Eq. A.7 predictive), the best of ``restarts`` such launches kept; each point
-   then takes its sub-cluster's side with probability p_i = 1 - ``flip``. The target ratio is C&F's Hastings
-   ratio for a split (``models.dpgmm.cluster_log_score``; the marginals of App. A.1),
+   then takes its sub-cluster's side with probability p_i = 1 - ``flip``. The statistics of these points S are
+   the state's (the cluster's, or the sum of the pair's): a launch sweep sums only its right sub-cluster's from
+   the points (the left one's is the difference), and so does the proposal for its right part. The target ratio
+   is C&F's Hastings ratio for a split (``models.dpgmm.cluster_log_score``; the marginals of App. A.1),
 
        H = alpha Gamma(n_A) p(x_A) Gamma(n_B) p(x_B) / (Gamma(n_S) p(x_S)),
 
@@ -50,6 +52,7 @@ import numpy as np
 
 from spatialzoo.inference import dpgmm as collapsed
 from spatialzoo.inference.dpgmm import GibbsState, categorical_inverse_cdf, uniform
+from spatialzoo.models import conjugate
 from spatialzoo.models import dpgmm as model
 
 
@@ -77,6 +80,7 @@ class SubclusterKernel(NamedTuple):
     step: Callable  # (key, GibbsState) -> (GibbsState, SubclusterInfo): one iteration
     restricted_gibbs: Callable  # (key, GibbsState) -> (assignment, n_moved, n_blocked): kernel 1
     propose: Callable  # (key, GibbsState) -> Proposal: kernel 2's proposal with its Hastings terms
+    launch: Callable  # (key, member (N,), member's (n, sx, sxx), x) -> (N, 2): kernel 2's sub-cluster sides
 
 
 def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None = None, *, moves: int = 3,
@@ -94,15 +98,15 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
     points = jnp.arange(n)
 
     def restricted_gibbs(key, state: GibbsState):
-        key_theta, key_u = jax.random.split(key)
-        occupied = state.counts > 0
+        key_theta, key_weight, key_u = jax.random.split(key, 3)
 
         def slot_draws(s, counts, sx, sxx):
-            return model.nw_posterior_sample(jax.random.fold_in(key_theta, s), prior, counts, sx, sxx,
-                                             shape_extra=jnp.maximum(counts, 1.0))
+            return conjugate.nw_posterior_sample(jax.random.fold_in(key_theta, s), prior, counts, sx, sxx)
 
-        mean, tril, gammas = jax.vmap(slot_draws)(slots, state.counts, state.sx, state.sxx)
-        weights = jnp.where(occupied, gammas[:, 0], 0.0)
+        mean, tril = jax.vmap(slot_draws)(slots, state.counts, state.sx, state.sxx)
+        # the Dirichlet weights unnormalized, Gamma(n_k, 1) each: the sum of one Exp(1) per point of cluster k
+        # (n_k is an integer; empty slots get 0)
+        weights = jax.ops.segment_sum(jax.random.exponential(key_weight, (n,)), state.assignment, capacity)
         logits = model.assignment_log_probs(state.x, weights, mean, tril)
         proposal = categorical_inverse_cdf(uniform(key_u, (n,)), logits)
         ones = jnp.ones(n)
@@ -121,29 +125,31 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
     def weighted_stats(w, x):
         return jnp.sum(w), w @ x, (x * w[:, None]).T @ x
 
-    def launch(key, member, x):
+    def launch(key, member, total, x):
         """log p_i(left), log p_i(right) (N, 2): each point of ``member`` on the side of its sub-cluster with
         probability 1 - ``flip``. Of ``restarts`` launches (two random anchors, then ``launch_sweeps`` sweeps of
-        assignment to the likelier sub-cluster) the one with the highest sub-cluster joint is kept."""
+        assignment to the likelier sub-cluster) the one with the highest sub-cluster joint is kept. ``total``:
+        the statistics (n, sx, sxx) of ``member``, held by the state; each sweep sums the right sub-cluster's
+        from its points and takes the left one's as the difference."""
         w = member.astype(x.dtype)
 
-        def sides_stats(right):
-            stats = [weighted_stats(w * side, x) for side in (1.0 - right, right)]
-            return tuple(jnp.stack(s) for s in zip(*stats))
+        def sides(right_stats):
+            return tuple(jnp.stack([t - r, r]) for t, r in zip(total, right_stats))
 
-        def sweep(right):
-            counts, sx, sxx = sides_stats(right)
+        def sweep(_, carry):
+            counts, sx, sxx = sides(carry[1])
             pred = collapsed.predictive_cache(prior, counts, sx, sxx)
             scores = jnp.log(counts + alpha / 2) + collapsed.log_predictive_points(pred, x)
-            return jnp.argmax(scores, axis=-1).astype(x.dtype)
+            right = jnp.argmax(scores, axis=-1).astype(x.dtype)
+            return right, weighted_stats(w * right, x)
 
         def one(key):
             g = jax.random.gumbel(key, (n,))
             first = jnp.argmax(jnp.where(member, g, -jnp.inf))
             second = jnp.argmax(jnp.where(member & (points != first), g, -jnp.inf))
             right = (jnp.sum((x - x[second]) ** 2, -1) < jnp.sum((x - x[first]) ** 2, -1)).astype(x.dtype)
-            right = jax.lax.fori_loop(0, launch_sweeps, lambda _, r: sweep(r), right)
-            return right, jnp.sum(model.cluster_log_score(*sides_stats(right), alpha, prior))
+            right, right_stats = jax.lax.fori_loop(0, launch_sweeps, sweep, (right, weighted_stats(w * right, x)))
+            return right, jnp.sum(model.cluster_log_score(*sides(right_stats), alpha, prior))
 
         rights, scores = jax.vmap(one)(jax.random.split(key, restarts))
         right = rights[jnp.argmax(scores)]
@@ -162,16 +168,17 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
         in_a = assignment == a
         in_b = assignment == b
         member = jnp.where(is_split, in_a, in_a | in_b)
-        log_p = launch(key_launch, member, x)
+        # the statistics of S (cluster a, or a and b) are the state's; only the right part's are summed
+        total = tuple(stat[a] + jnp.where(is_split, 0.0, stat[b]) for stat in (counts, state.sx, state.sxx))
+        log_p = launch(key_launch, member, total, x)
         w = member.astype(x.dtype)
         # the split: each point of S takes a side with its sub-cluster probabilities; the merge's reverse split
         right = jnp.where(is_split, uniform(key_side, (n,)) < jnp.exp(log_p[:, 1]), in_b) & member
         q_lr = jnp.sum(w * jnp.where(right, log_p[:, 1], log_p[:, 0]))
         q_rl = jnp.sum(w * jnp.where(right, log_p[:, 0], log_p[:, 1]))
         log_q = jnp.logaddexp(q_lr, q_rl)
-        left = member & ~right
-        parts = [weighted_stats(m.astype(x.dtype), x) for m in (left, right, member)]
-        n_parts, sx_parts, sxx_parts = (jnp.stack(s) for s in zip(*parts))
+        right_stats = weighted_stats(right.astype(x.dtype), x)
+        n_parts, sx_parts, sxx_parts = (jnp.stack([t - r, r, t]) for t, r in zip(total, right_stats))
         score_l, score_r, score_s = model.cluster_log_score(n_parts, sx_parts, sxx_parts, alpha, prior)
         log_h = score_l + score_r - score_s
         free = jnp.argmin(occupied)
@@ -227,7 +234,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
         return state, SubclusterInfo(n_moved.astype(jnp.int32), n_blocked.astype(jnp.int32), n_splits, n_merges,
                                      n_changed)
 
-    return SubclusterKernel(gibbs.init, step, restricted_gibbs, propose)
+    return SubclusterKernel(gibbs.init, step, restricted_gibbs, propose, launch)
 
 
 def sample_subcluster(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,

@@ -8,6 +8,9 @@ so T0 is the inverse-Wishart scale (a prior *covariance* scale, as the thesis sa
 ``sx`` and sum of outer products ``sxx`` the posterior parameters are Eqs. A.3-A.6 and the posterior predictive
 of a new point is the multivariate t of Eq. A.7 with density A.8. All functions take sufficient statistics, not
 points, so a sampler can keep them incrementally; leading axes broadcast (one set of statistics per cluster).
+A t density evaluated many times is factored once (``factor_t``: the inverse Cholesky factor of its scale and
+its x-independent terms), so each evaluation costs O(d^2); ``nw_posterior_sample`` draws a Gaussian from the
+posterior.
 
 Dirichlet-multinomial (Eq. 5.16): a categorical label distribution with a symmetric or general Dirichlet prior,
 integrated out, predicts label ``l`` with probability (n_l + beta_l) / (n + sum(beta)).
@@ -15,7 +18,10 @@ integrated out, predicts label ``l`` with probability (n_l + beta_l) / (n + sum(
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpyro.distributions as dist
+from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, multigammaln
 
 
@@ -61,21 +67,40 @@ def nw_predictive(prior: NormalWishart, n, sx, sxx):
     return df, mu_n, scale
 
 
-def mvt_logpdf(x, df, loc, scale):
-    """Log-density of the d-variate t distribution t_df(loc, scale), Eq. A.8 (batched over leading axes)."""
+class FactoredT(NamedTuple):
+    """The d-variate t density t_df(loc, scale) of Eq. A.8, factored for repeated evaluation (leading axes
+    batch)."""
+
+    df: jnp.ndarray  # degrees of freedom
+    loc: jnp.ndarray  # (..., d) location
+    whiten: jnp.ndarray  # (..., d, d) inverse Cholesky factor W of the scale: Mahalanobis |W (x - loc)|^2
+    log_norm: jnp.ndarray  # the x-independent part of log t (Eq. A.8)
+
+
+def factor_t(df, loc, scale) -> FactoredT:
+    """``FactoredT`` of t_df(loc, scale) (Eq. A.8), batched over leading axes: one Cholesky factorization."""
     d = loc.shape[-1]
     chol = jnp.linalg.cholesky(scale)
-    diff = x - loc
-    sol = jnp.linalg.solve(chol, diff[..., None])[..., 0]
-    maha = jnp.sum(sol**2, axis=-1)
+    whiten = solve_triangular(chol, jnp.broadcast_to(jnp.eye(d), chol.shape), lower=True)
     half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
-    return (
-        gammaln((df + d) / 2)
-        - gammaln(df / 2)
-        - half_logdet
-        - 0.5 * d * jnp.log(df * jnp.pi)
-        - 0.5 * (df + d) * jnp.log1p(maha / df)
-    )
+    log_norm = gammaln((df + d) / 2) - gammaln(df / 2) - half_logdet - 0.5 * d * jnp.log(df * jnp.pi)
+    return FactoredT(df, loc, whiten, log_norm)
+
+
+def t_logpdf_whitened(t: FactoredT, white):
+    """log t(x) (Eq. A.8) from the whitened residual ``white`` = W (x - loc) (..., d)."""
+    d = t.loc.shape[-1]
+    return t.log_norm - 0.5 * (t.df + d) * jnp.log1p(jnp.sum(white**2, axis=-1) / t.df)
+
+
+def factored_t_logpdf(t: FactoredT, x):
+    """log t(x) (Eq. A.8) for x broadcasting against ``t.loc``: O(d^2) per evaluation."""
+    return t_logpdf_whitened(t, jnp.einsum("...ij,...j->...i", t.whiten, x - t.loc))
+
+
+def mvt_logpdf(x, df, loc, scale):
+    """Log-density of the d-variate t distribution t_df(loc, scale), Eq. A.8 (batched over leading axes)."""
+    return factored_t_logpdf(factor_t(df, loc, scale), x)
 
 
 def nw_log_predictive(prior: NormalWishart, x, n, sx, sxx):
@@ -103,6 +128,23 @@ def nw_log_marginal(prior: NormalWishart, n, sx, sxx):
         - 0.5 * nu_n * logdet_n
         + 0.5 * d * (jnp.log(prior.kappa0) - jnp.log(kappa_n))
     )
+
+
+def normal_from_precision_tril(tril, z):
+    """L^-T z for lower-triangular L (batched): a draw of N(0, (L L^T)^-1) from a standard normal z."""
+    return solve_triangular(jnp.swapaxes(tril, -1, -2), z[..., None], lower=False)[..., 0]
+
+
+def nw_posterior_sample(key, prior: NormalWishart, n, sx, sxx):
+    """One draw (mean, precision_tril) of the Gaussian of points with statistics (n, sx, sxx) from its
+    normal-Wishart posterior (Eqs. A.3-A.6), batched over leading axes: the precision Lambda = L L^T ~
+    Wishart(nu_n, T_n^-1) (numpyro's ``WishartCholesky``, Bartlett's decomposition; L is returned) and
+    mu | Lambda ~ N(mu_n, (kappa_n Lambda)^-1)."""
+    mu_n, kappa_n, nu_n, T_n = nw_posterior(prior, n, sx, sxx)
+    key_w, key_z = jax.random.split(key)
+    tril = dist.WishartCholesky(nu_n, rate_matrix=T_n).sample(key_w)
+    z = jax.random.normal(key_z, mu_n.shape, dtype=mu_n.dtype)
+    return mu_n + normal_from_precision_tril(tril, z) / jnp.sqrt(kappa_n)[..., None], tril
 
 
 def dirmult_log_predictive(counts, beta):

@@ -13,10 +13,12 @@ Eq. A.7 predictives). This is the density the collapsed Gibbs sampler of ``spati
 Declarative twin (``dpgmm``). The DP is truncated at ``truncation`` atoms by stick-breaking (Eqs. 2.86-2.88,
 Beta(1, alpha) sticks, the last stick set to one), each atom a Gaussian with precision Lambda ~ Wishart(nu0, T0^-1)
 (so Sigma ~ InvWishart(T0, nu0)) and mean mu | Lambda ~ N(mu0, (kappa0 Lambda)^-1) (Eq. 2.92-2.94). The
-assignments are summed out in the likelihood (a MixtureSameFamily), so NUTS sees only continuous sites; the
-assignments are then drawn from their exact conditional for every posterior draw (``assignment_log_probs``).
+assignments are summed out in the likelihood (the log-sum over components of ``assignment_log_probs``), so NUTS
+sees only continuous sites; the assignments are then drawn from their exact conditional for every posterior
+draw (from the same ``assignment_log_probs``).
 """
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -26,9 +28,10 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import gammaln
+from numpyro.distributions.util import cholesky_of_inverse
 
-from spatialzoo.models import processes
-from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive, nw_posterior
+from spatialzoo.models import conjugate, processes
+from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive
 
 CONFIG_KEYS = ("alpha", "mu0", "kappa0", "nu0", "T0", "truncation")
 
@@ -139,37 +142,19 @@ def log_joint(x, assignment, config: DPGMMConfig):
     return log_joint_from_stats(counts, sx, sxx, config.alpha, prior)
 
 
-def nw_posterior_sample(key, prior: NormalWishart, counts, sx, sxx, shape_extra=None):
-    """One draw (mean, precision_tril) of a cluster's Gaussian from its normal-Wishart posterior (Eqs. A.3-A.6):
-    Lambda ~ Wishart(nu_n, T_n^-1) (the ``precision_tril`` site of ``dpgmm`` with T_n for T0), by Bartlett's
-    decomposition Lambda = (C A)(C A)^T with C C^T = T_n^-1, A lower triangular, A_jj^2 ~ chi^2(nu_n - j) and
-    standard normals below the diagonal; and mu | Lambda ~ N(mu_n, (kappa_n Lambda)^-1). One cluster (vmap it).
-
-    ``shape_extra``: further Gamma(shape, 1) variates drawn in the same call (a sampler's Dirichlet weights),
-    returned third; one gamma call site keeps compilation short."""
-    mu_n, kappa_n, nu_n, T_n = nw_posterior(prior, counts, sx, sxx)
-    d = prior.dim
-    key_g, key_a, key_z = jax.random.split(key, 3)
-    extra = jnp.zeros((0,)) if shape_extra is None else jnp.atleast_1d(shape_extra)
-    gammas = jax.random.gamma(key_g, jnp.concatenate([(nu_n - jnp.arange(d)) / 2, extra]))
-    below = jnp.tril(jax.random.normal(key_a, (d, d), dtype=mu_n.dtype), -1)
-    bartlett = below + jnp.diag(jnp.sqrt(2 * gammas[:d]))
-    tril = jnp.linalg.cholesky(jnp.linalg.inv(T_n)) @ bartlett
-    z = jax.random.normal(key_z, mu_n.shape, dtype=mu_n.dtype)
-    mean = mu_n + _solve_upper(tril, z) / jnp.sqrt(kappa_n)
-    return (mean, tril) if shape_extra is None else (mean, tril, gammas[d:])
-
-
 def predictive_grid(x, assignment, config: DPGMMConfig, points):
     """Posterior predictive of a new point given (x, c) at ``points`` (M, d) (Eq. 2.68 with the CRP weights):
     returns (log density (M,), most likely cluster (M,)), where the most likely cluster is -1 for "a new
     cluster" (the red area of Fig. 2.5)."""
-    x = jnp.asarray(x, dtype=jnp.float64)
     assignment = np.asarray(assignment)
+    return _predictive_grid(jnp.asarray(x, dtype=jnp.float64), jnp.asarray(assignment),
+                            jnp.asarray(points, dtype=jnp.float64), config, int(assignment.max()) + 1)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _predictive_grid(x, assignment, points, config: DPGMMConfig, n_slots: int):
     prior = config.prior(x.shape[-1])
-    n_slots = int(assignment.max()) + 1
-    counts, sx, sxx = cluster_stats(x, jnp.asarray(assignment), n_slots)
-    points = jnp.asarray(points, dtype=jnp.float64)
+    counts, sx, sxx = cluster_stats(x, assignment, n_slots)
     log_pred = nw_log_predictive(prior, points[:, None, :], counts, sx, sxx)  # (M, K)
     log_new = nw_log_predictive(prior, points, 0, jnp.zeros_like(sx[0]), jnp.zeros_like(sxx[0]))
     n = x.shape[0]
@@ -184,37 +169,36 @@ def predictive_grid(x, assignment, config: DPGMMConfig, points):
 def dpgmm(x, *, alpha, prior: NormalWishart, truncation):
     """The truncated stick-breaking DP Gaussian mixture (numpyro model; assignments summed out).
 
-    Sites: ``sticks`` (T-1 Beta(1, alpha) breaks, Eq. 2.87), ``weights`` (deterministic, Eq. 2.88),
-    ``precision_tril`` (Cholesky factor of each component precision, Wishart(nu0, T0^-1)), ``mean_std`` and the
-    deterministic ``mean`` ~ N(mu0, (kappa0 Lambda)^-1) (non-centred, so NUTS does not meet the funnel between
-    an empty component's mean and precision), and the observed ``x``.
+    Sites: ``sticks`` (T-1 Beta(1, alpha) breaks, Eq. 2.87), ``weights`` (deterministic, Eq. 2.88), each
+    component's precision Lambda = L L^T ~ Wishart(nu0, T0^-1) (Eqs. 2.92-2.94) as the deterministic Cholesky
+    factor ``precision_tril`` L = C A, where C C^T = T0^-1 and ``precision_std`` A ~ WishartCholesky(nu0, I)
+    (Bartlett's factor of a standard Wishart: NUTS' unconstrained coordinates are on the unit scale whatever
+    T0 is), ``mean_std`` and the deterministic ``mean`` ~ N(mu0, (kappa0 Lambda)^-1) (non-centred, so NUTS does
+    not meet the funnel between an empty component's mean and precision), and the observed ``x`` (a factor: the
+    mixture likelihood, the log-sum over components of ``assignment_log_probs``).
     """
     with numpyro.plate("sticks_plate", truncation - 1):
         sticks = numpyro.sample("sticks", dist.Beta(1.0, alpha))
     weights = numpyro.deterministic("weights", processes.truncated_stick_breaking_weights(sticks, jnp))
     d = prior.mu0.shape[-1]
     with numpyro.plate("components", truncation):
-        precision_tril = numpyro.sample("precision_tril", dist.WishartCholesky(prior.nu0, rate_matrix=prior.T0))
+        precision_std = numpyro.sample("precision_std", dist.WishartCholesky(prior.nu0, scale_tril=jnp.eye(d)))
         # mu | Lambda ~ N(mu0, (kappa0 Lambda)^-1), non-centred: mu = mu0 + L^-T z / sqrt(kappa0), z ~ N(0, I).
         mean_std = numpyro.sample("mean_std", dist.Normal(jnp.zeros(d), 1.0).to_event(1))
-    mean = numpyro.deterministic("mean", prior.mu0 + _solve_upper(precision_tril, mean_std) / jnp.sqrt(prior.kappa0))
-    precision = precision_tril @ jnp.swapaxes(precision_tril, -1, -2)
-    components = dist.MultivariateNormal(mean, precision_matrix=precision)
-    with numpyro.plate("points", x.shape[0]):
-        numpyro.sample("x", dist.MixtureSameFamily(dist.Categorical(probs=weights), components), obs=x)
-
-
-def _solve_upper(tril, z):
-    """L^-T z for lower-triangular L (batched): a draw of N(0, (L L^T)^-1) from a standard normal z."""
-    return jax.scipy.linalg.solve_triangular(jnp.swapaxes(tril, -1, -2), z[..., None], lower=False)[..., 0]
+    precision_tril = numpyro.deterministic("precision_tril", cholesky_of_inverse(prior.T0) @ precision_std)
+    mean_offset = conjugate.normal_from_precision_tril(precision_tril, mean_std) / jnp.sqrt(prior.kappa0)
+    mean = numpyro.deterministic("mean", prior.mu0 + mean_offset)
+    log_lik = jax.scipy.special.logsumexp(assignment_log_probs(x, weights, mean, precision_tril), axis=-1)
+    numpyro.factor("x", jnp.sum(log_lik))
 
 
 def assignment_log_probs(x, weights, mean, precision_tril):
-    """log p(c_i = k | weights, means, precisions, x_i), normalized over k: shape (..., N, T) for parameter
-    arrays with leading batch axes (...,). With Lambda = L L^T, log N(x | mu, Lambda^-1) = sum_j log L_jj
-    - |L^T (x - mu)|^2 / 2 + const (the constant cancels in the normalization)."""
+    """log p(x_i, c_i = k | weights, means, precisions) = log w_k + log N(x_i | mu_k, Lambda_k^-1), shape
+    (..., N, T) for parameter arrays with leading batch axes (...,): unnormalized over k, which is all a
+    categorical draw of c_i needs; its log-sum over k is log p(x_i | parameters). With Lambda = L L^T,
+    log N(x | mu, Lambda^-1) = sum_j log L_jj - |L^T (x - mu)|^2 / 2 - d / 2 log(2 pi)."""
     white = (jnp.einsum("nj,...kji->...nki", x, precision_tril)
              - jnp.einsum("...kj,...kji->...ki", mean, precision_tril)[..., None, :, :])
     half_logdet = jnp.sum(jnp.log(jnp.diagonal(precision_tril, axis1=-2, axis2=-1)), axis=-1)
-    logits = jnp.log(weights)[..., None, :] + half_logdet[..., None, :] - 0.5 * jnp.sum(white**2, axis=-1)
-    return logits - jax.scipy.special.logsumexp(logits, axis=-1, keepdims=True)
+    log_norm = jnp.log(weights) + half_logdet - 0.5 * x.shape[-1] * jnp.log(2 * jnp.pi)
+    return log_norm[..., None, :] - 0.5 * jnp.sum(white**2, axis=-1)

@@ -19,6 +19,7 @@ import pytest
 from scipy import stats
 
 from spatialzoo.inference import dpgmm as inference
+from spatialzoo.models import conjugate
 from spatialzoo.models import dpgmm as model
 from spatialzoo.models.conjugate import nw_log_predictive, nw_predictive
 from spatialzoo.models.processes import crp_n_tables_pmf, crp_sample, set_partitions
@@ -92,15 +93,56 @@ def test_log_joint_is_the_chain_rule_of_crp_and_predictives():
 
 
 def test_cached_predictives_are_eq_a_7():
-    """The factored t densities of the samplers equal conjugate.nw_log_predictive, per slot and per point."""
+    """The factored t densities of the samplers, per slot and per point, equal scipy's t with the Eq. A.7
+    parameters."""
     rng = np.random.default_rng(2)
     x = rng.normal(scale=0.03, size=(9, 2))
     prior = CONFIG6.prior(2)
     counts, sx, sxx = model.cluster_stats(x, rng.integers(0, 3, size=9), 4)
     pred = inference.predictive_cache(prior, counts, sx, sxx)
-    exact = np.asarray(nw_log_predictive(prior, x[:, None, :], counts, sx, sxx))
+    df, loc, scale = (np.asarray(a) for a in nw_predictive(prior, counts, sx, sxx))
+    exact = np.stack([stats.multivariate_t(loc=loc[k], shape=scale[k], df=df[k]).logpdf(x) for k in range(4)], 1)
     assert np.allclose(inference.log_predictive_points(pred, x), exact, rtol=0, atol=1e-9)
-    assert np.allclose(inference.log_predictive(pred, x[:, None, :]), exact, rtol=0, atol=1e-9)
+    assert np.allclose(conjugate.factored_t_logpdf(pred, x[:, None, :]), exact, rtol=0, atol=1e-9)
+
+
+def test_assignment_log_probs_are_the_mixture_joint():
+    """assignment_log_probs is log w_k + log N(x_i | mu_k, Lambda_k^-1) (scipy), so its log-sum over k is the
+    twin's likelihood of x_i, batched over leading parameter axes."""
+    rng = np.random.default_rng(6)
+    x = rng.normal(size=(5, 2))
+    weights = rng.dirichlet(np.ones(3), size=2)
+    mean = rng.normal(size=(2, 3, 2))
+    tril = np.tril(rng.normal(size=(2, 3, 2, 2)), -1) + np.eye(2) * rng.uniform(0.5, 2.0, size=(2, 3, 1, 2))
+    ours = np.asarray(model.assignment_log_probs(x, weights, mean, tril))
+    assert ours.shape == (2, 5, 3)
+    for b in range(2):
+        for k in range(3):
+            cov = np.linalg.inv(tril[b, k] @ tril[b, k].T)
+            ref = np.log(weights[b, k]) + stats.multivariate_normal(mean[b, k], cov).logpdf(x)
+            assert np.allclose(ours[b, :, k], ref, rtol=0, atol=1e-10)
+
+
+def test_nw_posterior_sample_moments():
+    """conjugate.nw_posterior_sample draws Lambda ~ Wishart(nu_n, T_n^-1) and mu | Lambda ~ N(mu_n,
+    (kappa_n Lambda)^-1) (Eqs. A.3-A.6): E Lambda = nu_n T_n^-1, E mu = mu_n and E (mu - mu_n)(mu - mu_n)^T =
+    T_n / (kappa_n (nu_n - d - 1)), each entry within Z standard errors over 20000 draws."""
+    import jax
+
+    rng = np.random.default_rng(7)
+    x = rng.normal(scale=0.03, size=(4, 2))
+    prior = CONFIG6.prior(2)
+    n, sx, sxx = 4.0, x.sum(axis=0), x.T @ x
+    mu_n, kappa_n, nu_n, T_n = (np.asarray(a) for a in conjugate.nw_posterior(prior, n, sx, sxx))
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    mean, tril = (np.asarray(a) for a in jax.vmap(lambda k: conjugate.nw_posterior_sample(k, prior, n, sx, sxx))(keys))
+    assert np.allclose(np.triu(tril, 1), 0) and np.all(np.diagonal(tril, axis1=1, axis2=2) > 0)
+    dev = mean - mu_n
+    cases = [(tril @ np.swapaxes(tril, 1, 2), nu_n * np.linalg.inv(T_n)), (mean, mu_n),
+             (dev[:, :, None] * dev[:, None, :], T_n / (kappa_n * (nu_n - 3)))]
+    for draws, expected in cases:
+        z = np.abs(draws.mean(axis=0) - expected) / (draws.std(axis=0) / np.sqrt(len(draws)))
+        assert np.all(z < Z), (z, expected)
 
 
 def test_point_conditional_is_eq_2_82():

@@ -35,15 +35,22 @@ def test_log_joint_matches_its_assignments(draws_x6):
     assert np.allclose(lj, draws_x6["log_joint"][:, :50], atol=1e-8)
 
 
-def test_split_and_merge_target_ratios_are_the_joint_ratios():
+C3 = np.array([0, 0, 1, 1, 2, 0])  # a three-cluster state of the six points
+
+
+@pytest.fixture(scope="module")
+def proposals_c3():
+    """400 split/merge proposals from the state C3 (8 slots)."""
+    kernel = subcluster.build_kernel(CONFIG6, 6, 2, 8)
+    state = kernel.init(X6, C3)
+    return jax.jit(jax.vmap(kernel.propose, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 400), state)
+
+
+def test_split_and_merge_target_ratios_are_the_joint_ratios(proposals_c3):
     """For every proposal from a three-cluster state, log_target_ratio is log p(c') - log p(c) of the exact
     model, and the proposal ratio is the one of the module docstring: log 2 - log(K + 1) - log q for a split,
     log(K / 2) + log q for a merge, with 0 < q <= 1."""
-    kernel = subcluster.build_kernel(CONFIG6, 6, 2, 8)
-    c = np.array([0, 0, 1, 1, 2, 0])
-    state = kernel.init(X6, c)
-    props = jax.jit(jax.vmap(kernel.propose, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 400),
-                                                                   state)
+    c, props = C3, proposals_c3
     valid = np.asarray(props.valid)
     is_split = np.asarray(props.is_split)
     assert valid[is_split].sum() > 20 and valid[~is_split].sum() > 20
@@ -56,6 +63,66 @@ def test_split_and_merge_target_ratios_are_the_joint_ratios():
     assert np.all(log_q <= 1e-12) and np.all(np.isfinite(log_q))
     counts = np.asarray(props.counts)[valid]
     assert np.array_equal(np.sum(counts > 0, axis=1), np.where(is_split[valid], k + 1, k - 1))
+
+
+def test_proposal_statistics_are_those_of_its_assignment(proposals_c3):
+    """A proposal takes the statistics of the clusters it splits or merges from the state and sums only its
+    right part from the points; the result equals the statistics summed from the points of its assignment."""
+    props = proposals_c3
+    valid = np.asarray(props.valid)
+    counts, sx, sxx = model.cluster_stats(X6, np.asarray(props.assignment)[valid], 8)
+    for held, summed in ((props.counts, counts), (props.sx, sx), (props.sxx, sxx)):
+        assert np.allclose(np.asarray(held)[valid], summed, rtol=0, atol=1e-15)
+
+
+def launch_from_points(key, member, x, config, launch_sweeps=4, restarts=2, flip=1e-3):
+    """The sub-cluster launch of build_kernel's defaults with both sub-clusters' statistics summed from their
+    points in every sweep (the computation the kernel replaces by the member statistics minus one side's)."""
+    import jax.numpy as jnp
+
+    prior, alpha, n = config.prior(x.shape[1]), config.alpha, x.shape[0]
+
+    def sides_stats(right):
+        return model.cluster_stats(x, jnp.where(member, right.astype(int), 2), 3)
+
+    def sweep(right):
+        counts, sx, sxx = (a[:2] for a in sides_stats(right))
+        pred = collapsed.predictive_cache(prior, counts, sx, sxx)
+        scores = jnp.log(counts + alpha / 2) + collapsed.log_predictive_points(pred, x)
+        return jnp.argmax(scores, axis=-1).astype(x.dtype)
+
+    def one(key):
+        g = jax.random.gumbel(key, (n,))
+        first = jnp.argmax(jnp.where(member, g, -jnp.inf))
+        second = jnp.argmax(jnp.where(member & (jnp.arange(n) != first), g, -jnp.inf))
+        right = (jnp.sum((x - x[second]) ** 2, -1) < jnp.sum((x - x[first]) ** 2, -1)).astype(x.dtype)
+        for _ in range(launch_sweeps):
+            right = sweep(right)
+        return right, jnp.sum(model.cluster_log_score(*(a[:2] for a in sides_stats(right)), alpha, prior))
+
+    rights, scores = zip(*(one(k) for k in jax.random.split(key, restarts)))
+    right = rights[int(np.argmax(scores))]
+    return jnp.where(jnp.stack([1.0 - right, right], axis=-1) > 0, jnp.log1p(-flip), jnp.log(flip))
+
+
+def test_launch_equals_the_launch_from_points():
+    """The launch from the member's held statistics sets the same sub-clusters as sums over the points would,
+    for splits of one cluster and of the union of two, on data where every launch matters (30 points)."""
+    rng = np.random.default_rng(8)
+    x = np.concatenate([rng.normal(loc, 0.01, size=(10, 2)) for loc in (-0.04, 0.0, 0.04)])
+    c = np.repeat([0, 1, 2], 10)
+    kernel = subcluster.build_kernel(CONFIG6, 30, 2, 8)
+    state = kernel.init(x, c)
+    launch = jax.jit(kernel.launch)
+    sides = set()
+    for i, member in enumerate([c == 0, c == 1, (c == 0) | (c == 1), (c == 1) | (c == 2), c >= 0]):
+        total = tuple(np.sum(np.asarray(stat)[np.unique(c[member])], axis=0)
+                      for stat in (state.counts, state.sx, state.sxx))
+        for key in jax.random.split(jax.random.PRNGKey(i), 5):
+            ours = np.asarray(launch(key, member, total, state.x))
+            assert np.array_equal(ours, np.asarray(launch_from_points(key, member, state.x, CONFIG6)))
+            sides.add(tuple(ours[member, 1] > ours[member, 0]))
+    assert len(sides) > 5
 
 
 def test_restricted_gibbs_keeps_every_cluster_and_moves_points():

@@ -53,8 +53,8 @@ def check(x: np.ndarray, config: model.DPGMMConfig) -> None:
 def co_assignment(idata: az.InferenceData) -> np.ndarray:
     """Posterior probability that points i and j share a cluster, (N, N)."""
     labels = idata.posterior["assignment"].values.reshape(-1, idata.posterior.sizes["point"])
-    one_hot = np.eye(labels.max() + 1)[labels]
-    return np.einsum("snk,smk->nm", one_hot, one_hot) / labels.shape[0]
+    one_hot = np.swapaxes(np.eye(labels.max() + 1)[labels], 0, 1).reshape(labels.shape[1], -1)  # (N, draws x K)
+    return one_hot @ one_hot.T / labels.shape[0]
 
 
 def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=120):
@@ -144,8 +144,10 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
     plot=plot,
+    # NUTS warm-up of 150 iterations: numpyro's adaptation schedule in full (75 iterations to find the typical
+    # set, a mass-matrix window, 50 to tune the step size); shorter warm-ups squeeze it into one window
     demo_settings={"exact": DEMO_MCMC, "subcluster": DEMO_MCMC,
-                   "numpyro": RunSettings(chains=4, draws=100, warmup=100, seed=0, progress=False)},
+                   "numpyro": RunSettings(chains=4, draws=100, warmup=150, seed=0, progress=False)},
     check=check,
     describe=describe,
 )
