@@ -426,22 +426,18 @@ def load_log(prefix: str | Path | None = None, *, rssi_unit: str = "linear", req
     true tags; without ``require_poses`` a missing P_poses.csv gives poses of unknown (NaN) x, y, theta on the
     10 Hz clock from the first reading to the last (``RFIDLog.has_true_poses`` False)."""
     prefix = log_prefix(prefix)
-    if rssi_unit not in RSSI_UNITS:
-        raise ValueError(f"rssi_unit: must be one of {RSSI_UNITS}, got {rssi_unit!r}")
     readings = _read_csv(f"{prefix}_readings.csv", ("t", "antenna", "tag", "rssi"), "readings", ids=("tag",))
     if require_poses or Path(f"{prefix}_poses.csv").exists():
         poses = _read_csv(f"{prefix}_poses.csv", ("t", "x", "y", "theta", "motion_state"), "poses")
-    else:
+    else:  # the 10 Hz clock over the readings' time stamps (``validate_log`` refuses a non-finite one)
         rt = pd.to_numeric(readings.t, errors="coerce").to_numpy(float)
-        if not (len(rt) and np.all(np.isfinite(rt))):
-            raise ValueError(f"readings.t: no readings or a non-finite time stamp in {prefix}_readings.csv")
+        rt = rt[np.isfinite(rt)]
+        if not len(rt):
+            raise ValueError(f"readings.t: no reading with a time stamp in {prefix + '_readings.csv'!r}")
         t = rt.min() + DT * np.arange(int(np.floor((rt.max() - rt.min()) / DT + 1e-9)) + 2)
         poses = pd.DataFrame({"t": np.round(t, 6), "x": np.nan, "y": np.nan, "theta": np.nan, "motion_state": 0})
     if require_tags or Path(f"{prefix}_tags.csv").exists():
-        tags = _read_csv(f"{prefix}_tags.csv", ("tag", "x", "y"), "tags", ids=("tag",))
-        if tags.tag.duplicated().any():
-            raise ValueError(f"tags.tag: duplicate ids {sorted(set(tags.tag[tags.tag.duplicated()]))[:5]} in "
-                             f"{prefix + '_tags.csv'!r}")
+        tags = load_tag_map(f"{prefix}_tags.csv")[["tag", "x", "y"]]
     else:
         tags = pd.DataFrame({"tag": pd.Series([], dtype=str), "x": pd.Series([], dtype=float),
                              "y": pd.Series([], dtype=float)})

@@ -41,6 +41,9 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
+from spatialzoo.config import read_json
+from spatialzoo.figures import axes_or_new
+
 FORMAT = "spatialzoo.search.market/1"
 SHELF_WIDTH = 1.0
 SHELF_DEPTH = 0.6
@@ -387,17 +390,6 @@ def validate_target(market: Market, product: str) -> None:
         raise ValueError(f"target: product {product!r} is not in market {market.name!r}")
 
 
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"data: no such file {str(path)!r}") from None
-    except IsADirectoryError:
-        raise ValueError(f"data: {str(path)!r} is a folder, not a market file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"data: {str(path)!r} is not valid JSON ({err})") from None
-
-
 def _markets_of(raw, path: Path) -> list[Market]:
     """The markets of one parsed file (one market or ``{"markets": [...]}``); errors name the file (and the
     market's index in a list)."""
@@ -418,7 +410,7 @@ def _markets_of(raw, path: Path) -> list[Market]:
 def load_market(path) -> Market:
     """The one market of the JSON file ``path``; ValueError naming the file and the field."""
     path = Path(path)
-    markets = _markets_of(_read_json(path), path)
+    markets = _markets_of(read_json(path, what="data"), path)
     if len(markets) != 1:
         raise ValueError(f"data: {str(path)!r} holds {len(markets)} markets; one is needed here")
     return markets[0]
@@ -439,8 +431,8 @@ def load_markets(path=None) -> list[Market]:
         files = sorted(path.glob("*.json"))
         if not files:
             raise ValueError(f"data: folder {str(path)!r} holds no .json market files")
-        return [m for f in files for m in _markets_of(_read_json(f), f)]
-    return _markets_of(_read_json(path), path)
+        return [m for f in files for m in _markets_of(read_json(f, what="data"), f)]
+    return _markets_of(read_json(path, what="data"), path)
 
 
 # ===================================================================== the generator
@@ -674,12 +666,10 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
     ``vmax``, default their maximum), the graph,
     the landmarks, an optional robot ``path`` (node ids) and ``highlight`` nodes (e.g. target access nodes)."""
     import matplotlib
-    import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
     from matplotlib.patches import Polygon as MplPolygon
 
-    if ax is None:
-        _, ax = plt.subplots(figsize=(0.22 * market.size[0] + 1, 0.22 * market.size[1] + 0.6))
+    ax = axes_or_new(ax, figsize=(0.22 * market.size[0] + 1, 0.22 * market.size[1] + 0.6))
     if unit_values is not None:
         vals = np.asarray(unit_values, dtype=float)
         norm = matplotlib.colors.Normalize(0, vmax if vmax is not None else max(vals.max(), 1e-12))
@@ -719,14 +709,10 @@ def plot_market(market: Market, ax=None, unit_values=None, path=None, highlight=
     return ax
 
 
-def plot_markets(markets, out) -> Path:
-    """All markets side by side (Fig. 4.6 style), written to ``out``."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(markets), figsize=(4.2 * len(markets), 4.0))
+def plot_markets(markets, axes=None):
+    """All markets side by side (Fig. 4.6 style) on ``axes`` (one per market; new axes when None); returns
+    them (``spatialzoo.figures.save`` writes the figure)."""
+    axes = axes_or_new(axes, len(markets), figsize=(4.2 * len(markets), 4.0))
     for ax, m in zip(np.ravel(axes), markets):
         plot_market(m, ax=ax)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return Path(out)
+    return axes

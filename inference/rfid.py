@@ -7,7 +7,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from spatialzoo.data.rfid import RFIDLog, relative_position
+from spatialzoo.data.rfid import RFIDLog, check_tags_known, relative_position
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.inference import runner
 from spatialzoo.inference.runner import Draws
@@ -26,8 +26,6 @@ class Detections(NamedTuple):
 
 def detections(log: RFIDLog, tag_ids) -> Detections:
     """Detections of ``log`` indexed by position in ``tag_ids``; ValueError for tags that are not listed."""
-    from spatialzoo.data.rfid import check_tags_known
-
     check_tags_known(log.readings, tag_ids)
     index = {str(t): i for i, t in enumerate(tag_ids)}
     r = log.readings
@@ -50,13 +48,43 @@ def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor
 
 
 # ------------------------------------------------------------------------------------------------ tag mapping
+def prior_boxes(antenna_poses, det: Detections, n_tags: int, max_range: float,
+                init: str = "readings") -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), (G, 2) each: the box over which the location of tag g is uniform a priori (Sec. 3.3: "bounded
+    by the maximum reading range of the antenna", half-width ``max_range``), around the antenna position at the
+    tag's first detection (init "first", the thesis) or around all of its detecting antennas (init "readings":
+    the smallest box holding that box of every detection). The one prior of both ``fit rfid`` samplers: the tag
+    filters (``TagMapping``, ``ReadingsTagMapping``) and the numpyro twin (``models.rfid.tag_locations_model``)."""
+    if init not in sensor_models.INITS:
+        raise ValueError(f"init must be one of {sensor_models.INITS}, got {init!r}")
+    xy = antenna_poses[det.cycle, det.antenna, :2]
+    if np.any(np.bincount(det.tag, minlength=n_tags) == 0):
+        raise ValueError("detections: every mapped tag needs at least one detection")
+    if init == "first":
+        first = np.full(n_tags, -1)
+        for k in np.argsort(det.cycle, kind="stable")[::-1]:
+            first[det.tag[k]] = k
+        low, high = xy[first], xy[first]
+    else:
+        low, high = np.full((n_tags, 2), np.inf), np.full((n_tags, 2), -np.inf)
+        np.minimum.at(low, det.tag, xy)
+        np.maximum.at(high, det.tag, xy)
+    return low - max_range, high + max_range
+
+
+def _outside(x, low, high) -> np.ndarray:
+    """Mask (..., N) of particles x (..., N, 2) outside their filters' boxes low, high (..., 2)."""
+    return np.any((x < low[..., None, :]) | (x > high[..., None, :]), axis=-1)
+
+
 class TagMapping(pf.StateSpaceModel):
     """Static 2-D states, one filter per (replica, tag): rows b = replica * G + tag (Sec. 3.3, Eq. 3.4).
 
-    Initial law: uniform over the box of half-width ``max_range`` around the antenna position at the tag's first
-    detection. Steps: the cycles with detections (with ``negative``: every cycle, and every tag not detected by
-    an antenna in a cycle contributes log(1 - p(d | Delta))). ``outlier`` > 0 scores detections by the robust
-    likelihood ``SensorModel.robust_log_likelihood`` (not in the thesis; see ``MappingSettings``).
+    Prior and initial law: uniform over the box of half-width ``max_range`` around the antenna position at the
+    tag's first detection (``prior_boxes``, init "first"); a particle that a Liu-West move takes out of the box
+    gets weight zero. Steps: the cycles with detections (with ``negative``: every cycle, and every tag not
+    detected by an antenna in a cycle contributes log(1 - p(d | Delta))). ``outlier`` > 0 scores detections by
+    the robust likelihood ``SensorModel.robust_log_likelihood`` (not in the thesis; see ``MappingSettings``).
     """
 
     static = True
@@ -65,14 +93,8 @@ class TagMapping(pf.StateSpaceModel):
                  outlier=0.0):
         self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
         self.n_tags, self.replicas, self.negative = n_tags, replicas, negative
-        first = np.full(n_tags, -1)
+        self.box_low, self.box_high = prior_boxes(antenna_poses, det, n_tags, max_range, "first")
         order = np.argsort(det.cycle, kind="stable")
-        for k in order[::-1]:
-            first[det.tag[k]] = k
-        if np.any(first < 0):
-            raise ValueError("detections: every mapped tag needs at least one detection")
-        centre = antenna_poses[det.cycle[first], det.antenna[first], :2]
-        self.box_low, self.box_high = centre - max_range, centre + max_range
         self.steps = np.arange(antenna_poses.shape[0]) if negative else np.unique(det.cycle)
         self.n_steps = len(self.steps)
         bounds = np.searchsorted(det.cycle[order], self.steps, side="left")
@@ -100,6 +122,7 @@ class TagMapping(pf.StateSpaceModel):
             if self.negative:  # replace the non-detection term of the detected (tag, antenna) pairs
                 ll = ll - self.sensor.log_likelihood(rel, 0.0, False, negative=True)
             np.add.at(out, (slice(None), tags), ll)
+        out[_outside(g, self.box_low, self.box_high)] = -np.inf
         return out.reshape(x.shape[:2])
 
 
@@ -112,31 +135,31 @@ class ReadingsTagMapping(pf.StateSpaceModel):
     antenna's lobe there, resampling empties the true spot and the Liu-West moves, which shrink towards the cloud, never bring
     it back: the tag ends metres off although the batch likelihood prod_k p(z_k | l) prefers the true spot by
     hundreds of nats. Because a tag is static, that batch likelihood can be evaluated anywhere at once, so here
-    the prior is uniform over the box of half-width ``max_range`` around all of the tag's detecting antennas and
-    the proposal q is (a) the batch likelihood of the detections on a grid of ``coarse`` cells (skipping cells
-    farther than ``max_range`` from more than half of the detecting antennas), (b) refined to ``fine`` cells on
-    the cells holding 99.9 % of its mass, mixed with (c) a uniform share ``defensive`` over the box. Particles
-    drawn from q get the exact weight prod_k p(z_k | l) / q(l) (detections by the robust likelihood with
-    ``outlier``; with ``negative`` also every non-detection's 1 - p(d | Delta), which q leaves out). q covers every
-    spot the likelihood supports, so no ordering of the readings can strand the cloud.
+    the prior is uniform over the box of half-width ``max_range`` around all of the tag's detecting antennas
+    (``prior_boxes``, init "readings") and the proposal q is (a) the batch likelihood of the detections on a grid
+    of ``coarse`` cells (skipping cells farther than ``max_range`` from more than half of the detecting antennas),
+    (b) refined to ``fine`` cells on the cells holding 99.9 % of its mass, mixed with (c) a uniform share
+    ``defensive`` over the box. Particles drawn from q get the exact weight prod_k p(z_k | l) / q(l) inside the
+    box and zero outside it (detections by the robust likelihood with ``outlier``; with ``negative`` also every
+    non-detection's 1 - p(d | Delta), which q leaves out). q covers every spot the likelihood supports, so no
+    ordering of the readings can strand the cloud.
     """
 
     static = True
     n_steps = 1
 
-    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=7.0,
-                 outlier=0.0, coarse=0.25, refine=5, defensive=0.1):
+    def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False,
+                 max_range=sensor_models.READ_RANGE, outlier=0.0, coarse=0.25, refine=5, defensive=0.1):
         self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
         self.n_tags, self.replicas, self.negative, self.defensive = n_tags, replicas, negative, defensive
         self.coarse, self.fine = coarse, coarse / refine
+        self.box_low, self.box_high = prior_boxes(antenna_poses, det, n_tags, max_range, "readings")
         self._rows = [np.flatnonzero(det.tag == g) for g in range(n_tags)]
-        if any(len(r) == 0 for r in self._rows):
-            raise ValueError("detections: every mapped tag needs at least one detection")
         self._proposals = []
-        for rows in self._rows:
+        for g, rows in enumerate(self._rows):
             a = antenna_poses[det.cycle[rows], det.antenna[rows]]
-            lo, hi = a[:, :2].min(0) - max_range, a[:, :2].max(0) + max_range
-            self._proposals.append(self._proposal(a, det.log_rssi[rows], lo, hi, max_range, refine))
+            self._proposals.append(self._proposal(a, det.log_rssi[rows], self.box_low[g], self.box_high[g],
+                                                  max_range, refine))
 
     def _detection_ll(self, a, log_rssi, pts, chunk=64):
         """sum_k log p(z_k | l) of the detections (antenna poses a (K, 3), log-RSSI (K,)) at points (M, 2)."""
@@ -147,8 +170,8 @@ class ReadingsTagMapping(pf.StateSpaceModel):
         return out
 
     def _proposal(self, a, log_rssi, lo, hi, max_range, refine):
-        """(lo, lattice shape, fine-cell masses on the lattice (nx, ny), kept fine cells (F, 2) and their masses):
-        the grid part of q for one tag."""
+        """(lo, fine-cell masses on the lattice (nx, ny), kept fine cells (F, 2) and their masses): the grid part
+        of q for one tag whose box is [lo, hi] (the lattice starts at lo and covers the box)."""
         shape = np.ceil((hi - lo) / self.coarse).astype(int)
         ix, iy = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
         cells = np.stack([ix.ravel(), iy.ravel()], axis=1)
@@ -175,23 +198,24 @@ class ReadingsTagMapping(pf.StateSpaceModel):
         return lo, lattice, fine_cells, fine_mass
 
     def _log_q(self, g, pts):
-        """log q(l) of tag g's proposal at points (M, 2)."""
+        """log q(l) of tag g's proposal at points (M, 2) (the uniform share lives on the tag's box)."""
         lo, lattice, _, _ = self._proposals[g]
-        area = np.prod(np.array(lattice.shape) * self.fine)
+        area = np.prod(self.box_high[g] - self.box_low[g])
         idx = np.floor((pts - lo) / self.fine).astype(int)
         inside = np.all((idx >= 0) & (idx < np.array(lattice.shape)), axis=1)
         m = np.zeros(len(pts))
         m[inside] = lattice[idx[inside, 0], idx[inside, 1]]
-        return np.log((1.0 - self.defensive) * m / self.fine**2 + self.defensive / area)
+        in_box = ~_outside(pts, self.box_low[g], self.box_high[g])
+        with np.errstate(divide="ignore"):  # -inf off the lattice and the box, where q has no mass
+            return np.log((1.0 - self.defensive) * m / self.fine**2 + self.defensive * in_box / area)
 
     def initial(self, rng, n):
         x = np.empty((self.replicas, self.n_tags, n, 2))
-        for g, (lo, lattice, cells, mass) in enumerate(self._proposals):
+        for g, (lo, _, cells, mass) in enumerate(self._proposals):
             m = self.replicas * n
             uniform = rng.random(m) < self.defensive
             pick = cells[rng.choice(len(cells), size=m, p=mass)]
-            extent = np.array(lattice.shape) * self.fine
-            pts = np.where(uniform[:, None], lo + rng.random((m, 2)) * extent,
+            pts = np.where(uniform[:, None], lo + rng.random((m, 2)) * (self.box_high[g] - lo),
                            lo + (pick + rng.random((m, 2))) * self.fine)
             x[:, g] = pts.reshape(self.replicas, n, 2)
         return x.reshape(self.replicas * self.n_tags, n, 2)
@@ -211,7 +235,8 @@ class ReadingsTagMapping(pf.StateSpaceModel):
                 for j in range(0, len(miss), 64):
                     rel = relative_position(miss[j:j + 64, None, :], pts[None])
                     ll += self.sensor.log_likelihood(rel, 0.0, False, negative=True).sum(0)
-            out[:, k] = (ll - self._log_q(k, pts)).reshape(self.replicas, -1)
+            ll = np.where(_outside(pts, self.box_low[k], self.box_high[k]), -np.inf, ll - self._log_q(k, pts))
+            out[:, k] = ll.reshape(self.replicas, -1)
         return out.reshape(x.shape[:2])
 
 

@@ -200,14 +200,6 @@ def nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, d
                              desc=f"NUTS MaxEnt weights ({chains} chains)")
 
 
-def sample_nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500,
-                warmup: int = 300, seed: int = 0, progress: bool = True) -> tuple[Draws, float]:
-    """``nuts`` and its seconds (compilation, warm-up and draws): (Draws, seconds). ``Draws.get_samples()``
-    answers as numpyro's ``MCMC.get_samples()`` did."""
-    run = nuts(ts, kind, prior_scale, chains, draws, warmup, seed, progress)
-    return run, run.attrs["sampling_seconds"] + run.attrs["compile_seconds"]
-
-
 _TRAINING_CACHE: list = []  # at most one entry: (markets, key, training set); it holds the markets themselves
 
 

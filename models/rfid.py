@@ -26,11 +26,11 @@ import optax
 import tinygp
 
 from spatialzoo import config as config_rules
+from spatialzoo.data.rfid import RSSI_UNITS, relative_position
 from spatialzoo.numeric import wrap_angle
 
 KINDS = ("combined", "detection", "rssi")
 SENSORS = ("semi_autonomous", "cone")
-RSSI_UNITS = ("linear", "dbm")  # as ``data.rfid.RSSI_UNITS``
 INITS = ("readings", "first")  # the tag filters' initial law: see ``inference.rfid.MappingSettings``
 # The default half-width (m) of the region a tag may lie in around the antennas that read it, in ``fit rfid``
 # and ``rfid bootstrap`` alike: the maximum reading range of the antennas (Sec. 3.3: the prior is "bounded by
@@ -49,11 +49,12 @@ class RFIDConfig:
     kind: str = "combined"  # combined | detection | rssi
     sensor: str = "semi_autonomous"  # semi_autonomous (from the log's true tags) | cone (plain initial model)
     negative: bool = False  # use non-detections (negative information)
-    max_range: float = READ_RANGE  # m, the tag region around its detections (``READ_RANGE``)
+    max_range: float = READ_RANGE  # m, the tag prior's box around its detections (``READ_RANGE``)
     liu_west_gamma: float = 0.95
     map_outlier: float = 0.0  # eps of the robust likelihood (as ``rfid bootstrap --map-outlier``; 0 = Eq. 3.3)
     rssi_unit: str = "linear"  # of the log's readings.rssi: linear (power) | dbm
     init: str = "readings"  # readings (from all of a tag's detections) | first (the thesis' box, sequential)
+    # max_range and init fix the one prior box of both samplers (pf and numpyro): ``inference.rfid.prior_boxes``
 
 
 CONFIG_RULES = {
@@ -262,8 +263,6 @@ def count_events(grid: Grid, antenna_poses: np.ndarray, tag_xy: np.ndarray, det_
     tag's position relative to the antenna (Sec. 3.2.1). ``antenna_poses`` (T, A, 3); ``tag_xy`` (G, 2) the
     (known or estimated) tag locations; the detections as parallel arrays of cycle, antenna, tag index, log-RSSI.
     """
-    from spatialzoo.data.rfid import relative_position
-
     n_cycles = antenna_poses.shape[0]
     nu, nv = grid.shape
     total = np.zeros(nu * nv)
@@ -348,19 +347,8 @@ def save_sensor(path, sensor: SensorModel, rssi_unit: str = "linear", motion: "M
 def load_sensor(path) -> tuple[SensorModel, str, "MotionModel | None"]:
     """(sensor model, rssi unit, motion model or None) from a ``save_sensor`` file; ValueError naming the file
     and the field for another format or version, a missing field or a bad value."""
-    import json
-
-    where = f"sensor model {str(path)!r}"
-    try:
-        with open(path) as f:
-            raw = json.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"{where}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{where}: not JSON ({e})") from None
-    if not isinstance(raw, dict) or raw.get("format") != SENSOR_FORMAT:
-        got = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
-        raise ValueError(f"{where}: format: expected {SENSOR_FORMAT!r}, got {got!r}")
+    where = f"sensor model: {str(path)!r}"
+    raw = config_rules.read_json(path, SENSOR_FORMAT, what="sensor model")
     for key in ("rssi_unit", "kind", "grid", "p_detect", "rssi_mean", "rssi_sd"):
         if key not in raw:
             raise ValueError(f"{where}: {key}: missing")
@@ -440,10 +428,11 @@ def tag_locations_model(antenna: jnp.ndarray, tag_index: jnp.ndarray, log_rssi: 
                         sensor: SensorModel):
     """Tag locations given known antenna poses and readings (Sec. 3.3, the batch form of Eq. 3.4).
 
-    Each tag's location has a uniform prior over the box of the maximum reading range around the antenna pose
-    at its first detection (``box_low``, ``box_high``: (G, 2)); every reading r (antenna pose ``antenna[r]``, tag
-    ``tag_index[r]``, ``detected[r]``, ``log_rssi[r]``, ignored when not detected) has the likelihood of the
-    bilinearly interpolated sensor model. Rows with ``detected`` False are the optional negative information.
+    Each tag's location has a uniform prior over the box of the maximum reading range around its detections
+    (``box_low``, ``box_high``: (G, 2), ``inference.rfid.prior_boxes``, the tag filters' prior); every reading r
+    (antenna pose ``antenna[r]``, tag ``tag_index[r]``, ``detected[r]``, ``log_rssi[r]``, ignored when not
+    detected) has the likelihood of the bilinearly interpolated sensor model. Rows with ``detected`` False are
+    the optional negative information.
     """
     with numpyro.plate("tag", box_low.shape[0]):
         tag_x = numpyro.sample("tag_x", dist.Uniform(box_low[:, 0], box_high[:, 0]))

@@ -8,9 +8,13 @@ to a tuple), builds the dataclass and checks every field, defaults included, rai
 must be EXPECTED, got VALUE")``. A small table rather than a library such as pydantic: the configs are flat
 dataclasses of a handful of scalars, the messages are the CLI's contract, and a dependency would be one more
 lower bound to keep for five checks per model.
+
+``read_json`` reads the JSON files a user hands the zoo (market files, sensor models), with errors that name
+the file.
 """
 
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -101,3 +105,25 @@ def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constrain
         if not ok:
             raise ValueError(f"{where}.{name}: must be {rule.expected}, got {value!r}")
     return obj
+
+
+def read_json(path, fmt: str | None = None, what: str = "file"):
+    """The parsed JSON of the file ``path``. ``fmt``: the value must also be a JSON object whose "format" is
+    ``fmt`` (a versioned file format such as "spatialzoo.rfid.sensor/1"). Every refusal is a ValueError
+    "WHAT: 'PATH': ..." naming the file: no such file, a folder, not UTF-8 JSON, not an object, another format."""
+    where = f"{what}: {str(path)!r}"
+    try:
+        with open(path, encoding="utf-8") as f:
+            raw = json.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{where}: is a folder, not a JSON file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{where}: not valid JSON ({err})") from None
+    if fmt is not None:
+        if not isinstance(raw, dict):
+            raise ValueError(f"{where}: must hold a JSON object, got {type(raw).__name__}")
+        if raw.get("format") != fmt:
+            raise ValueError(f"{where}: format: expected {fmt!r}, got {raw.get('format')!r}")
+    return raw

@@ -160,7 +160,7 @@ def _bad_inputs(boot, tmp_path):
     (tmp_path / "v2.json").write_text(json.dumps({**raw, "format": "spatialzoo.rfid.sensor/2"}))
     first = tags.id[0]
     return [("dup.csv", "sensor.json", rf"tags.id: duplicate ids \['{tags.id[3]}'\] in '.*dup.csv'"),
-            ("tags.csv", "v2.json", (r"sensor model '.*v2.json': format: expected 'spatialzoo.rfid.sensor/1', got "
+            ("tags.csv", "v2.json", (r"sensor model: '.*v2.json': format: expected 'spatialzoo.rfid.sensor/1', got "
                                      r"'spatialzoo.rfid.sensor/2'")),
             ("short.csv", "sensor.json", (rf"readings.tag: 1 tag\(s\) not in the tag map '.*short.csv' \(readings of "
                                           rf"'.*_readings.csv'\), e.g. \['{first}'\]"))]
@@ -210,13 +210,16 @@ def test_sensor_file_round_trip_and_refusals(tmp_path):
         (tmp_path / "bad.json").write_text(json.dumps({**raw, **change}))
         with pytest.raises(ValueError, match=f"'.*bad.json': {field}"):
             models.load_sensor(tmp_path / "bad.json")
-    with pytest.raises(ValueError, match="no such file"):
+    with pytest.raises(ValueError, match=r"sensor model: '.*none.json': no such file"):
         models.load_sensor(tmp_path / "none.json")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match=r"sensor model: '.*list.json': must hold a JSON object, got list"):
+        models.load_sensor(tmp_path / "list.json")
 
 
 def test_fit_config_keys_of_the_issue(tmp_path):
     cfg = zoo.load_config({})
-    assert cfg.max_range == models.READ_RANGE == zoo.READ_RANGE and cfg.init == "readings"
+    assert cfg.max_range == models.READ_RANGE and cfg.init == "readings"
     assert zoo.mapping_settings(zoo.load_config({"map_outlier": 0.3})).outlier == 0.3
     office = data.load_log(None)
     with pytest.raises(ValueError, match="config.map_outlier"):

@@ -48,6 +48,47 @@ def test_fit_numpyro_maps_tags_close_to_truth(office):
     assert table.median_error_m[0] < 0.2
 
 
+def test_both_samplers_put_one_prior_box_on_each_tag(office, monkeypatch):
+    """``fit rfid``'s tag filters and its numpyro twin get the same uniform prior (``inference.rfid.prior_boxes``
+    for the config's max_range and init): the box of half-width max_range around the first detection (init
+    first) or around every detecting antenna (init readings), and the filter weights a particle outside it 0."""
+    from spatialzoo.inference import particle_filter
+    from spatialzoo.inference import rfid as inf
+
+    class Seen(Exception):
+        pass
+
+    boxes = {}
+
+    def run(model, *args, **kwargs):
+        boxes["pf"] = (model.box_low, model.box_high)
+        x = np.stack([model.box_low - 0.01, model.box_high + 0.01, 0.5 * (model.box_low + model.box_high)], 1)
+        lw = model.log_observation(0, x)
+        assert np.all(lw[:, :2] == -np.inf) and np.all(np.isfinite(lw[:, 2]))
+        raise Seen
+
+    def nuts(log, sensor, ids, low, high, **kwargs):
+        boxes["numpyro"] = (low, high)
+        raise Seen
+
+    monkeypatch.setattr(particle_filter, "run", run)
+    monkeypatch.setattr(inf, "nuts_tag_locations", nuts)
+    settings = RunSettings(chains=1, draws=10, warmup=10, progress=False)
+    found = {}
+    for init in ("first", "readings"):
+        cfg = zoo_rfid.load_config({"init": init, "max_range": 5.0})
+        for sampler in ("pf", "numpyro"):
+            with pytest.raises(Seen):
+                zoo_rfid.fit(sampler, office, cfg, settings)
+        for a, b in zip(boxes["pf"], boxes["numpyro"]):
+            np.testing.assert_array_equal(a, b)
+        found[init] = boxes["pf"]
+    low, high = found["first"]
+    np.testing.assert_allclose(high - low, 10.0)
+    assert np.all(found["readings"][0] <= low) and np.all(found["readings"][1] >= high)
+    assert np.any(found["readings"][1] - found["readings"][0] > 10.5)
+
+
 @pytest.mark.parametrize("raw, field", [({"n_particles": 1}, "n_particles"), ({"kind": "both"}, "kind"),
                                         ({"sensor": "magic"}, "sensor"), ({"bogus": 1}, "unknown"),
                                         ({"negative": "yes"}, "negative"), ({"max_range": 0.1}, "max_range"),

@@ -122,10 +122,19 @@ def test_load_markets_from_file_and_folder(tmp_path, markets):
     for m in markets[2:]:
         (folder / f"{m.name}.json").write_text(json.dumps(m.to_json()))
     assert [m.name for m in ds.load_markets(folder)] == ["C", "D"]
-    with pytest.raises(ValueError, match="data: no such file"):
+    with pytest.raises(ValueError, match=r"data: '.*missing.json': no such file"):
         ds.load_markets(tmp_path / "missing.json")
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(ValueError, match=r"data: '.*broken.json': not valid JSON"):
+        ds.load_markets(tmp_path / "broken.json")
+    with pytest.raises(ValueError, match=r"data: '.*folder': is a folder"):
+        ds.load_market(folder)
 
 
 def test_plot_market(tmp_path, markets):
-    path = ds.plot_markets(markets[:2], tmp_path / "m.png")
+    from spatialzoo.figures import save
+
+    axes = ds.plot_markets(markets[:2])
+    assert len(axes) == 2 and all(ax.get_title() == f"market {m.name}" for ax, m in zip(axes, markets))
+    path = save(axes, tmp_path / "m.png")
     assert path.stat().st_size > 10_000

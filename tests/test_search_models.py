@@ -183,9 +183,8 @@ def test_fusion_refuses_bad_settings():
 def test_nuts_posterior_centres_on_map():
     ts = random_training_set(seed=5, n=30, u=5, m=3)
     fit = si.fit_map(ts, "cont", prior_scale=1.0, steps=800)
-    mcmc, _ = si.sample_nuts(ts, "cont", prior_scale=1.0, chains=1, draws=300, warmup=200, seed=0,
-                             progress=False)
-    draws = np.asarray(mcmc.get_samples()["weights"])
+    run = si.nuts(ts, "cont", prior_scale=1.0, chains=1, draws=300, warmup=200, seed=0, progress=False)
+    draws = np.asarray(run.get_samples()["weights"])
     sd = draws.std(0)
     assert np.all(np.abs(draws.mean(0) - fit.weights) < 0.5 * sd + 0.05)
     _, cov = si.laplace_draws(ts, fit, "cont", 1.0, chains=1, draws=4000, seed=0)

@@ -85,7 +85,7 @@ def test_search_run_refuses_by_name_and_writes_nothing(small, tmp_path, capsys):
     for err in (run_err, eval_err):
         assert "settings.json" in err and "format: missing" in err
     assert cli.main(["search", "evaluate", "--data", str(train), "--held-out", "--out", str(out)]) == 2
-    assert "--held-out: strict held-out training needs at least three markets" in capsys.readouterr().err
+    assert "(--held-out): strict held-out training needs at least three markets" in capsys.readouterr().err
     assert not out.exists()
 
 

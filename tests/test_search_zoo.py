@@ -7,6 +7,7 @@ import pytest
 
 from spatialzoo import cli
 from spatialzoo.data import search as ds
+from spatialzoo.experiments import search as experiments
 from spatialzoo.zoo import RunSettings, available
 from spatialzoo.zoo import search as zs
 
@@ -66,9 +67,9 @@ def test_fit_map_and_nuts_give_comparable_inference_data(small_markets, tmp_path
 
 def test_evaluate_tiny(tmp_path):
     markets = ds.load_markets(None)
-    tiny = zs.EvalSettings(runs_t42=2, runs_t43=1, starts=2, products_t44=3, explore_reps_t44=2, multi_k=(1, 2),
-                           multi_trials=1, nuts_draws=20, table_products=3)
-    tables = zs.evaluate(markets, tmp_path, tiny, progress=False, nuts=False)
+    tiny = experiments.EvalSettings(runs_t42=2, runs_t43=1, starts=2, products_t44=3, explore_reps_t44=2,
+                                    multi_k=(1, 2), multi_trials=1, nuts_draws=20, table_products=3)
+    tables = experiments.evaluate(markets, tmp_path, tiny, progress=False, nuts=False)
     t42 = tables["table_4_2"].set_index("strategy")
     assert t42.loc["Optimal path", "ratio"] == pytest.approx(1.0)
     assert (t42.drop(["Optimal path", "Human participants (thesis)"])["ratio"] >= 1.0).all()

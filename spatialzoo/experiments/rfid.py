@@ -40,7 +40,6 @@ __all__ = [
     "read_bootstrap_inputs",
     "run_bootstrap",
     "run_localization",
-    "save",
     "write_tag_map",
 ]
 

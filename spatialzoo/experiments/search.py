@@ -104,8 +104,8 @@ class Evaluation:
 
     def __init__(self, markets, settings: EvalSettings, progress: bool = True):
         if settings.held_out and len(markets) < 3:
-            raise ValueError(f"held_out: strict held-out training needs at least three markets (one scored, two "
-                             f"for the leave-one-out examples), got {len(markets)}")
+            raise ValueError(f"held_out (--held-out): strict held-out training needs at least three markets (one "
+                             f"scored, two for the leave-one-out examples), got {len(markets)}")
         self.markets, self.s, self.progress = markets, settings, progress
         self.cfg = sm.SearchConfig(seed=settings.seed)
         t0 = time.perf_counter()
@@ -421,10 +421,10 @@ def headline(tables) -> str:
 
 def evaluate(markets, out, settings: EvalSettings, progress: bool = True, nuts: bool = True) -> dict:
     """Run every table and figure; write CSVs, PNGs and ``tables.md`` in ``out``; return the tables."""
+    t_all = time.perf_counter()
+    ev = Evaluation(markets, settings, progress)  # refuses bad settings before ``out`` is made
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    t_all = time.perf_counter()
-    ev = Evaluation(markets, settings, progress)
     tables = {"table_4_2": ev.table_4_2(), "table_4_3": ev.table_4_3()}
     extra, nuts_note = {}, ""
     if nuts:
@@ -436,7 +436,8 @@ def evaluate(markets, out, settings: EvalSettings, progress: bool = True, nuts: 
     figs = [ev.figure_4_16(out / "fig_4_16.png")]
     fig17, multi = ev.figure_4_17(out / "fig_4_17.png")
     tables["fig_4_17"] = multi
-    figs += [fig17, ev.figure_4_9(out / "fig_4_9.png"), ds.plot_markets(markets, out / "markets.png")]
+    figs += [fig17, ev.figure_4_9(out / "fig_4_9.png"),
+             save(ds.plot_markets(markets), out / "markets.png", dpi=110)]
     for name, df in tables.items():
         if name != "weights_summary":
             df.to_csv(out / f"{name}.csv", index=False)

@@ -5,9 +5,11 @@ particles from all of its detections at once and weights them by Eq. 3.4, ``infe
 "first" is the thesis' sequential filter with Liu-West moves; chains are independent filters, draws are resampled
 particles) and ``numpyro`` (NUTS over all tag locations at once, bilinear grid sensor model). Both use the sensor
 model of Eq. (3.3) learned semi-autonomously (Sec. 3.2.1) from the log's true tags, or the plain cone model.
-Config keys (``models.rfid.RFIDConfig``): ``max_range`` (default ``READ_RANGE`` = 7 m, as ``rfid bootstrap``),
-``map_outlier`` (the robust likelihood, pf only; ``rfid bootstrap --map-outlier``), ``rssi_unit`` (linear or
-dbm). Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
+Both samplers put the same uniform prior on each tag, the box of ``inference.rfid.prior_boxes`` for the config's
+``max_range`` and ``init`` (so ``compare rfid`` compares two samplers of one posterior; the numpyro twin takes
+``init`` for its box only). Config keys (``models.rfid.RFIDConfig``): ``max_range`` (default ``READ_RANGE`` =
+7 m, as ``rfid bootstrap``), ``map_outlier`` (the robust likelihood, pf only; ``rfid bootstrap --map-outlier``),
+``rssi_unit`` (linear or dbm). Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
 (the experiments live in ``spatialzoo.experiments.rfid``; this module holds config, dispatch and the fit).
 """
 
@@ -19,15 +21,6 @@ import numpy as np
 
 from spatialzoo.data import rfid as data
 from spatialzoo.experiments import rfid as experiments
-from spatialzoo.experiments.rfid import (  # noqa: F401 (the zoo API: names scripts and tests use)
-    LOCALIZATION_MODELS,
-    MAP_OUTLIER,
-    READ_RANGE,
-    SupermarketSetup,
-    negative_information_table,
-    run_bootstrap,
-    run_localization,
-)
 from spatialzoo.figures import save
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.inference import rfid as inference
@@ -94,9 +87,9 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
     if sampler == "pf":
         result = _pf_draws(log, sensor, cfg, settings, len(ids))
     else:
-        box = inference.TagMapping(sensor, log.antenna_poses(), det, len(ids), 1, False, cfg.max_range)
+        low, high = inference.prior_boxes(log.antenna_poses(), det, len(ids), cfg.max_range, cfg.init)
         result = inference.nuts_tag_locations(
-            log, sensor, ids, box.box_low, box.box_high, negative=cfg.negative, chains=settings.chains,
+            log, sensor, ids, low, high, negative=cfg.negative, chains=settings.chains,
             draws=settings.draws, warmup=settings.warmup, seed=settings.seed, progress=settings.progress)
     dims = {"tag_x": ["tag"], "tag_y": ["tag"], "final_ess": ["tag"], "reading_tag": ["reading"],
             "reading_antenna": ["reading"], "reading_rssi": ["reading"]}
@@ -222,7 +215,7 @@ def add_commands(subparsers) -> None:
                       help="log file prefix (P_readings.csv, P_poses.csv, P_antennas.csv, P_map.npz; P_tags.csv, the "
                            "true tags, optional: with it the errors and the semi-autonomous reference are reported); "
                            "default: the shipped office log")
-    boot.add_argument("--rssi-unit", default="linear", choices=models.RSSI_UNITS,
+    boot.add_argument("--rssi-unit", default="linear", choices=data.RSSI_UNITS,
                       help="unit of readings.rssi: linear (received power, positive) or dbm")
     boot.add_argument("--init", default="readings", choices=models.INITS,
                       help="tag filters' initial law: readings (all of a tag's detections; cannot be stranded by "
@@ -258,7 +251,7 @@ def add_commands(subparsers) -> None:
                      help="sensor model JSON (format spatialzoo.rfid.sensor/1), e.g. rfid bootstrap's sensor.json")
     loc.add_argument("--train", default=None, help="with --tags, for gp_point and gp_pose: prefix of a log with "
                                                    "known poses of the mapped tags to learn the GP maps from")
-    loc.add_argument("--rssi-unit", default=None, choices=models.RSSI_UNITS,
+    loc.add_argument("--rssi-unit", default=None, choices=data.RSSI_UNITS,
                      help="unit of the log's readings.rssi (default: the sensor model's; must agree with it)")
     loc.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
                      help="start pose (m, m, rad); default: the log's first true pose")

@@ -30,13 +30,6 @@ import numpy as np
 
 from spatialzoo.data import search as ds
 from spatialzoo.experiments import search as experiments
-from spatialzoo.experiments.search import (  # noqa: F401 (the zoo API: names scripts and tests use)
-    TABLE_PRODUCTS,
-    EvalSettings,
-    Evaluation,
-    evaluate,
-    plot_example_run,
-)
 from spatialzoo.figures import axes_or_new, save
 from spatialzoo.inference import search as si
 from spatialzoo.inference.runner import Draws
@@ -113,7 +106,7 @@ def plot_weights(idatas, names, feature: str, ax=None):
 
 def plot(idatas, markets, cfg, out_dir) -> list[Path]:
     out_dir = Path(out_dir)
-    paths = [ds.plot_markets(markets, out_dir / "markets.png")]
+    paths = [save(ds.plot_markets(markets), out_dir / "markets.png", dpi=110)]
     ax = plot_weights(idatas, feature_names(cfg.feature), cfg.feature)
     return paths + [save(ax, out_dir / "weights.png")]
 
@@ -141,9 +134,7 @@ def _cmd_evaluate(args, models) -> int:
     if args.seed < 0:
         raise ValueError(f"seed: must be a non-negative integer, got {args.seed}")
     markets = load_data(args.data)
-    if args.held_out and len(markets) < 3:
-        raise ValueError(f"--held-out: strict held-out training needs at least three markets, got {len(markets)}")
-    make = EvalSettings.full if args.full else EvalSettings.reduced
+    make = experiments.EvalSettings.full if args.full else experiments.EvalSettings.reduced
     settings = make(args.seed, held_out=args.held_out)
     _, note = experiments.choose_table_products(si.shared_products(markets), settings.table_products)
     if note:
