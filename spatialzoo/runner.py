@@ -11,6 +11,7 @@ import arviz as az
 import numpy as np
 import pandas as pd
 
+from spatialzoo.config import read_json
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings, ZooModel, settings_for
 
@@ -44,18 +45,13 @@ def jsonable(value):
 
 
 def read_config(path: str | None) -> dict | None:
-    """The JSON object in ``path`` (None when no path); ValueError when it is not a JSON object."""
+    """The JSON object in ``path`` (None when no path); ValueError naming the file otherwise
+    (``spatialzoo.config.read_json``)."""
     if path is None:
         return None
-    try:
-        with open(path) as f:
-            raw = json.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"config: no such file {path!r}") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"config: {path!r} is not valid JSON ({err})") from None
+    raw = read_json(path, what="config")
     if not isinstance(raw, dict):
-        raise ValueError(f"config: {path!r} must hold a JSON object, got {type(raw).__name__}")
+        raise ValueError(f"config: {str(path)!r}: must hold a JSON object, got {type(raw).__name__}")
     return raw
 
 
