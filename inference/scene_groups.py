@@ -109,20 +109,11 @@ def _log_size(m: int, n_max: int) -> float:
     return -math.log(n_max) if 1 <= m <= n_max else -math.inf
 
 
-def _release(problem, state, groups):
-    """S0: the state with every D released from its holder (holders keep their positions and poses)."""
-    edit = I.Edit(problem, state)
-    for s, j, d in groups:
-        inst = edit.detach(s, j)
-        edit.attach(s, inst._replace(parts=tuple((k, i) for k, i in inst.parts if i not in d)), j)
-    return edit.finish()
-
-
 def _shed_path(problem, state, shed: _Shed, rng=None, target=None):
     """Step (3) of the shed from S = ``state``: returns (S', log q of the C's). Samples (rng), or
     scores ``target`` = {(scene, objects D): (the C instance owning them in S', its position there)}, S' then
     rebuilt in the target's order."""
-    cur = _release(problem, state, shed.groups)
+    cur = R._without(problem, state, shed.groups)  # S0: every D released, holders kept in place
     b, log_q = shed.b, 0.0
     fresh = b not in cur.types  # then every part of b is created anew, and ids of ``target`` mean nothing here
     ids = {}  # part ids of b in ``target`` -> ids in the state being built

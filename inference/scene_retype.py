@@ -187,12 +187,13 @@ def _shed_log_choice(problem, s, inst: I.Instance, objects) -> float:
     return math.log(hits / len(inst.parts)) if hits else -math.inf
 
 
-def _without(problem, state, s, j, objects):
-    """The state with ``objects`` released from instance j (kept at its position, pose and type)."""
-    inst = state.scenes[s].instances[j]
+def _without(problem, state, releases):
+    """The state with, for each (s, j, objects) of ``releases``, ``objects`` released from instance j of scene s
+    (kept at its position, pose and type)."""
     edit = I.Edit(problem, state)
-    edit.detach(s, j)
-    edit.attach(s, inst._replace(parts=tuple((k, i) for k, i in inst.parts if i not in objects)), j)
+    for s, j, objects in releases:
+        inst = edit.detach(s, j)
+        edit.attach(s, inst._replace(parts=tuple((k, i) for k, i in inst.parts if i not in objects)), j)
     return edit.finish()
 
 
@@ -211,7 +212,7 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
     if seed not in shed or len(shed) == len(inst.parts):
         return None
     objects = sorted(shed)
-    s0 = _without(problem, state, s, j, shed)
+    s0 = _without(problem, state, [(s, j, shed)])
     new, log_q = _typed(problem, s0, s, objects, rng=rng)
     ts = s0.types[inst.type]
     back = {i: (k if k in ts.parts else I.NEW) for k, i in inst.parts if i in shed}
