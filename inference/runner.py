@@ -5,11 +5,15 @@ turn a ``Draws`` into arviz with :meth:`Draws.to_inference_data`.
 
 API
 ---
-``Draws(posterior, sample_stats, attrs)`` (a NamedTuple)
+``Draws(posterior, sample_stats, attrs, last_state=None, extra={})`` (a NamedTuple)
     ``posterior`` and ``sample_stats``: dicts of numpy arrays shaped (chain, draw, ...); ``attrs``: JSON-able
     scalars with at least ``sampling_seconds`` (warm-up and kept draws, compilation excluded where the sampler
     can separate it) and ``compile_seconds`` (0.0 when nothing is compiled), plus ``interrupted`` (0/1) where a
-    KeyboardInterrupt can cut a run short. numpyro samplers name their statistics as ``az.from_numpyro`` does
+    KeyboardInterrupt can cut a run short. ``last_state``: the sampler's state after the last iteration (per
+    chain; what a resumed run starts from), like numpyro's ``MCMC.last_state``; ``extra``: a sampler's outputs
+    that are not per-draw arrays (e.g. values kept per draw, the twin's raw numpyro sites). ``draws[name]``
+    looks a variable up in posterior, then sample_stats, then attrs. A chapter may subclass ``Draws`` to add
+    read-only properties naming these fields in its own terms (``inference.scene.ChainResult``). numpyro samplers name their statistics as ``az.from_numpyro`` does
     (``acceptance_rate``, ``step_size``, ``tree_depth``, ``n_steps``, ``diverging``, ``energy``, ``lp``);
     variables on the exact model's scale are added to the dicts after those.
     ``draws.to_inference_data(observed_data=, dims=, coords=, attrs=)``: arviz InferenceData (attrs on the
@@ -45,7 +49,7 @@ Importing this module imports numpy only; jax, numpyro, arviz and tqdm are impor
 import time
 from collections.abc import Callable, Mapping
 from operator import attrgetter
-from types import SimpleNamespace
+from types import MappingProxyType, SimpleNamespace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -60,6 +64,19 @@ class Draws(NamedTuple):
     posterior: dict
     sample_stats: dict
     attrs: dict
+    last_state: Any = None
+    extra: Mapping = MappingProxyType({})
+
+    def __getitem__(self, key):
+        """``draws["name"]``: the posterior variable, sample statistic or attribute of that name (in that order);
+        an integer index is the tuple's."""
+        if not isinstance(key, str):
+            return tuple.__getitem__(self, key)
+        for group in (self.posterior, self.sample_stats, self.attrs):
+            if key in group:
+                return group[key]
+        raise KeyError(f"{key!r}: not a posterior variable, sample statistic or attribute; have "
+                       f"{sorted({*self.posterior, *self.sample_stats, *self.attrs})}")
 
     @property
     def n_chains(self) -> int:

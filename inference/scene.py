@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
-from spatialzoo.inference.runner import numpy_seeds
+from spatialzoo.inference.runner import Draws, numpy_seeds
 from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
 
@@ -761,13 +761,39 @@ def summarize(state: State, problem: Problem) -> dict:
 
 # --- chains ---------------------------------------------------------------------------------------------------
 
-class ChainResult(NamedTuple):
-    draws: dict  # name -> (chain, draw, ...)
-    counts: dict  # move -> (proposed (chain, draw), accepted (chain, draw))
-    final_states: list
-    sampling_seconds: float
-    interrupted: bool
-    kept: list | None = None  # per chain, ``keep(state, problem)`` of each kept draw (``run_chains``)
+class ChainResult(Draws):
+    """``run_chains``' result, a ``runner.Draws``: posterior = ``summarize``'s variables, sample_stats = ``lp``
+    (the log joint) and per move ``proposed_<move>`` / ``accepted_<move>`` counts per draw, attrs =
+    sampling_seconds, compile_seconds (0: nothing is compiled ahead) and interrupted, last_state = each chain's
+    final ``State``, extra["kept"] = per chain ``keep(state, problem)`` of each kept draw (None without ``keep``).
+    The properties name these fields as the chapter's code does."""
+
+    __slots__ = ()
+
+    @property
+    def draws(self) -> dict:
+        return self.posterior
+
+    @property
+    def counts(self) -> dict:
+        """move -> (proposed (chain, draw), accepted (chain, draw))."""
+        return {m: (self.sample_stats[f"proposed_{m}"], self.sample_stats[f"accepted_{m}"]) for m in MOVES}
+
+    @property
+    def final_states(self) -> list:
+        return self.last_state
+
+    @property
+    def sampling_seconds(self) -> float:
+        return self.attrs["sampling_seconds"]
+
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.attrs["interrupted"])
+
+    @property
+    def kept(self) -> list | None:
+        return self.extra.get("kept")
 
 
 class _Group(NamedTuple):
@@ -913,8 +939,10 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     if n == 0:
         raise KeyboardInterrupt("interrupted before the first kept draw")
     draws_out = {k: np.array([[d[k] for d in o[:n]] for o in out]) for k in out[0][0]}
-    counts_out = {m: (np.array([[cc.get(m, [0, 0])[0] for cc in c[:n]] for c in cnt]),
-                      np.array([[cc.get(m, [0, 0])[1] for cc in c[:n]] for c in cnt])) for m in MOVES}
+    stats = {"lp": draws_out["log_joint"]}
+    for m in MOVES:
+        for i, what in enumerate(("proposed", "accepted")):
+            stats[f"{what}_{m}"] = np.array([[cc.get(m, [0, 0])[i] for cc in c[:n]] for c in cnt])
     interrupted = any(g.interrupted for g in groups.values()) or sum(map(len, groups)) < chains
-    return ChainResult(draws_out, counts_out, finals, seconds, interrupted,
-                       [k[:n] for k in kept] if keep is not None else None)
+    attrs = {"sampling_seconds": float(seconds), "compile_seconds": 0.0, "interrupted": int(interrupted)}
+    return ChainResult(draws_out, stats, attrs, finals, {"kept": [k[:n] for k in kept] if keep is not None else None})

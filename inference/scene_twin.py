@@ -95,17 +95,53 @@ class Truncation(NamedTuple):
 DEFAULT_TRUNCATION = Truncation()
 
 
-class TwinResult(NamedTuple):
-    draws: dict  # as inference.scene.summarize, (chain, draw, ...)
-    final_states: list  # inference.scene.State of each chain's last draw
-    sampling_seconds: float  # warm-up and kept draws, without compilation
-    interrupted: bool
-    compile_seconds: float  # building the chains' initial states and ahead-of-time compilation of the sampler
-    samples: dict  # numpyro sites (constrained), (chain, draw, ...)
-    stats: dict  # NUTS statistics per draw as az.from_numpyro names them (inference.runner.numpyro_stats):
-    #   acceptance_rate, step_size, tree_depth, n_steps, diverging, energy, lp
-    warmup_seconds: float  # the part of sampling_seconds up to the end of the block in which warm-up ends
-    final_structures: list  # per chain the last draw's structure in the twin's labels (type k, part p)
+class TwinResult(runner.Draws):
+    """``run_twin``'s result, a ``runner.Draws``: posterior = each kept draw converted to the exact model's
+    variables (``inference.scene.summarize``), sample_stats = the NUTS statistics as az.from_numpyro names them
+    (``runner.numpyro_stats``: acceptance_rate, step_size, tree_depth, n_steps, diverging, energy, lp), attrs =
+    sampling_seconds (warm-up and kept draws, without compilation), warmup_seconds (its part up to the end of
+    the block in which warm-up ends), compile_seconds (initial states and ahead-of-time compilation) and
+    interrupted, last_state = the exact ``State`` of each chain's last draw, extra = {"samples": the numpyro sites
+    (constrained, (chain, draw, ...)), "final_structures": per chain the last draw's structure in the twin's
+    labels (type k, part p)}. The properties name these fields as the chapter's code does."""
+
+    __slots__ = ()
+
+    @property
+    def draws(self) -> dict:
+        return self.posterior
+
+    @property
+    def stats(self) -> dict:
+        return self.sample_stats
+
+    @property
+    def samples(self) -> dict:
+        return self.extra["samples"]
+
+    @property
+    def final_structures(self) -> list:
+        return self.extra["final_structures"]
+
+    @property
+    def final_states(self) -> list:
+        return self.last_state
+
+    @property
+    def sampling_seconds(self) -> float:
+        return self.attrs["sampling_seconds"]
+
+    @property
+    def warmup_seconds(self) -> float:
+        return self.attrs["warmup_seconds"]
+
+    @property
+    def compile_seconds(self) -> float:
+        return self.attrs["compile_seconds"]
+
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.attrs["interrupted"])
 
 
 # --- the circular angle ----------------------------------------------------------------------------------
@@ -407,9 +443,8 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
                             desc=f"scene twin HMCGibbs ({chains} chains)")
     draws_out, finals, structures = _convert(jax.random.fold_in(jax.random.PRNGKey(seed), chains), data, config,
                                              truncation, run.posterior)
-    a = run.attrs
-    return TwinResult(draws_out, finals, a["sampling_seconds"], bool(a["interrupted"]), a["compile_seconds"],
-                      run.posterior, run.sample_stats, a["warmup_seconds"], structures)
+    return TwinResult(draws_out, run.sample_stats, dict(run.attrs), finals,
+                      {"samples": run.posterior, "final_structures": structures})
 
 
 def _convert(key, data, config, trunc, samples):

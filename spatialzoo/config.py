@@ -85,7 +85,8 @@ def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constrain
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(raw) - set(names))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys {sorted(names)}")
+        raise ValueError(f"{where}: unknown key(s) {unknown} (unknown config keys are refused, not ignored); "
+                         f"known keys {sorted(names)}")
     values = {}
     for key, value in raw.items():
         rule = constraints.get(key)

@@ -116,7 +116,7 @@ def test_posterior_completion_averages_over_the_kept_draws():
              [_entry("a", 0.52, 0.7)],  # draw 1
              [],  # draw 2: no cover predicts a missing object
              [_entry("a", 0.50, 0.6), _entry("a", 0.51, 0.5), _entry("a", 0.55, 0.6, plate=0.1)]]]  # draw 3
-    res = I.ChainResult({}, {}, [], 0.0, False, kept)
+    res = I.ChainResult({}, {}, {}, [], {"kept": kept})  # posterior, sample_stats, attrs, last_state, extra
     entries = Z.posterior_completion(res)
     assert [e["chain"] for e in entries] == [0, 0, 0] and {e["scene"] for e in entries} == {"a"}
     near, far, cup = entries  # in decreasing p_missing
@@ -132,8 +132,8 @@ def test_posterior_completion_averages_over_the_kept_draws():
     assert cup["p_missing"] == pytest.approx(0.6 / 4) and cup["label_probabilities"]["cup"] == pytest.approx(0.9)
     truth = {"scenes": [{"id": "a", "removed": [{"x": 0.5, "y": 0.0, "label": "plate"}]}]}
     assert C.plates_recovered(entries, truth) == 1.0
-    fewer = Z.posterior_completion(res._replace(kept=[kept[0][:3] + [[]]]))
+    fewer = Z.posterior_completion(res._replace(extra={"kept": [kept[0][:3] + [[]]]}))
     assert fewer[0]["p_missing"] == pytest.approx((0.8 + 0.7) / 4)
     assert C.plates_recovered(fewer, truth) == 0.0
     with pytest.raises(ValueError, match="complete=True"):
-        Z.posterior_completion(res._replace(kept=None))
+        Z.posterior_completion(res._replace(extra={"kept": None}))

@@ -27,20 +27,16 @@ RUN_ATTR = "scene_run"
 
 # --- fit ------------------------------------------------------------------------------------------------------
 
-def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_object=0, extra=None):
-    d = res.draws
+def _to_idata(res: I.ChainResult | T.TwinResult, data: SceneData, config, first_scene=0, first_object=0):
+    d = res.posterior
     # Counts are stored as floats: arviz's rank plot fails on an integer variable that is constant.
     covers = d["n_covers"][..., first_scene:].astype(float)
     posterior = {"n_covers": covers, "total_covers": covers.sum(-1), "n_types": d["n_types"].astype(float),
                  "n_parts": d["n_parts"].astype(float), "log_joint": d["log_joint"],
                  **{v: d[v][..., first_object:] for v in ("cover_of", "part_of", "type_of")}}
-    if isinstance(res, T.TwinResult):  # NUTS statistics as az.from_numpyro names them, lp the twin's own density
-        stats = dict(res.stats)
-    else:  # the exact sampler: its log joint and per move the proposals and acceptances
-        stats = {"lp": d["log_joint"]}
-        for move, (proposed, accepted) in res.counts.items():
-            stats[f"proposed_{move}"] = proposed
-            stats[f"accepted_{move}"] = accepted
+    # the twin: NUTS statistics as az.from_numpyro names them, lp its own density; the exact sampler: lp its log
+    # joint and per move the proposals and acceptances
+    stats = dict(res.sample_stats)
     scenes = data.scenes[first_scene:]
     xy = np.concatenate([s.xy for s in scenes]) if scenes else np.zeros((0, 2))
     observed = {"x": xy[:, 0], "y": xy[:, 1],
@@ -48,10 +44,8 @@ def _to_idata(res: I.ChainResult, data: SceneData, config, first_scene=0, first_
                 "scene_of": np.concatenate([np.full(s.n_objects, i) for i, s in enumerate(scenes)])
                 if scenes else np.zeros(0, np.int64)}
     run = {"data": data.to_json(), "config": M.config_dict(config), "first_scene": first_scene,
-           "states": [I.structure_of(s) for s in res.final_states]}
-    attrs = {"sampling_seconds": float(res.sampling_seconds), "interrupted": int(res.interrupted),
-             RUN_ATTR: json.dumps(run), "labels": json.dumps(list(data.labels))}
-    attrs.update(extra or {})
+           "states": [I.structure_of(s) for s in res.last_state]}
+    attrs = {**res.attrs, RUN_ATTR: json.dumps(run), "labels": json.dumps(list(data.labels))}
     dims = {"n_covers": ["scene"], **{v: ["object"] for v in ("cover_of", "part_of", "type_of", "x", "y", "label",
                                                                "scene_of")}}
     coords = {"scene": [s.id for s in scenes], "object": np.arange(len(xy))}
@@ -65,8 +59,7 @@ def fit(sampler: str, data: SceneData, config: M.SceneConfig, settings: RunSetti
     if sampler == "numpyro":
         res = T.run_twin(data, config, settings.chains, settings.draws, settings.warmup, settings.seed,
                          settings.progress)
-        return _to_idata(res, data, config, extra={"compile_seconds": float(res.compile_seconds),
-                                                   "warmup_seconds": float(res.warmup_seconds)})
+        return _to_idata(res, data, config)
     problem = I.make_problem(data, config)
     res = I.run_chains(problem, settings.chains, settings.draws, settings.warmup, settings.seed, settings.progress,
                        workers=settings.workers)
