@@ -316,3 +316,62 @@ def laplace_fit(x, mu, prec, iterations):
             break
         p = p - np.linalg.solve(hess, grad)
     return p, hess
+
+
+@njit(cache=True)
+def allocation(cols, u, labels, start, n_p, n_l, uniforms, target, pseudo, nw):
+    """The sequential allocation of ``scene_merge._allocation``: instance r owns rows start[r]:start[r + 1] of
+    (part column ``cols``, relative position ``u``, label ``labels``); r = 0 seeds group 0, r = 1 group 1, and
+    r >= 2 join group g with probability proportional to (group size) x (activation predictive of the parts it
+    uses and leaves, ``pseudo`` pseudo-counts) x its objects' 5.15-5.16 predictives under group g's parts so far.
+    Draws with ``uniforms[r - 2]`` or scores ``target[r]`` (when target[0] >= 0). Returns (groups, log q)."""
+    n_r = start.shape[0] - 1
+    n = np.zeros((2, n_p))
+    sx = np.zeros((2, n_p, 2))
+    sxx = np.zeros((2, n_p, 2, 2))
+    counts = np.zeros((2, n_p, n_l))
+    size = np.zeros(2)
+    groups = np.empty(n_r, dtype=np.int64)
+    used = np.zeros(n_p, dtype=np.bool_)
+    logw = np.empty(2)
+    log_q = 0.0
+    for r in range(n_r):
+        if r < 2:
+            g = r
+        else:
+            used[:] = False
+            for o in range(start[r], start[r + 1]):
+                used[cols[o]] = True
+            for h in range(2):
+                logw[h] = math.log(size[h])
+                s_used, s_free = 0.0, 0.0
+                for k in range(n_p):
+                    act = (n[h, k] + pseudo) / (size[h] + 2 * pseudo)
+                    if used[k]:
+                        s_used += math.log(act)
+                    else:
+                        s_free += math.log1p(-act)
+                logw[h] += s_used + s_free
+                if start[r + 1] > start[r]:
+                    lp = 0.0
+                    for o in range(start[r], start[r + 1]):
+                        k = cols[o]
+                        base = nw_log_ml(n[h, k], sx[h, k, 0], sx[h, k, 1], sxx[h, k, 0, 0], sxx[h, k, 0, 1],
+                                         sxx[h, k, 1, 1], nw)
+                        lp += _pred(u[o, 0], u[o, 1], labels[o], n[h, k], sx[h, k], sxx[h, k], counts[h, k], base,
+                                    nw)
+                    logw[h] += lp
+            logw -= logsumexp(logw)
+            g = target[r] if target[0] >= 0 else categorical(logw, uniforms[r - 2])
+            log_q += logw[g]
+        groups[r] = g
+        for o in range(start[r], start[r + 1]):
+            k = cols[o]
+            n[g, k] += 1
+            for a in range(2):
+                sx[g, k, a] += u[o, a]
+                for b in range(2):
+                    sxx[g, k, a, b] += u[o, a] * u[o, b]
+            counts[g, k, labels[o]] += 1
+        size[g] += 1
+    return groups, log_q

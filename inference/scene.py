@@ -66,7 +66,7 @@ class TypeState(NamedTuple):
     parts: dict  # part id -> Part (never mutated)
     next_part: int
     log_term: float
-    arrays: dict  # cache, filled on demand by ``type_arrays`` and ``_match_rows``
+    arrays: dict  # cache of functions of the parts, filled on demand (``type_arrays``, ``_match_rows``, scene_retype)
 
 
 class State(NamedTuple):
@@ -99,7 +99,7 @@ def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Proble
 
 # --- building states ------------------------------------------------------------------------------------------
 
-def _nw(config: M.SceneConfig) -> tuple:
+def nw_args(config: M.SceneConfig) -> tuple:
     """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py)."""
     v0 = float(config.nw_nu0)
     return float(config.nw_kappa0), v0, float(config.nw_t0), float(config.label_beta), M.nw_gamma_table(v0)
@@ -108,7 +108,7 @@ def _nw(config: M.SceneConfig) -> tuple:
 def _part_log_ml(n, sx, sxx, counts, config) -> float:
     """log NW marginal (5.15) plus log Dirichlet-multinomial marginal (5.16) of one part's statistics."""
     return K.part_log_ml(float(n), np.asarray(sx, dtype=float), np.asarray(sxx, dtype=float),
-                         np.asarray(counts, dtype=float), _nw(config))
+                         np.asarray(counts, dtype=float), nw_args(config))
 
 
 def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
@@ -289,13 +289,13 @@ def log_pred(problem: Problem, u, labels, n, sx, sxx, counts):
     """log p(u_o, omega_o | part) for objects o (rows) and parts (columns): (5.15) x (5.16)."""
     u, n, sx, sxx, counts = (np.asarray(a, dtype=float) for a in (u, n, sx, sxx, counts))
     return K.log_pred(u.reshape(-1, 2), np.asarray(labels, dtype=np.int64).reshape(-1), n, sx, sxx, counts,
-                      _nw(problem.config))
+                      nw_args(problem.config))
 
 
 def log_pred_new(problem: Problem, u):
     """log p(u_o, omega_o | a new part) (5.15, labels uniform)."""
     u = np.asarray(u, dtype=float).reshape(-1, 2)
-    return K.log_pred_new(u, _nw(problem.config)) - math.log(problem.n_labels)
+    return K.log_pred_new(u, nw_args(problem.config)) - math.log(problem.n_labels)
 
 
 def _log_noise_weight(problem: Problem, s: int) -> float:
@@ -412,7 +412,7 @@ def _associations(problem: Problem, state: State, s: int, ctx: _BirthContext, po
     n_t = ts.n_instances if ts is not None else 0
     base, order = K.birth_table(scene.xy[ctx.noise], scene.labels[ctx.noise], *map(float, pose), n, sx, sxx, counts,
                                 float(n_t), float(cfg.c_p), math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)),
-                                math.log(problem.n_labels), _log_noise_weight(problem, s), _nw(cfg))
+                                math.log(problem.n_labels), _log_noise_weight(problem, s), nw_args(cfg))
     objs = ctx.noise[order].tolist()
     if rng is not None:
         r, fixed = rng.random(e), np.full(e, -1)  # the uniforms of the e draws in turn
@@ -566,7 +566,7 @@ def _association_weights(problem, state, s, j, k):
     if free:
         drop = free.index(current) if current is not None else -1  # the part's statistics without it
         lp = K.gibbs_pred(scene.xy[free], scene.labels[free], *map(float, inst.pose), drop, float(part.n), part.sx,
-                          part.sxx, part.counts, _nw(cfg))
+                          part.sxx, part.counts, nw_args(cfg))
         logw[1:] = -_log_noise_weight(problem, s) + math.log(n / (others - n + cfg.c_p)) + lp
     return [None] + free, logw, current
 

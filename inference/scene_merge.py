@@ -54,6 +54,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
@@ -106,45 +107,24 @@ def _objects(problem, state, ref):
 
 
 def _allocation(problem, state, t, i, j, order, rng=None, target=None):
-    """Sequential allocation of type t's instances to group 0 (seeded by i) and 1 (seeded by j), in ``order``:
+    """Sequential allocation of type t's instances to group 0 (seeded by i) and 1 (seeded by j), in ``order``,
+    each with probability proportional to (group size) x (activation predictive of its parts) x (5.15-5.16
+    predictives of its objects under the group's parts so far; compiled: ``_scene_kernels.allocation``):
     samples (rng) or scores ``target`` (ref -> group). Returns (ref -> group, log q_a)."""
-    ids = sorted(state.types[t].parts)
-    col = {k: c for c, k in enumerate(ids)}
-    n_p, n_l = len(ids), problem.n_labels
-    n, sx = np.zeros((2, n_p)), np.zeros((2, n_p, 2))
-    sxx, counts = np.zeros((2, n_p, 2, 2)), np.zeros((2, n_p, n_l))
-    size = np.zeros(2)
-    groups, log_q = {}, 0.0
-
-    def add(ref, g, obj):
-        ks, u, lab = obj
-        cols = [col[k] for k in ks]
-        n[g, cols] += 1
-        sx[g, cols] += u
-        sxx[g, cols] += u[:, :, None] * u[:, None, :]
-        counts[g, cols, lab] += 1
-        size[g] += 1
-        groups[ref] = g
-
-    add(i, 0, _objects(problem, state, i))
-    add(j, 1, _objects(problem, state, j))
-    for ref in order:
-        obj = _objects(problem, state, ref)
-        cols = [col[k] for k in obj[0]]
-        used = np.zeros(n_p, dtype=bool)
-        used[cols] = True
-        logw = np.log(size)
-        for g in (0, 1):
-            act = (n[g] + ACTIVATION_PSEUDO) / (size[g] + 2 * ACTIVATION_PSEUDO)
-            logw[g] += np.log(act[used]).sum() + np.log1p(-act[~used]).sum()
-            if cols:
-                lp = I.log_pred(problem, obj[1], obj[2], n[g], sx[g], sxx[g], counts[g])
-                logw[g] += lp[np.arange(len(cols)), cols].sum()
-        logw -= I.logsumexp(logw)
-        g = I.categorical(rng, logw) if rng is not None else target[ref]
-        log_q += logw[g]
-        add(ref, g, obj)
-    return groups, float(log_q)
+    col = {k: c for c, k in enumerate(sorted(state.types[t].parts))}
+    refs = [i, j, *order]
+    objs = [_objects(problem, state, ref) for ref in refs]
+    start = np.cumsum([0] + [len(ks) for ks, _, _ in objs])
+    cols = np.array([col[k] for ks, _, _ in objs for k in ks], dtype=np.int64)
+    u = np.concatenate([o[1] for o in objs]) if start[-1] else np.zeros((0, 2))
+    labels = np.concatenate([o[2] for o in objs]).astype(np.int64) if start[-1] else np.zeros(0, np.int64)
+    if rng is not None:
+        uniforms, fixed = rng.random(len(order)), np.full(len(refs), -1)
+    else:
+        uniforms, fixed = np.zeros(len(order)), np.array([0, 1] + [target[ref] for ref in order])
+    groups, log_q = K.allocation(cols, u.reshape(-1, 2), labels, start, len(col), problem.n_labels, uniforms, fixed,
+                                 ACTIVATION_PSEUDO, I.nw_args(problem.config))
+    return dict(zip(refs, groups.tolist())), float(log_q)
 
 
 def _part_first_object(state, t):

@@ -96,7 +96,7 @@ def _typed_as(problem, state, s, objects, t, rng=None, target=None):
             geo = np.zeros(len(ids))
             for o2, c2 in placed:
                 d_obj = math.hypot(*(scene.xy[o] - scene.xy[o2]))
-                geo -= 0.5 * ((d_obj - np.linalg.norm(means - means[c2], axis=1)) / GEOMETRY_SD) ** 2
+                geo -= 0.5 * ((d_obj - _mean_distances(ts, means, c2)) / GEOMETRY_SD) ** 2
             w[1:] = np.where(free, base[r] + geo, -np.inf)
         w -= I.logsumexp(w)
         if rng is not None:
@@ -109,7 +109,7 @@ def _typed_as(problem, state, s, objects, t, rng=None, target=None):
             free[c - 1] = False
             placed.append((o, c - 1))
     gauss = [P.predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
-             P.predictive_gaussian(cfg, ts.parts[k].n, ts.parts[k].sx, ts.parts[k].sxx) for k, _ in parts]
+             _part_gaussian(cfg, ts, k) for k, _ in parts]
     x = scene.xy[objects]
     mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])
     theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else target[2][2]
@@ -117,6 +117,24 @@ def _typed_as(problem, state, s, objects, t, rng=None, target=None):
     pose = lap.draw(rng, theta) if rng is not None else target[2]
     log_q += lap.log_q(pose) - (0.0 if lap.full else math.log(2 * math.pi))
     return I.Instance(tuple(pose), t, tuple(parts)), log_q
+
+
+def _part_gaussian(cfg, ts: I.TypeState, k):
+    """``scene_pose.predictive_gaussian`` of part k of ``ts``, computed once per TypeState."""
+    cache = ts.arrays.setdefault("gauss", {})
+    if k not in cache:
+        q = ts.parts[k]
+        cache[k] = P.predictive_gaussian(cfg, q.n, q.sx, q.sxx)
+    return cache[k]
+
+
+def _mean_distances(ts: I.TypeState, means, c):
+    """Distances of the part means (rows of ``means``, the parts of ``I.type_arrays``) from that of part column
+    c, computed once per TypeState."""
+    cache = ts.arrays.setdefault("mean_distances", {})
+    if c not in cache:
+        cache[c] = np.linalg.norm(means - means[c], axis=1)
+    return cache[c]
 
 
 def _target(state, inst: I.Instance):

@@ -16,7 +16,7 @@ from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
 
 CFG = M.SceneConfig()
-NW = I._nw(CFG)
+NW = I.nw_args(CFG)
 L = 5
 SIZES = (0, 1, 2, 7, 30, 4095, 4096, 5000)  # the gamma table of models/scene.py holds n < 4096
 
@@ -262,3 +262,59 @@ def test_laplace_fit_equals_the_numpy_reference():
         ref_mode, ref_hess = _gauss_newton(x, mu, prec, _procrustes(x, mu, prec), iterations=3)
         np.testing.assert_allclose(mode, ref_mode, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(hess, ref_hess, rtol=1e-10)
+
+
+def _allocation_reference(cols, u, labels, start, n_p, uniforms, target, pseudo):
+    """scene_merge's former numpy allocation: the same sequential weights, one instance at a time."""
+    n, sx = np.zeros((2, n_p)), np.zeros((2, n_p, 2))
+    sxx, counts, size = np.zeros((2, n_p, 2, 2)), np.zeros((2, n_p, L)), np.zeros(2)
+    groups, log_q = [], 0.0
+    for r in range(len(start) - 1):
+        rows = slice(start[r], start[r + 1])
+        c, uu, lab = cols[rows], u[rows], labels[rows]
+        if r >= 2:
+            used = np.zeros(n_p, dtype=bool)
+            used[c] = True
+            logw = np.log(size)
+            for g in (0, 1):
+                act = (n[g] + pseudo) / (size[g] + 2 * pseudo)
+                logw[g] += np.log(act[used]).sum() + np.log1p(-act[~used]).sum()
+                if len(c):
+                    logw[g] += _pred_reference(uu, lab, n[g], sx[g], sxx[g], counts[g])[np.arange(len(c)), c].sum()
+            logw -= sp_logsumexp(logw)
+            g = int(target[r]) if target[0] >= 0 else int(np.searchsorted(np.cumsum(np.exp(logw)), uniforms[r - 2],
+                                                                           side="right"))
+            log_q += logw[g]
+        else:
+            g = r
+        groups.append(g)
+        n[g, c] += 1
+        sx[g, c] += uu
+        sxx[g, c] += uu[:, :, None] * uu[:, None, :]
+        counts[g, c, lab] += 1
+        size[g] += 1
+    return np.array(groups), log_q
+
+
+def test_allocation_equals_the_numpy_reference():
+    """The merge/split's sequential allocation (scene_merge._allocation) sampled with given uniforms and scored
+    for a given target, on instances using random subsets of 6 parts (some with no object)."""
+    rng = np.random.default_rng(7)
+    n_p = 6
+    for _ in range(5):
+        per = [rng.choice(n_p, size=rng.integers(0 if r > 2 else 1, n_p + 1), replace=False) for r in range(14)]
+        start = np.cumsum([0] + [len(c) for c in per])
+        cols = np.concatenate(per).astype(np.int64)
+        centres = rng.normal(0, 0.2, (n_p, 2))
+        u = centres[cols] + rng.normal(0, 0.02, (len(cols), 2))
+        labels = (cols % L).astype(np.int64)
+        uniforms = rng.random(len(per) - 2)
+        free = np.full(len(per), -1)
+        groups, log_q = K.allocation(cols, u, labels, start, n_p, L, uniforms, free, 0.5, NW)
+        ref_groups, ref_q = _allocation_reference(cols, u, labels, start, n_p, uniforms, free, 0.5)
+        np.testing.assert_array_equal(groups, ref_groups)
+        assert log_q == pytest.approx(ref_q, rel=1e-9)
+        target = np.r_[0, 1, rng.integers(2, size=len(per) - 2)]
+        _, scored = K.allocation(cols, u, labels, start, n_p, L, uniforms, target, 0.5, NW)
+        assert scored == pytest.approx(_allocation_reference(cols, u, labels, start, n_p, uniforms, target, 0.5)[1],
+                                       rel=1e-9)
