@@ -30,11 +30,8 @@ def completion(problem: I.Problem, states, first_scene: int) -> list[dict]:
                 for k, part in ts.parts.items():
                     if k in used:
                         continue
-                    kn, vn = cfg.nw_kappa0 + part.n, cfg.nw_nu0 + part.n
-                    mu = part.sx / kn
-                    t_n = cfg.nw_t0 * np.eye(2) + part.sxx - kn * np.outer(mu, mu)
-                    df = vn - 1
-                    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else math.inf)
+                    df, mu, scale = M.part_predictive(cfg, part.n, part.sx, part.sxx)
+                    cov = scale * (df / (df - 2) if df > 2 else math.inf)
                     r = M.rotation(inst.pose[2])
                     probs = (part.counts + cfg.label_beta) / (part.n + len(labels) * cfg.label_beta)
                     out.append({

@@ -9,12 +9,12 @@ valley in one step, and its reverse joins covers of one type into covers of anot
 
 Shed from state S (``propose_group_shed``):
 (1) a uniform type A (1 / n_T) and a uniform part k of A (1 / P_A); J = the instances of A holding k, in
-    (scene, position) order, at most ``MAX_GROUP``; every j in J sheds D_j = ``scene_retype._shed_set`` seeded
+    (scene, position) order, at most ``MAX_GROUP``; every j in J sheds D_j = ``scene_retype.shed_set`` seeded
     by its object of k, which must hold the seed and leave j at least one object. h = the parts k' of A that
     give the same J and D's (each is a way to propose this);
 (2) a uniform target B among the other types and a new one (1 / n_T);
 (3) S0 = S with every D_j released (each j keeps its pose); then, in J's order, the instance C_j ~
-    ``scene_retype._typed_as`` (association and Laplace pose given B) on the state so far, inserted at a uniform
+    ``scene_retype.typed_as`` (association and Laplace pose given B) on the state so far, inserted at a uniform
     position of its scene's list: 1 / (L + 1), which cancels the 1 / (L + 1) of the ordered list's joint
     (p / n_m!, as for ``scene_retype.propose_single_birth``).
 
@@ -24,7 +24,7 @@ Absorb from state S' (``propose_group_absorb``, the reverse):
     position) order; m ~ P(m) uniform on 1..min(``MAX_GROUP``, |E|), and a uniform m-subset of E
     (1 / C(|E|, m)), taken in E's order; each chosen c picks a uniform instance a of A in its scene not yet
     picked (1 / avail);
-(3) in that order, c leaves and its objects join a's parts or new parts (``scene_retype._absorb``, at a's
+(3) in that order, c leaves and its objects join a's parts or new parts (``scene_retype.absorb_objects``, at a's
     pose), each on the state so far.
 
 The absorb's result is a state the shed proposes when its chosen absorbers are exactly the holders of a part
@@ -81,7 +81,7 @@ def _groups(problem, state, a, k):
             seed = dict(inst.parts).get(k)
             if seed is None:
                 continue
-            d = R._shed_set(problem, s, inst, seed)
+            d = R.shed_set(problem, s, inst, seed)
             if seed not in d or len(d) == len(inst.parts):
                 return None
             out.append((s, j, d))
@@ -113,19 +113,19 @@ def _shed_path(problem, state, shed: _Shed, rng=None, target=None):
     """Step (3) of the shed from S = ``state``: returns (S', log q of the C's). Samples (rng), or
     scores ``target`` = {(scene, objects D): (the C instance owning them in S', its position there)}, S' then
     rebuilt in the target's order."""
-    cur = R._without(problem, state, shed.groups)  # S0: every D released, holders kept in place
+    cur = R.without(problem, state, shed.groups)  # S0: every D released, holders kept in place
     b, log_q = shed.b, 0.0
     fresh = b not in cur.types  # then every part of b is created anew, and ids of ``target`` mean nothing here
     ids = {}  # part ids of b in ``target`` -> ids in the state being built
     for s, _, d in shed.groups:
         objects = sorted(d)
         if rng is not None:
-            inst, lq = R._typed_as(problem, cur, s, objects, b, rng=rng)
+            inst, lq = R.typed_as(problem, cur, s, objects, b, rng=rng)
             pos = int(rng.integers(len(cur.scenes[s].instances) + 1))
         else:
             c = target[s, d][0]
             parts = {i: ids.get(k, k if not fresh and k in cur.types[b].parts else I.NEW) for k, i in c.parts}
-            inst, lq = R._typed_as(problem, cur, s, objects, b if b in cur.types else I.NEW,
+            inst, lq = R.typed_as(problem, cur, s, objects, b if b in cur.types else I.NEW,
                                    target=(None, parts, c.pose))
             pos = len(cur.scenes[s].instances)
         log_q += lq
@@ -169,9 +169,9 @@ def _absorb_path(problem, state, a, pairs, rng=None, target=None):
         if target is not None:
             parts_a = cur.types[a].parts
             want = {o: ids.get(target[s, o], target[s, o] if target[s, o] in parts_a else I.NEW) for o in objects}
-            joined, lq = R._absorb(problem, cur, s, ja, objects, target=want)
+            joined, lq = R.absorb_objects(problem, cur, s, ja, objects, target=want)
         else:
-            joined, lq = R._absorb(problem, cur, s, ja, objects, rng=rng)
+            joined, lq = R.absorb_objects(problem, cur, s, ja, objects, rng=rng)
         log_q += lq
         inst = cur.scenes[s].instances[ja]
         edit = I.Edit(problem, cur)

@@ -35,12 +35,8 @@ def predictive_gaussian(config, n, sx, sxx):
     """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive (Appendix A.7)
     of a part with statistics (n, sx, sxx); where that t has no finite covariance (df <= 2), three times its
     scale."""
-    kn, vn = config.nw_kappa0 + n, config.nw_nu0 + n
-    mu = sx / kn
-    t_n = config.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
-    df = vn - 1
-    cov = t_n * (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
-    return mu, np.linalg.inv(cov)
+    df, mu, scale = M.part_predictive(config, n, sx, sxx)
+    return mu, np.linalg.inv(scale * (df / (df - 2) if df > 2 else 3.0))
 
 
 def _targets(problem, state, s, j):

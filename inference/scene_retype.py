@@ -18,7 +18,7 @@ Moves (each returns (new state, log proposal ratio) for the shared ``accept``):
   j (1 / n_m) and a uniform seed object o of its m objects choose D(o) = {objects of j nearer to o than to j's
   centre} (a proper subset holding o); D leaves j and becomes the new last instance C ~ ``_typed``. The
   reverse absorbs the last instance's objects into the instance at a uniform position j < n_m - 1, each object
-  joining a free part of j's type or a new part (``_absorb``) at j's unchanged pose. With k_D the seeds of j
+  joining a free part of j's type or a new part (``absorb_objects``) at j's unchanged pose. With k_D the seeds of j
   whose D(o) is D, on ordered instance lists (the joint / n_m!)
 
       log r_shed = log p(new) - log p(old) - log(n_m + 1) + log q_absorb(d_D | S0) - log(k_D / m) - log q(C | S0).
@@ -68,11 +68,11 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw -= I.logsumexp(logw)
     options = types + [I.NEW]
     c = I.categorical(rng, logw) if rng is not None else options.index(target[0])
-    inst, log_q = _typed_as(problem, state, s, objects, options[c], rng=rng, target=target)
+    inst, log_q = typed_as(problem, state, s, objects, options[c], rng=rng, target=target)
     return inst, float(logw[c]) + log_q
 
 
-def _typed_as(problem, state, s, objects, t, rng=None, target=None):
+def typed_as(problem, state, s, objects, t, rng=None, target=None):
     """Steps (2) and (3) of ``_typed`` for a given type t (an id of ``state`` or NEW): q(association, pose | t,
     objects). ``target`` as for ``_typed`` (its type is not read). Returns (Instance with NEW markers, log q)."""
     cfg = problem.config
@@ -161,7 +161,7 @@ def propose_retype(rng, problem: I.Problem, state: I.State, s: int, j: int):
     return I.attached(problem, mid, s, new, j), log_old - log_new
 
 
-def _absorb(problem, state, s, j, objects, rng=None, target=None):
+def absorb_objects(problem, state, s, j, objects, rng=None, target=None):
     """Associations of ``objects`` (noise in ``state``) with free parts of instance j's type or new parts, at j's
     pose: each in index order, proportional to activation (5.13) x location and label predictives (5.15, 5.16).
     Samples (rng) or scores ``target`` (object -> part id or NEW). Returns (object -> part, log q)."""
@@ -190,7 +190,7 @@ def _absorb(problem, state, s, j, objects, rng=None, target=None):
     return out, log_q
 
 
-def _shed_set(problem, s, inst: I.Instance, seed: int) -> frozenset:
+def shed_set(problem, s, inst: I.Instance, seed: int) -> frozenset:
     """D(seed): the objects of ``inst`` nearer to the seed object than to the instance's centre."""
     xy = problem.data.scenes[s].xy
     c = np.asarray(inst.pose[:2])
@@ -201,11 +201,11 @@ def _shed_set(problem, s, inst: I.Instance, seed: int) -> frozenset:
 def _shed_log_choice(problem, s, inst: I.Instance, objects) -> float:
     """log of (seeds o of ``inst`` with D(o) = objects) / m: the probability of choosing this D."""
     target = frozenset(objects)
-    hits = sum(o in target and _shed_set(problem, s, inst, o) == target for _, o in inst.parts)
+    hits = sum(o in target and shed_set(problem, s, inst, o) == target for _, o in inst.parts)
     return math.log(hits / len(inst.parts)) if hits else -math.inf
 
 
-def _without(problem, state, releases):
+def without(problem, state, releases):
     """The state with, for each (s, j, objects) of ``releases``, ``objects`` released from instance j of scene s
     (kept at its position, pose and type)."""
     edit = I.Edit(problem, state)
@@ -226,15 +226,15 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
     if len(inst.parts) < 2:
         return None
     seed = inst.parts[int(rng.integers(len(inst.parts)))][1]
-    shed = _shed_set(problem, s, inst, seed)
+    shed = shed_set(problem, s, inst, seed)
     if seed not in shed or len(shed) == len(inst.parts):
         return None
     objects = sorted(shed)
-    s0 = _without(problem, state, [(s, j, shed)])
+    s0 = without(problem, state, [(s, j, shed)])
     new, log_q = _typed(problem, s0, s, objects, rng=rng)
     ts = s0.types[inst.type]
     back = {i: (k if k in ts.parts else I.NEW) for k, i in inst.parts if i in shed}
-    _, log_absorb = _absorb(problem, s0, s, j, objects, target=back)
+    _, log_absorb = absorb_objects(problem, s0, s, j, objects, target=back)
     return (I.attached(problem, s0, s, new, n_m), log_absorb - _shed_log_choice(problem, s, inst, objects) - log_q
             - math.log(n_m + 1))
 
@@ -252,7 +252,7 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     if not objects or not inst.parts:
         return None
     _, s0 = I.detached(problem, state, s, n_m - 1)
-    parts, log_absorb = _absorb(problem, s0, s, j, objects, rng=rng)
+    parts, log_absorb = absorb_objects(problem, s0, s, j, objects, rng=rng)
     joined = inst._replace(parts=inst.parts + tuple((k, o) for o, k in parts.items()))
     log_choice = _shed_log_choice(problem, s, joined, objects)
     if not np.isfinite(log_choice):

@@ -69,6 +69,7 @@ from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.reparam import Reparam
 from numpyro.infer.util import unconstrain_fn
 
+from spatialzoo.config import check_values, integer, number
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import runner
 from spatialzoo.inference import scene as I
@@ -373,13 +374,17 @@ def to_structure(assign, cx, cy, theta, cover_type, data: SceneData, P: int) -> 
 
 # --- running ------------------------------------------------------------------------------------------------
 
-def _check(data: SceneData, chains, draws, warmup, seed, trunc):
+RUN_RULES = {"chains": integer(low=1), "draws": integer(low=1), "warmup": integer(low=0), "seed": integer(low=0),
+             "block": integer(low=1), "max_tree_depth": integer(low=1),
+             "target_accept": number(0, 1, low_open=True, high_open=True)}
+
+
+def _check(data: SceneData, trunc, **run):
+    """The twin's arguments (``RUN_RULES``, ``models.scene_twin.TRUNCATION_RULES``)."""
     if not isinstance(trunc, Truncation):
         raise ValueError(f"truncation: expected a Truncation, got {type(trunc).__name__}")
     tw.check_truncation(*(trunc.K, trunc.P, trunc.M, trunc.E))
-    for name, value, low in (("chains", chains, 1), ("draws", draws, 1), ("warmup", warmup, 0), ("seed", seed, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    check_values(run, RUN_RULES)
     if not data.scenes:
         raise ValueError("data: no scenes")
 
@@ -422,12 +427,8 @@ def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, wa
     """HMCGibbs on ``scene_twin_relaxed``: ``chains`` vectorized chains of ``warmup`` adaptation and ``draws``
     kept iterations (``inference.runner.run_kernel``); each kept draw is converted to the exact model's structure
     (module docstring)."""
-    _check(data, chains, draws, warmup, seed, truncation)
-    for name, value in (("block", block), ("max_tree_depth", max_tree_depth)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
-    if not 0 < target_accept < 1:
-        raise ValueError(f"target_accept: must lie in (0, 1), got {target_accept!r}")
+    _check(data, truncation, chains=chains, draws=draws, warmup=warmup, seed=seed, block=block,
+           max_tree_depth=max_tree_depth, target_accept=target_accept)
     model, kernel = _kernel(data, config, truncation, max_tree_depth, target_accept)
     rng = np.random.default_rng(seed)
     inits = [_init_values(rng, data, truncation) for _ in range(chains)]

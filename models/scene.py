@@ -155,6 +155,17 @@ def ibp_structure_term(n_instances: int, part_counts, alpha_p: float, c_p: float
             + sum(lg(m) + lg(n_instances - m + c_p) - big for m in part_counts))
 
 
+def part_predictive(config: SceneConfig, n, sx, sxx) -> tuple:
+    """(df, mean, scale) of the 5.15 predictive t of a part's relative positions (Eq. A.7 with mu0 = 0,
+    T0 = t0 I, d = 2) from its statistics (n, sx, sxx): the numpy scalar form of ``conjugate.nw_predictive``
+    that the sampler calls in its inner loop (tests/test_scene_model.py checks them equal)."""
+    kn = config.nw_kappa0 + n
+    mu = sx / kn
+    t_n = config.nw_t0 * np.eye(2) + sxx - kn * np.outer(mu, mu)
+    df = config.nw_nu0 + n - 1
+    return df, mu, t_n * (kn + 1) / (kn * df)
+
+
 @functools.lru_cache(maxsize=16)
 def nw_gamma_table(nu0: float, size: int = 4096) -> np.ndarray:
     v = nu0 + np.arange(size)

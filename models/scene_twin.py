@@ -69,6 +69,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.infer import Predictive
 
+from spatialzoo.config import check_values, integer
 from spatialzoo.models import processes
 from spatialzoo.models.scene import SceneConfig, sample_prior
 
@@ -76,10 +77,12 @@ DEFAULT_CONFIG = SceneConfig()
 SUMMARY_STATS = ("covers", "objects", "noise", "types", "parts")
 
 
+TRUNCATION_RULES = {"K": integer(low=1), "P": integer(low=1), "M": integer(low=1), "E": integer(low=0)}
+
+
 def check_truncation(K: int, P: int, M: int, E: int):
-    for name, value, low in (("K", K, 1), ("P", P, 1), ("M", M, 1), ("E", E, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    """K types, P parts per type, M cover slots and E noise slots per scene (``TRUNCATION_RULES``)."""
+    check_values({"K": K, "P": P, "M": M, "E": E}, TRUNCATION_RULES)
 
 
 def _tables_array(tables) -> np.ndarray:

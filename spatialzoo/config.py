@@ -9,6 +9,8 @@ must be EXPECTED, got VALUE")``. A small table rather than a library such as pyd
 dataclasses of a handful of scalars, the messages are the CLI's contract, and a dependency would be one more
 lower bound to keep for five checks per model.
 
+``check_values`` applies such a table to function arguments and settings objects.
+
 ``read_json`` reads the JSON files a user hands the zoo (market files, sensor models), with errors that name
 the file.
 """
@@ -16,6 +18,7 @@ the file.
 import dataclasses
 import json
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
@@ -30,7 +33,7 @@ class Constraint(NamedTuple):
 
 
 def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)  # numpy integers too
 
 
 def _is_number(v) -> bool:
@@ -97,15 +100,22 @@ def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constrain
                 raise ValueError(f"{where}.{key}: must be {rule.expected}, got {value!r}") from None
         values[key] = value
     obj = cls(**values)
-    for name, rule in constraints.items():
-        value = getattr(obj, name)
+    check_values({name: getattr(obj, name) for name in constraints}, constraints, where)
+    return obj
+
+
+def check_values(values: Mapping[str, Any], constraints: Mapping[str, Constraint], where: str | None = None):
+    """Check each named value by its constraint (the same table as ``load_dataclass``'s, for function arguments
+    and settings objects); ValueError("WHERE.NAME: must be EXPECTED, got VALUE") (no "WHERE." when None) on the
+    first that fails."""
+    for name, value in values.items():
+        rule = constraints[name]
         try:
             ok = bool(rule.check(value))
         except (TypeError, ValueError, IndexError):
             ok = False
         if not ok:
-            raise ValueError(f"{where}.{name}: must be {rule.expected}, got {value!r}")
-    return obj
+            raise ValueError(f"{where + '.' if where else ''}{name}: must be {rule.expected}, got {value!r}")
 
 
 def read_json(path, fmt: str | None = None, what: str = "file"):

@@ -84,3 +84,17 @@ def test_config_refuses_non_positive_values(key, value):
 def test_config_refuses_unknown_keys():
     with pytest.raises(ValueError, match="unknown key.*alpha_m"):
         M.load_config({"alpha_m": 1.0})
+
+
+@pytest.mark.parametrize("n", [0, 1, 5, 40])
+def test_part_predictive_equals_the_normal_wishart_reference(n):
+    """models.scene.part_predictive (numpy, for the sampler's inner loop) against conjugate.nw_predictive (Eq. A.7)."""
+    from spatialzoo.models import conjugate
+
+    cfg = M.SceneConfig()
+    u = np.random.default_rng(n).normal([0.1, -0.2], 0.03, size=(n, 2))
+    df, mu, scale = M.part_predictive(cfg, n, u.sum(0), u.T @ u)
+    ref_df, ref_mu, ref_scale = conjugate.nw_predictive(cfg.nw, n, u.sum(0), u.T @ u)
+    assert df == pytest.approx(float(ref_df))
+    np.testing.assert_allclose(mu, np.asarray(ref_mu), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(scale, np.asarray(ref_scale), rtol=1e-10)

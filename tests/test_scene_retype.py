@@ -83,7 +83,7 @@ def test_shed_and_absorb_ratios_are_each_others_negatives(trained):
         edit.detach(s, n_m)
         s0 = edit.finish()
         objects = R._objects_of(born)
-        _, log_absorb = R._absorb(problem, s0, s, j, objects,
+        _, log_absorb = R.absorb_objects(problem, s0, s, j, objects,
                                      target={i: (k if k in s0.types[old.type].parts else I.NEW)
                                              for k, i in old.parts if i in objects})
         log_typed = R._typed(problem, s0, s, objects, target=R._target(s0, born))[1]
@@ -104,7 +104,7 @@ def test_shed_and_absorb_ratios_are_each_others_negatives(trained):
                 t0 = edit.finish()
                 ts = t0.types[joined.type]
                 lo = R._objects_of(last)
-                absorb = R._absorb(problem, t0, s, jj, lo,
+                absorb = R.absorb_objects(problem, t0, s, jj, lo,
                                    target={i: (k if k in ts.parts else I.NEW) for k, i in joined.parts if i in lo})[1]
                 typed = R._typed(problem, t0, s, lo, target=R._target(t0, last))[1]
                 expect = R._shed_log_choice(problem, s, joined, lo) + typed - absorb + math.log(n_m + 1)

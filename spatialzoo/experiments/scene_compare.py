@@ -20,7 +20,7 @@ from sklearn.metrics import adjusted_rand_score
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
-from spatialzoo.runner import RHAT_FAIR, format_cell, markdown_table
+from spatialzoo.runner import RHAT_FAIR, SUMMARY_ROWS, convergence, format_cell, markdown_table
 
 GLOBAL_VARS = ("n_types", "log_joint", "total_covers")
 DIFFERENCE = 0.5  # posterior mean covers of a scene that differ by more than this count as a merge or a split
@@ -136,17 +136,28 @@ def _table(table: pd.DataFrame) -> str:
 
 
 def scene_markdown(variables: pd.DataFrame) -> str:
-    """The per-scene covers as one wide markdown table: truth, then mean (sd) and ess_bulk / r_hat per sampler."""
+    """The per-scene covers as one wide markdown table: truth, then mean (sd) and ess_bulk / r_hat per sampler;
+    beyond ``SUMMARY_ROWS`` scenes only those with the largest R-hat (of any sampler), saying so (every scene is
+    in scene_table.csv)."""
     rows = variables[variables["variable"].str.startswith("n_covers[")]
     samplers = list(dict.fromkeys(rows["sampler"]))
-    wide = {}
+    wide, worst = {}, {}
     for r in rows.itertuples(index=False):
-        entry = wide.setdefault(r.variable[len("n_covers["):-1], {"scene": r.variable[len("n_covers["):-1],
-                                                                  "truth": _cell(r.truth)})
+        sid = r.variable[len("n_covers["):-1]
+        entry = wide.setdefault(sid, {"scene": sid, "truth": _cell(r.truth)})
         entry[f"{r.sampler} mean (sd)"] = f"{r.mean:.2f} ({r.sd:.2f})"
         entry[f"{r.sampler} ess / r_hat"] = f"{_cell(r.ess_bulk)} / {_cell(r.r_hat)}"
+        worst[sid] = max(worst.get(sid, -np.inf), r.r_hat if np.isfinite(r.r_hat) else -np.inf)
     cols = ["scene", "truth"] + [f"{s} {c}" for s in samplers for c in ("mean (sd)", "ess / r_hat")]
-    return _table(pd.DataFrame(list(wide.values()), columns=cols))
+    shown = list(wide)
+    if len(shown) > SUMMARY_ROWS:
+        keep = set(sorted(shown, key=lambda sid: -worst[sid])[:SUMMARY_ROWS])
+        shown = [sid for sid in shown if sid in keep]
+    table = _table(pd.DataFrame([wide[sid] for sid in shown], columns=cols))
+    if len(shown) < len(wide):
+        table = (f"({len(shown)} of {len(wide)} scenes: those with the largest rank R-hat; every scene is in "
+                 f"scene_table.csv)\n\n{table}")
+    return table
 
 
 # --- what the relaxation changed ------------------------------------------------------------------------------
@@ -293,6 +304,7 @@ def write(comparison: Comparison, out_dir: Path) -> list[Path]:
 def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, has_truth: bool) -> str:
     """The comparison as markdown: sampler table, global variables, per-scene covers, the relaxation paragraph."""
     glob = variables[~variables["variable"].str.startswith("n_covers[")].drop(columns="truth")
+    glob = glob.assign(converged=[convergence(r) for r in glob["r_hat"]])
     note = ("ARI: adjusted Rand index of the covers against the truth of the default training set; plates "
             "recovered: completion of the default incomplete set (n/a: the data are not the default training set, "
             "or the sampler has no completion)." if has_truth else
