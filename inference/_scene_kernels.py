@@ -375,3 +375,39 @@ def allocation(cols, u, labels, start, n_p, n_l, uniforms, target, pseudo, nw):
             counts[g, k, labels[o]] += 1
         size[g] += 1
     return groups, log_q
+
+
+@njit(cache=True)
+def typed_association(base, log_new, means, xy, uniforms, fixed, geometry_sd):
+    """The association step of ``scene_retype.typed_as``: objects r (rows of ``xy``, in order) each choose a new
+    part (column 0) or a free existing part c + 1 with log weight base[r, c] (activation x label predictive)
+    minus the squared mismatch, over the objects already placed in parts, of their distance to object r and the
+    distance of their parts' means (``means``) to part c's (sd ``geometry_sd``). Draws with ``uniforms[r]`` or
+    scores ``fixed[r]`` (when fixed[0] >= 0). Returns (choices, log q)."""
+    n_o, n_p = base.shape
+    free = np.ones(n_p, dtype=np.bool_)
+    placed_o = np.empty(n_o, dtype=np.int64)
+    placed_c = np.empty(n_o, dtype=np.int64)
+    n_placed = 0
+    choices = np.empty(n_o, dtype=np.int64)
+    w = np.empty(n_p + 1)
+    log_q = 0.0
+    for r in range(n_o):
+        w[0] = log_new
+        for c in range(n_p):
+            geo = 0.0
+            for q in range(n_placed):
+                o2, c2 = placed_o[q], placed_c[q]
+                d_obj = math.hypot(xy[r, 0] - xy[o2, 0], xy[r, 1] - xy[o2, 1])
+                d0, d1 = means[c, 0] - means[c2, 0], means[c, 1] - means[c2, 1]
+                geo -= 0.5 * ((d_obj - math.sqrt(d0 * d0 + d1 * d1)) / geometry_sd) ** 2
+            w[c + 1] = base[r, c] + geo if free[c] else -np.inf
+        w -= logsumexp(w)
+        c = fixed[r] if fixed[0] >= 0 else categorical(w, uniforms[r])
+        log_q += w[c]
+        choices[r] = c
+        if c > 0:
+            free[c - 1] = False
+            placed_o[n_placed], placed_c[n_placed] = r, c - 1
+            n_placed += 1
+    return choices, log_q

@@ -161,21 +161,26 @@ class Edit:
         parts[k] = Part(n + sign, *K.stats_add(sx, sxx, counts, u, label, sign), 0.0)
         self.touched_parts.add((t, k))
 
-    def _assoc(self, s, inst, k, i, sign):
+    def _objects(self, s, inst, sign):
+        """Add (sign 1) or remove (-1) the relative positions of ``inst``'s objects to / from its parts, taking
+        them from / giving them to the scene's noise."""
+        if not inst.parts:
+            return
         scene = self.p.data.scenes[s]
-        u = K.cover_frame(scene.xy[i : i + 1], *inst.pose)[0]  # ``M.to_cover_frame``
-        self._part_update(inst.type, k, u, scene.labels[i], sign)
+        idx = [i for _, i in inst.parts]
+        u = K.cover_frame(scene.xy[idx], *inst.pose)  # ``M.to_cover_frame``
         noise = self.scene_entry(s)[1]
-        if sign > 0:
-            noise.remove(i)
-        else:
-            noise.add(i)
+        for (k, i), row in zip(inst.parts, u):
+            self._part_update(inst.type, k, row, scene.labels[i], sign)
+            if sign > 0:
+                noise.remove(i)
+            else:
+                noise.add(i)
 
     def detach(self, s, j) -> Instance:
         insts, _ = self.scene_entry(s)
         inst = insts.pop(j)
-        for k, i in inst.parts:
-            self._assoc(s, inst, k, i, -1)
+        self._objects(s, inst, -1)
         self.type_entry(inst.type)[0] -= 1
         return inst
 
@@ -193,8 +198,7 @@ class Edit:
                 ty[2] += 1
             parts.append((k, i))
         inst = Instance(tuple(inst.pose), t, tuple(parts))
-        for k, i in inst.parts:
-            self._assoc(s, inst, k, i, +1)
+        self._objects(s, inst, +1)
         ty[0] += 1
         self.scene_entry(s)[0].insert(position, inst)
         return inst

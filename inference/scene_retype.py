@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 
+from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_pose as P
 from spatialzoo.models import scene as M
@@ -78,36 +79,24 @@ def typed_as(problem, state, s, objects, t, rng=None, target=None):
     cfg = problem.config
     scene = problem.data.scenes[s]
     labels = scene.labels[objects]
-    log_q = 0.0
     ts = state.types.get(t)
     n_t = ts.n_instances if ts is not None else 0
     ids, n, sx, _, counts = I.type_arrays(problem, ts) if ts is not None else ([], np.zeros(0), None, None, None)
-    free = np.ones(len(ids), dtype=bool)
     if len(ids):
         means = sx / n[:, None]
         base = np.log(n / (n_t + cfg.c_p))[None] + np.log(
             (counts[:, labels].T + cfg.label_beta) / (n + problem.n_labels * cfg.label_beta)[None])
+    else:
+        means, base = np.zeros((0, 2)), np.zeros((len(objects), 0))
     log_new = math.log(cfg.c_p * cfg.alpha_p / (n_t + cfg.c_p)) - math.log(problem.n_labels)
-    placed, parts = [], []  # (object, part column) of the objects placed in existing parts
-    for r, o in enumerate(objects):
-        w = np.full(len(ids) + 1, -np.inf)
-        w[0] = log_new
-        if len(ids):
-            geo = np.zeros(len(ids))
-            for o2, c2 in placed:
-                d_obj = math.hypot(*(scene.xy[o] - scene.xy[o2]))
-                geo -= 0.5 * ((d_obj - _mean_distances(ts, means, c2)) / GEOMETRY_SD) ** 2
-            w[1:] = np.where(free, base[r] + geo, -np.inf)
-        w -= I.logsumexp(w)
-        if rng is not None:
-            c = I.categorical(rng, w)
-        else:
-            c = 0 if target[1][o] == I.NEW else 1 + ids.index(target[1][o])
-        log_q += float(w[c])
-        parts.append((I.NEW if c == 0 else ids[c - 1], o))
-        if c > 0:
-            free[c - 1] = False
-            placed.append((o, c - 1))
+    if rng is not None:
+        uniforms, fixed = rng.random(len(objects)), np.full(len(objects), -1)
+    else:
+        uniforms = np.zeros(len(objects))
+        fixed = np.array([0 if target[1][o] == I.NEW else 1 + ids.index(target[1][o]) for o in objects])
+    choices, log_q = K.typed_association(np.ascontiguousarray(base), log_new, np.ascontiguousarray(means),
+                                         scene.xy[objects], uniforms, fixed, GEOMETRY_SD)
+    parts = [(I.NEW if c == 0 else ids[c - 1], o) for c, o in zip(choices.tolist(), objects)]
     gauss = [P.predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
              _part_gaussian(cfg, ts, k) for k, _ in parts]
     x = scene.xy[objects]
@@ -126,15 +115,6 @@ def _part_gaussian(cfg, ts: I.TypeState, k):
         q = ts.parts[k]
         cache[k] = P.predictive_gaussian(cfg, q.n, q.sx, q.sxx)
     return cache[k]
-
-
-def _mean_distances(ts: I.TypeState, means, c):
-    """Distances of the part means (rows of ``means``, the parts of ``I.type_arrays``) from that of part column
-    c, computed once per TypeState."""
-    cache = ts.arrays.setdefault("mean_distances", {})
-    if c not in cache:
-        cache[c] = np.linalg.norm(means - means[c], axis=1)
-    return cache[c]
 
 
 def _target(state, inst: I.Instance):

@@ -318,3 +318,43 @@ def test_allocation_equals_the_numpy_reference():
         _, scored = K.allocation(cols, u, labels, start, n_p, L, uniforms, target, 0.5, NW)
         assert scored == pytest.approx(_allocation_reference(cols, u, labels, start, n_p, uniforms, target, 0.5)[1],
                                        rel=1e-9)
+
+
+def _typed_association_reference(base, log_new, means, xy, uniforms, fixed, sd):
+    """scene_retype's former numpy association loop of ``typed_as``."""
+    n_p = base.shape[1]
+    free, placed, choices, log_q = np.ones(n_p, dtype=bool), [], [], 0.0
+    for r in range(len(xy)):
+        w = np.full(n_p + 1, -np.inf)
+        w[0] = log_new
+        geo = np.zeros(n_p)
+        for o2, c2 in placed:
+            geo -= 0.5 * ((math.hypot(*(xy[r] - xy[o2])) - np.linalg.norm(means - means[c2], axis=1)) / sd) ** 2
+        w[1:] = np.where(free, base[r] + geo, -np.inf)
+        w -= sp_logsumexp(w)
+        c = int(fixed[r]) if fixed[0] >= 0 else int(np.searchsorted(np.cumsum(np.exp(w)), uniforms[r], side="right"))
+        log_q += w[c]
+        choices.append(c)
+        if c > 0:
+            free[c - 1] = False
+            placed.append((r, c - 1))
+    return np.array(choices), log_q
+
+
+@pytest.mark.parametrize("n_parts", [0, 1, 5])
+def test_typed_association_equals_the_numpy_reference(n_parts):
+    """The association step of scene_retype.typed_as (one object per free part, geometry agreement with the
+    objects already placed), sampled with given uniforms and scored for a given target."""
+    rng = np.random.default_rng(n_parts)
+    for _ in range(5):
+        means = rng.normal(0, 0.2, (n_parts, 2))
+        n_o = int(rng.integers(1, 7))
+        xy = rng.normal(0, 0.2, (n_o, 2))
+        base = rng.normal(-1.0, 1.0, (n_o, n_parts))
+        uniforms, free = rng.random(n_o), np.full(n_o, -1)
+        choices, log_q = K.typed_association(base, -2.0, means, xy, uniforms, free, 0.03)
+        ref_choices, ref_q = _typed_association_reference(base, -2.0, means, xy, uniforms, free, 0.03)
+        np.testing.assert_array_equal(choices, ref_choices)
+        assert log_q == pytest.approx(ref_q, rel=1e-9, abs=1e-12)
+        _, scored = K.typed_association(base, -2.0, means, xy, uniforms, ref_choices, 0.03)
+        assert scored == pytest.approx(ref_q, rel=1e-9, abs=1e-12)
