@@ -43,6 +43,7 @@ from shapely.geometry import LineString, Point, Polygon
 
 from spatialzoo.config import read_json
 from spatialzoo.figures import axes_or_new
+from spatialzoo.numeric import wrap_angle
 
 FORMAT = "spatialzoo.search.market/1"
 SHELF_WIDTH = 1.0
@@ -605,7 +606,7 @@ def _layout(rng) -> dict:
             rng.shuffle(cats)
             prods = sorted(prods, key=lambda p: (cats.index(p[1]), rng.random()))
         n_s, n_p = len(idx), len(prods)
-        if n_s == 0:
+        if n_s == 0:  # an internal invariant, not reachable from a seed: every layout has shelves of every zone
             raise RuntimeError(f"layout produced no {zone} shelves")
         # product j covers the fraction [j/n_p, (j+1)/n_p) of the zone; shelf i the fraction [i/n_s, (i+1)/n_s)
         for j, p in enumerate(prods):
@@ -629,6 +630,9 @@ def _layout(rng) -> dict:
     thetas = np.array([s["theta"] for s in slots])
     if mirror:
         thetas = np.pi - thetas
+    # into (-pi, pi] as the shipped files have them (a shelf facing -x keeps theta = pi): wrap_angle's [-pi, pi)
+    # reflected; "0.0 -" rather than "-" so that theta 0 stays 0.0, not -0.0
+    thetas = 0.0 - wrap_angle(-thetas)
     access = np.argmin(np.linalg.norm(xy[:, None, :] - node_xy[None, :, :], axis=2), axis=1)
     mid_back = back_row[len(back_row) // 2]
     return {
@@ -637,7 +641,7 @@ def _layout(rng) -> dict:
         "nodes": nodes,
         "edges": sorted([list(e) for e in edges]),
         "landmarks": {"entrance": entrance, "exit": exit_, "back": mid_back},
-        "shelves": [{"x": float(x), "y": float(yy), "theta": float(np.arctan2(np.sin(th), np.cos(th))),
+        "shelves": [{"x": float(x), "y": float(yy), "theta": float(th),
                      "type": s["zone"], "unit": int(u), "access": int(a), "products": list(dict.fromkeys(ps))}
                     for (x, yy), th, s, u, a, ps in zip(xy, thetas, slots, units, access, products_of_shelf)],
         "obstacles": obstacles,

@@ -36,6 +36,7 @@ from numpyro.infer import NUTS
 from numpyro.infer.util import log_density
 from sklearn.tree import DecisionTreeClassifier
 
+from spatialzoo.config import Constraint, check_values, one_of
 from spatialzoo.data.search import CATEGORIES, Market, validate_target
 from spatialzoo.inference import runner
 from spatialzoo.inference.runner import Draws
@@ -84,15 +85,18 @@ def leave_one_out_local_models(markets: list[Market]) -> list[sm.LocalModels]:
     return [sm.fit_local_models([a for j, a in enumerate(arrays) if j != k]) for k in range(len(markets))]
 
 
+TRAINING_RULES = {"observed_fraction": sm.CONFIG_RULES["observed_fraction"]}
+"""``training_set``'s argument checks: the rule of ``SearchConfig.observed_fraction`` (one copy)."""
+
+
 def training_set(markets: list[Market], observed_fraction=(0.05, 0.5), n_masks: int = 1, seed: int = 0,
                  products=None, local_models=None) -> TrainingSet:
     """MaxEnt training examples, leaving each market out in turn (see the module docstring); ``local_models``
     (from :func:`leave_one_out_local_models`) saves recounting them."""
     if len(markets) < 2:
         raise ValueError("data: leave-one-out training needs at least two markets")
+    check_values({"observed_fraction": observed_fraction}, TRAINING_RULES, "training_set")
     lo_f, hi_f = observed_fraction
-    if not 0.0 <= lo_f <= hi_f < 1.0:
-        raise ValueError(f"observed_fraction: need 0 <= low <= high < 1, got {observed_fraction!r}")
     rng = np.random.default_rng(seed)
     vocab = sm.vocabulary(markets)
     arrays = [sm.MarketArrays(m, vocab) for m in markets]
@@ -188,16 +192,36 @@ def laplace_draws(ts: TrainingSet, fit: MapFit, kind: str, prior_scale, chains: 
     return fit.weights + z @ chol.T, cov
 
 
+def sample_map(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500,
+               seed: int = 0, steps: int = 600) -> Draws:
+    """The ``map`` sampler: the RPROP MAP (:func:`fit_map`, ``steps`` steps) and draws from its Laplace
+    approximation (:func:`laplace_draws`). ``Draws`` with posterior ``weights`` (chain, draw, F), sample_stats
+    ``lp`` (the exact log posterior of each draw), attrs sampling_seconds (RPROP steps and Laplace draws; the
+    MAP's compilation excluded), compile_seconds (the MAP's), map_grad_norm (gradient norm at the MAP), method."""
+    fit = fit_map(ts, kind, prior_scale, steps=steps)
+    t0 = time.perf_counter()
+    weights, _ = laplace_draws(ts, fit, kind, prior_scale, chains, draws, seed)
+    seconds = fit.seconds + time.perf_counter() - t0
+    nlp = negative_log_posterior(ts, kind, prior_scale)
+    lp = -np.asarray(jax.vmap(jax.vmap(nlp))(jnp.asarray(weights))) * len(ts)
+    return Draws({"weights": weights}, {"lp": lp},
+                 {"sampling_seconds": float(seconds), "compile_seconds": float(fit.compile_seconds),
+                  "map_grad_norm": fit.grad_norm, "method": "RPROP MAP + Laplace draws"})
+
+
 def nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500, warmup: int = 300,
          seed: int = 0, progress: bool = True, chain_method: str = "sequential") -> Draws:
     """NUTS draws of the MaxEnt weights from the numpyro model (``inference.runner.run_kernel``): ``Draws`` with
-    posterior ``weights`` (chain, draw, F), az.from_numpyro's sample stats, sampling and compile seconds."""
+    posterior ``weights`` (chain, draw, F), az.from_numpyro's sample stats, attrs sampling and compile seconds
+    and method "NUTS"."""
     if prior_scale is None:
         raise ValueError("prior_scale: NUTS needs a proper prior on the weights")
     args, kwargs = _model_args(ts, kind, prior_scale)
-    return runner.run_kernel(NUTS(sm.maxent_model), chains=chains, draws=draws, warmup=warmup, seed=seed,
-                             model_args=args, model_kwargs=kwargs, progress=progress, chain_method=chain_method,
-                             desc=f"NUTS MaxEnt weights ({chains} chains)")
+    result = runner.run_kernel(NUTS(sm.maxent_model), chains=chains, draws=draws, warmup=warmup, seed=seed,
+                               model_args=args, model_kwargs=kwargs, progress=progress, chain_method=chain_method,
+                               desc=f"NUTS MaxEnt weights ({chains} chains)")
+    result.attrs["method"] = "NUTS"
+    return result
 
 
 _TRAINING_CACHE: list = []  # at most one entry: (markets, key, training set); it holds the markets themselves
@@ -217,6 +241,23 @@ def cached_training_set(markets, cfg: "sm.SearchConfig", local_models=None) -> T
 
 
 # ===================================================================== beliefs and the inference-based search
+POOL_KINDS = ("linear", "log")
+_MAXENT_KIND, _POOL_KIND = one_of(sm.FEATURES), one_of(POOL_KINDS)
+FUSION_RULES = {"method": {"method": one_of(("maxent", "pool"))},
+                "maxent": {"kind": _MAXENT_KIND._replace(expected=f"{_MAXENT_KIND.expected} (maxent features)")},
+                "pool": {"kind": _POOL_KIND._replace(expected=f"{_POOL_KIND.expected} (a pool's kind)")}}
+"""``Fusion``'s field checks (``spatialzoo.config.check_values``): the method, then the kind of that method; a maxent
+fusion's weights by ``MAXENT_WEIGHTS[kind]``."""
+
+
+def _weights_rule(kind: str) -> Constraint:
+    n = sm.n_features(kind)
+    return Constraint(lambda w: len(w) == n, f"{n} weights for maxent with {kind!r} features")
+
+
+MAXENT_WEIGHTS = {kind: {"weights": _weights_rule(kind)} for kind in sm.FEATURES}
+
+
 @dataclass(frozen=True)
 class Fusion:
     """How local models become p(x | z): ``maxent`` with feature ``kind`` and ``weights``, or a ``pool``
@@ -228,16 +269,11 @@ class Fusion:
     models: tuple | None = None
 
     def __post_init__(self):
+        fields = vars(self)
+        check_values(fields, FUSION_RULES["method"], "fusion")
+        check_values(fields, FUSION_RULES[self.method], "fusion")
         if self.method == "maxent":
-            sm.check_kind(self.kind)
-            if self.weights is None or len(self.weights) != sm.n_features(self.kind):
-                raise ValueError(f"weights: maxent with {self.kind!r} features needs "
-                                 f"{sm.n_features(self.kind)} weights")
-        elif self.method == "pool":
-            if self.kind not in ("linear", "log"):
-                raise ValueError(f"pool: kind must be 'linear' or 'log', got {self.kind!r}")
-        else:
-            raise ValueError(f"fusion: method must be 'maxent' or 'pool', got {self.method!r}")
+            check_values(fields, MAXENT_WEIGHTS[self.kind], "fusion")
 
 
 _BELIEF_FNS: dict = {}

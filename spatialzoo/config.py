@@ -105,11 +105,11 @@ def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constrain
 
 
 def check_values(values: Mapping[str, Any], constraints: Mapping[str, Constraint], where: str | None = None):
-    """Check each named value by its constraint (the same table as ``load_dataclass``'s, for function arguments
-    and settings objects); ValueError("WHERE.NAME: must be EXPECTED, got VALUE") (no "WHERE." when None) on the
-    first that fails."""
-    for name, value in values.items():
-        rule = constraints[name]
+    """Check ``values[name]`` by each constraint in the order of ``constraints`` (the same table as
+    ``load_dataclass``'s, for function arguments and settings objects; ``values`` may hold more names);
+    ValueError("WHERE.NAME: must be EXPECTED, got VALUE") (no "WHERE." when None) on the first that fails."""
+    for name, rule in constraints.items():
+        value = values[name]
         try:
             ok = bool(rule.check(value))
         except (TypeError, ValueError, IndexError):

@@ -2,6 +2,7 @@
 
 import copy
 import json
+from pathlib import Path
 
 import networkx as nx
 import numpy as np
@@ -26,6 +27,15 @@ def test_shipped_markets_are_the_generator_with_fixed_seeds(markets):
     for m, seed in zip(markets, (11, 12, 13, 14)):
         regenerated = ds.generate_market(seed, m.name)
         assert json.dumps(regenerated.to_json()) == json.dumps(m.to_json())
+
+
+def test_write_default_markets_regenerates_the_shipped_files(tmp_path):
+    """The recipe of data/default/search_README.md gives the shipped files byte for byte."""
+    shipped = Path(ds.__file__).parent / "default"
+    paths = ds.write_default_markets(tmp_path)
+    assert [p.name for p in paths] == [f"search_market_{n}.json" for n in "ABCD"]
+    for p in paths:
+        assert p.read_bytes() == (shipped / p.name).read_bytes()
 
 
 def test_markets_differ_and_follow_layout_rules(markets):
