@@ -57,12 +57,8 @@ def _typed(problem, state, s, objects, rng=None, target=None):
     logw = []
     for t in types:
         ts = state.types[t]
-        _, n, _, _, counts = I.type_arrays(problem, ts)
-        if len(n):
-            best = np.max((counts + cfg.label_beta) / (n + problem.n_labels * cfg.label_beta)[:, None], axis=0)
-            fit = float(np.log(best[labels]).sum())
-        else:
-            fit = -len(objects) * math.log(problem.n_labels)
+        best = _log_best_label(problem, ts)
+        fit = float(best[labels].sum()) if best is not None else -len(objects) * math.log(problem.n_labels)
         logw.append(math.log(ts.n_instances) + fit)
     logw.append(math.log(cfg.alpha_t) - len(objects) * math.log(problem.n_labels))
     logw = np.array(logw) - math.log(cfg.alpha_t + total)
@@ -106,6 +102,18 @@ def typed_as(problem, state, s, objects, t, rng=None, target=None):
     pose = lap.draw(rng, theta) if rng is not None else target[2]
     log_q += lap.log_q(pose) - (0.0 if lap.full else math.log(2 * math.pi))
     return I.Instance(tuple(pose), t, tuple(parts)), log_q
+
+
+def _log_best_label(problem, ts: I.TypeState):
+    """Per label the log of its largest label predictive (5.16) over the parts of ``ts`` (None without parts),
+    computed once per TypeState."""
+    if "log_best_label" not in ts.arrays:
+        _, n, _, _, counts = I.type_arrays(problem, ts)
+        cfg = problem.config
+        ts.arrays["log_best_label"] = (np.log(np.max((counts + cfg.label_beta)
+                                                     / (n + problem.n_labels * cfg.label_beta)[:, None], axis=0))
+                                       if len(n) else None)
+    return ts.arrays["log_best_label"]
 
 
 def _part_gaussian(cfg, ts: I.TypeState, k):
