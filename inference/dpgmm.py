@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import NUTS
 
-from spatialzoo.inference.runner import run_blocks, run_kernel
+from spatialzoo.inference.runner import Draws, run_blocks, run_kernel
 from spatialzoo.models import conjugate
 from spatialzoo.models import dpgmm as model
 from spatialzoo.models.conjugate import FactoredT, NormalWishart
@@ -182,7 +182,8 @@ def log_joint_of_state(state: GibbsState, config: model.DPGMMConfig):
 def _compiled_block(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, block: int,
                     chains: int, options: tuple):
     """The kernel ``build(config, n, d, capacity, **options)`` and its ahead-of-time compiled function running
-    ``block`` iterations of every chain, with the compile seconds (cached: a repeated run does not recompile)."""
+    ``block`` iterations of every chain, with the compile seconds (cached: a repeated run with the same shapes
+    compiles nothing; warm-up and kept draws run the same compiled block)."""
     kernel = build(config, n, d, capacity, **dict(options))
 
     def one_iteration(carry, _):
@@ -208,23 +209,42 @@ def _compiled_block(build: Callable, config: model.DPGMMConfig, n: int, d: int, 
     return kernel, compiled, time.perf_counter() - start
 
 
+@functools.lru_cache(maxsize=16)
+def _compiled_init(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, chains: int,
+                   options: tuple):
+    """The kernel's ``init`` batched over chains ((N, d) data, (chains, N) assignments), compiled ahead of time
+    (cached), with the compile seconds."""
+    kernel = build(config, n, d, capacity, **dict(options))
+    x = jax.ShapeDtypeStruct((n, d), jnp.float64)
+    assignment = jax.ShapeDtypeStruct((chains, n), jnp.int32)
+    start = time.perf_counter()
+    compiled = jax.jit(jax.vmap(kernel.init, in_axes=(None, 0))).lower(x, assignment).compile()
+    return compiled, time.perf_counter() - start
+
+
 def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment, *, warmup: int, draws: int,
                seed: int, block: int, capacity: int, progress: bool, desc: str, options: tuple = ()):
     """Run the chains of the kernel ``build`` makes (from ``initial_assignment`` (chains, N)) for ``warmup`` +
     ``draws`` iterations in blocks; the capacity doubles when a block overflows (the block is repeated from
     its start with the same keys) and ahead of time when fewer than max(8, K / 4) slots are free.
 
-    Returns the kept (assignment (relabelled by first appearance), n_clusters, log_joint, info) as numpy arrays
-    (chain, draw, ...), and sampling_seconds, compile_seconds and the final capacity. A KeyboardInterrupt stops
-    at the end of the current block and keeps the draws made.
+    Returns a ``runner.Draws``: posterior assignment (relabelled by first appearance), n_clusters and log_joint,
+    sample_stats the kernel's info fields, (chain, draw, ...) numpy arrays; attrs sampling_seconds,
+    compile_seconds (recompilations for a grown capacity included), interrupted and the final capacity;
+    last_state the chain-batched state after the last block run (slots not relabelled; a last block that runs
+    past ``draws`` has its surplus iterations dropped from the draws, not from the state) and
+    ``extra["rng_key"]`` the per-chain keys that continue from it. A KeyboardInterrupt stops at the end of
+    the current block and keeps the draws made.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
     n, d = x.shape
     initial_assignment = jnp.asarray(initial_assignment, dtype=jnp.int32)
     chains = initial_assignment.shape[0]
     capacity = max(capacity, int(initial_assignment.max()) + 2)
-    kernel, run, compile_seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
-    states = jax.jit(jax.vmap(kernel.init, in_axes=(None, 0)))(x, initial_assignment)
+    init, init_seconds = _compiled_init(build, config, n, d, capacity, chains, options)
+    _, run, compile_seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
+    compile_seconds += init_seconds
+    states = init(x, initial_assignment)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
     prior = config.prior(d)
     grown = {"run": run, "recompiling": 0.0}  # the block compiled for the current capacity; its compile seconds
@@ -249,16 +269,13 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
     out = run_blocks(advance, (keys, states), warmup=warmup, draws=draws, block=block, desc=desc, unit="iteration",
                      progress=progress)
     assignment, n_clusters, log_joint, info = out.records
-    return {
-        "assignment": relabel_by_first_appearance(assignment),
-        "n_clusters": n_clusters,
-        "log_joint": log_joint,
-        **info._asdict(),
-        "sampling_seconds": out.seconds - grown["recompiling"],
-        "compile_seconds": compile_seconds + grown["recompiling"],
-        "capacity": int(out.state[1].counts.shape[1]),
-        "interrupted": int(out.interrupted),
-    }
+    keys, states = out.state
+    posterior = {"assignment": relabel_by_first_appearance(assignment), "n_clusters": n_clusters,
+                 "log_joint": log_joint}
+    attrs = {"sampling_seconds": float(out.seconds - grown["recompiling"]),
+             "compile_seconds": float(compile_seconds + grown["recompiling"]),
+             "interrupted": int(out.interrupted), "capacity": int(states.counts.shape[1])}
+    return Draws(posterior, info._asdict(), attrs, last_state=states, extra={"rng_key": keys})
 
 
 def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
@@ -267,8 +284,9 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
 
     Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
     ``initial_assignment`` (chains, N) is given; ``capacity`` is the initial number of cluster slots. Returns a
-    dict of (chain, draw, ...) numpy arrays: assignment (relabelled by first appearance), n_clusters, log_joint,
-    and the GibbsInfo fields; plus ``sampling_seconds``, ``compile_seconds`` and ``capacity``.
+    ``runner.Draws`` (``run_chains``): posterior assignment (relabelled by first appearance), n_clusters,
+    log_joint; sample_stats the GibbsInfo fields; attrs sampling_seconds, compile_seconds, interrupted,
+    capacity; the final GibbsState as last_state.
     """
     x = np.asarray(x, dtype=float)
     if initial_assignment is None:
@@ -323,10 +341,12 @@ def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=50
                 block=50):
     """NUTS on the truncated stick-breaking model (``runner.run_kernel``: chains vectorized, blocks of ``block``
     iterations compiled ahead of time, a KeyboardInterrupt keeps the finished blocks; trees as deep as
-    ``NUTS_MAX_TREE_DEPTH``), then the assignments from their conditional per draw. Returns the same variables
-    as ``sample_gibbs`` (log_joint on the exact collapsed scale) plus NUTS' own statistics as ``az.from_numpyro``
-    names them (``runner.numpyro_stats``): acceptance_rate, step_size, tree_depth, n_steps, diverging, energy
-    and lp; and sampling_seconds, compile_seconds, interrupted.
+    ``NUTS_MAX_TREE_DEPTH``), then the assignments from their conditional per draw. Returns a ``runner.Draws``:
+    posterior the twin's sites (sticks, weights, precision_std, mean_std, precision_tril, mean) followed by the
+    variables of ``sample_gibbs`` (assignment, n_clusters, log_joint on the exact collapsed scale); sample_stats
+    NUTS' own statistics as ``az.from_numpyro`` names them (``runner.numpyro_stats``): acceptance_rate,
+    step_size, tree_depth, n_steps, diverging, energy and lp; attrs sampling_seconds (the conditional
+    assignments included), warmup_seconds, compile_seconds, interrupted.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
     _n, d = x.shape
@@ -339,15 +359,10 @@ def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=50
     start = time.perf_counter()
     assignment, n_clusters, log_joint = (np.asarray(a) for a in
                                          _conditional_assignments(key_assign, x, out.posterior, config))
-    return {
-        "assignment": relabel_by_first_appearance(assignment),
-        "n_clusters": n_clusters,
-        "log_joint": log_joint,
-        **out.sample_stats,
-        "sampling_seconds": out.attrs["sampling_seconds"] + time.perf_counter() - start,
-        "compile_seconds": out.attrs["compile_seconds"],
-        "interrupted": out.attrs["interrupted"],
-    }
+    posterior = {**out.posterior, "assignment": relabel_by_first_appearance(assignment), "n_clusters": n_clusters,
+                 "log_joint": log_joint}
+    attrs = {**out.attrs, "sampling_seconds": out.attrs["sampling_seconds"] + time.perf_counter() - start}
+    return out._replace(posterior=posterior, attrs=attrs)
 
 
 @functools.partial(jax.jit, static_argnums=3)

@@ -240,8 +240,10 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
 def sample_subcluster(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
                       block=25, initial_assignment=None, capacity=32, **options):
     """Run ``chains`` sub-cluster chains (vmapped) for ``warmup`` + ``draws`` iterations, from one cluster unless
-    ``initial_assignment`` (chains, N) is given. Returns the variables of ``collapsed.sample_gibbs`` (assignment,
-    n_clusters, log_joint on the same collapsed scale) with the SubclusterInfo fields as statistics."""
+    ``initial_assignment`` (chains, N) is given. Returns a ``runner.Draws`` as ``collapsed.sample_gibbs`` does
+    (posterior assignment, n_clusters, log_joint on the same collapsed scale; attrs sampling_seconds,
+    compile_seconds, interrupted, capacity; the final GibbsState as last_state) with the SubclusterInfo fields
+    (n_moved, n_blocked, n_splits, n_merges, n_changed) as sample_stats."""
     x = np.asarray(x, dtype=float)
     if initial_assignment is None:
         initial_assignment = np.zeros((chains, x.shape[0]), dtype=np.int32)

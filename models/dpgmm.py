@@ -30,10 +30,9 @@ import numpyro.distributions as dist
 from jax.scipy.special import gammaln
 from numpyro.distributions.util import cholesky_of_inverse
 
+from spatialzoo.config import Constraint, check_values, integer, load_dataclass, number
 from spatialzoo.models import conjugate, processes
 from spatialzoo.models.conjugate import NormalWishart, nw_log_marginal, nw_log_predictive
-
-CONFIG_KEYS = ("alpha", "mu0", "kappa0", "nu0", "T0", "truncation")
 
 
 @dataclass(frozen=True)
@@ -60,46 +59,81 @@ class DPGMMConfig:
         return NormalWishart(jnp.asarray(mu0), float(self.kappa0), float(self.nu0), jnp.asarray(T0))
 
 
+def _numbers(raw) -> tuple:
+    """A JSON list of numbers as a tuple of floats (ValueError for anything else: a string, booleans)."""
+    if not isinstance(raw, (list, tuple)) or not all(_is_number(v) for v in raw):
+        raise ValueError("not a list of numbers")
+    return tuple(float(v) for v in raw)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _rows(raw) -> tuple:
+    """A JSON list of lists of numbers as a tuple of tuples of floats."""
+    if not isinstance(raw, (list, tuple)):
+        raise ValueError("not a list of lists")
+    return tuple(_numbers(row) for row in raw)
+
+
+def _finite(values) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(values, dtype=float))))
+
+
+def _square(rows) -> bool:
+    return len(rows) >= 1 and all(len(row) == len(rows) for row in rows) and _finite(rows)
+
+
+def _symmetric(rows) -> bool:
+    T0 = np.asarray(rows, dtype=float)
+    return bool(np.allclose(T0, T0.T))
+
+
+def _positive_definite(rows) -> bool:
+    return bool(np.linalg.eigvalsh(np.asarray(rows, dtype=float)).min() > 0)
+
+
+def _optional(check):
+    """``check`` for a value that may also be None (the default: zeros / 0.0025 I in the data's dimension)."""
+    return lambda v: v is None or check(v)
+
+
+CONSTRAINTS = {
+    "alpha": number(0, low_open=True),
+    "mu0": Constraint(_optional(lambda v: len(v) >= 1 and _finite(v)), "a list of finite numbers", _numbers),
+    "kappa0": number(0, low_open=True),
+    "nu0": number(0, low_open=True),  # and > d - 1: against T0 or mu0 here, the data in DPGMMConfig.prior
+    "T0": Constraint(_optional(_square), "a square matrix: a list of d lists of d finite numbers", _rows),
+    "truncation": integer(low=2),
+}
+"""One constraint per DPGMMConfig field (``spatialzoo.config.load_dataclass``); mu0 and T0 arrive as JSON lists
+and are kept as tuples (the config is hashable: jitted functions take it as a static argument)."""
+
+MATRIX_CHECKS = (
+    ("T0", Constraint(_optional(_symmetric), "symmetric (and positive definite)")),
+    ("T0", Constraint(_optional(_positive_definite), "positive definite (all eigenvalues > 0)")),
+)
+"""Checks of a field already known to be a square matrix, one problem each, in order."""
+
+
 def load_config(raw: Mapping | None) -> DPGMMConfig:
-    """Validate a config mapping (every key optional) into a DPGMMConfig; ValueError naming the bad key."""
-    raw = dict(raw or {})
-    unknown = sorted(set(raw) - set(CONFIG_KEYS))
-    if unknown:
-        raise ValueError(f"unknown config keys {unknown}; allowed: {list(CONFIG_KEYS)}")
-    for key in ("alpha", "kappa0", "nu0"):
-        if key in raw:
-            value = raw[key]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                raise ValueError(f"{key} must be a finite number, got {value!r}")
-    for key in ("alpha", "kappa0"):
-        if key in raw and raw[key] <= 0:
-            raise ValueError(f"{key} must be > 0, got {raw[key]!r}")
-    if "truncation" in raw:
-        t = raw["truncation"]
-        if isinstance(t, bool) or not isinstance(t, int) or t < 2:
-            raise ValueError(f"truncation must be an integer >= 2, got {t!r}")
-    if "mu0" in raw:
-        mu0 = np.asarray(raw["mu0"], dtype=object)
-        if mu0.ndim != 1 or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in mu0):
-            raise ValueError(f"mu0 must be a list of finite numbers, got {raw['mu0']!r}")
-        raw["mu0"] = tuple(float(v) for v in mu0)
-    if "T0" in raw:
-        try:
-            T0 = np.asarray(raw["T0"], dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"T0 must be a square list of lists of numbers, got {raw['T0']!r}") from None
-        if T0.ndim != 2 or T0.shape[0] != T0.shape[1] or not np.all(np.isfinite(T0)):
-            raise ValueError(f"T0 must be a finite square matrix, got shape {T0.shape}")
-        if not np.allclose(T0, T0.T):
-            raise ValueError("T0 must be symmetric positive definite; it is not symmetric")
-        if np.linalg.eigvalsh(T0).min() <= 0:
-            raise ValueError("T0 must be symmetric positive definite; it has a non-positive eigenvalue")
-        raw["T0"] = tuple(map(tuple, T0.tolist()))
-    config = DPGMMConfig(**raw)
-    if "mu0" in raw and "T0" in raw and len(config.mu0) != len(config.T0):
-        raise ValueError(f"mu0 has length {len(config.mu0)} but T0 is {len(config.T0)} x {len(config.T0)}")
-    if "nu0" in raw and "T0" in raw:
-        config.prior(len(config.T0))
+    """A DPGMMConfig from a JSON object (every key optional): ``load_dataclass`` with ``CONSTRAINTS``, then
+    ``MATRIX_CHECKS`` and the checks between fields (mu0's length and nu0 against T0's size). Every refusal is
+    a ValueError "config.NAME: must be ..., got VALUE"; mu0 / T0 / nu0 against the data's dimension are checked
+    by ``DPGMMConfig.prior`` (the zoo adapter's ``check``)."""
+    config = load_dataclass(DPGMMConfig, raw, CONSTRAINTS)
+    for name, rule in MATRIX_CHECKS:
+        check_values({name: getattr(config, name)}, {name: rule}, "config")
+    if config.T0 is not None:
+        d = len(config.T0)
+        if config.mu0 is not None and len(config.mu0) != d:
+            raise ValueError(f"config.mu0: must have the length of T0 ({d} x {d}), got {config.mu0!r}")
+        if not config.nu0 > d - 1:
+            raise ValueError(f"config.nu0: must exceed d - 1 = {d - 1} for the {d} x {d} T0, got {config.nu0!r}")
+    elif config.mu0 is not None and not config.nu0 > len(config.mu0) - 1:
+        d = len(config.mu0)
+        raise ValueError(f"config.nu0: must exceed d - 1 = {d - 1} for the length-{d} mu0, got {config.nu0!r}")
     return config
 
 

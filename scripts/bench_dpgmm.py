@@ -1,14 +1,14 @@
 """Benchmark (not a test): the two dpgmm samplers on the embedded default data, measured in one run.
 
-Prints, for the collapsed Gibbs sampler (exact) and NUTS on the truncated twin (numpyro): compile/warm-up
-seconds, sampling seconds, sweeps or draws per second (all chains together), bulk ESS per second of n_clusters
-and log_joint (arviz), and the ratio exact / numpyro of each ESS per second.
+Prints, for the collapsed Gibbs sampler (exact) and NUTS on the truncated twin (numpyro): sampling seconds,
+sweeps or draws per second (all chains together), bulk ESS per second of n_clusters and log_joint (arviz), the
+compile seconds apart (``Draws.attrs["compile_seconds"]``), and the ratio exact / numpyro of each ESS per
+second.
 
     .venv/bin/python scripts/bench_dpgmm.py [--chains 4] [--draws 1000] [--warmup 300]
 """
 
 import argparse
-import time
 
 import arviz as az
 import jax
@@ -31,31 +31,26 @@ def main() -> None:
     print(f"data: {x.shape[0]} points, d = {x.shape[1]}; {args.chains} chains, {args.draws} draws, "
           f"{args.warmup} warm-up; jax {jax.__version__} on {jax.devices()[0].platform}")
 
-    start = time.perf_counter()
-    inference.sample_gibbs(x, config, chains=args.chains, draws=25, warmup=0, seed=args.seed, progress=False)
-    gibbs_compile = time.perf_counter() - start
     gibbs = inference.sample_gibbs(x, config, chains=args.chains, draws=args.draws, warmup=args.warmup,
                                    seed=args.seed, progress=False)
-    gibbs_rate = args.chains * (args.draws + args.warmup) / gibbs["sampling_seconds"]
-
     nuts = inference.sample_nuts(x, config, chains=args.chains, draws=args.draws, warmup=args.warmup,
                                  seed=args.seed, progress=False)
-    nuts_rate = args.chains * (args.draws + args.warmup) / nuts["sampling_seconds"]
 
     rows = []
-    for name, run, rate, extra in (("exact", gibbs, gibbs_rate, (f"first-call (compile + 25 sweeps) "
-                                                                 f"{gibbs_compile:.1f} s")),
-                                   ("numpyro", nuts, nuts_rate, f"compile {nuts['compile_seconds']:.1f} s not in sampling seconds")):
-        ess = {v: float(az.ess(run[v].astype(float))) for v in ("n_clusters", "log_joint")}
-        rows.append((name, run["sampling_seconds"], rate, ess, extra))
-        print(f"{name:8s} sampling {run['sampling_seconds']:7.1f} s  {rate:8.1f} iterations/s (all chains)  "
-              + "  ".join(f"ESS({v}) {e:7.1f} = {e / run['sampling_seconds']:7.2f}/s" for v, e in ess.items())
-              + f"  [{extra}]")
-    (_, t_e, r_e, ess_e, _), (_, t_n, r_n, ess_n, _) = rows
+    for name, run in (("exact", gibbs), ("numpyro", nuts)):
+        seconds = run.attrs["sampling_seconds"]
+        rate = args.chains * (args.draws + args.warmup) / seconds
+        ess = {v: float(az.ess(run.posterior[v].astype(float))) for v in ("n_clusters", "log_joint")}
+        rows.append((seconds, rate, ess))
+        print(f"{name:8s} sampling {seconds:7.1f} s  {rate:8.1f} iterations/s (all chains)  "
+              + "  ".join(f"ESS({v}) {e:7.1f} = {e / seconds:7.2f}/s" for v, e in ess.items())
+              + f"  [compile {run.attrs['compile_seconds']:.1f} s not in sampling seconds]")
+    (t_e, r_e, ess_e), (t_n, r_n, ess_n) = rows
     print(f"ratio exact/numpyro: iterations/s {r_e / r_n:.1f}x; "
           + "; ".join(f"ESS/s({v}) {(ess_e[v] / t_e) / (ess_n[v] / t_n):.1f}x" for v in ess_e))
-    print(f"posterior mean n_clusters: exact {gibbs['n_clusters'].mean():.2f}, numpyro {nuts['n_clusters'].mean():.2f};"
-          f" NUTS divergences {int(np.sum(nuts['diverging']))}, mean tree size {nuts['n_steps'].mean():.1f}")
+    print(f"posterior mean n_clusters: exact {gibbs.posterior['n_clusters'].mean():.2f}, "
+          f"numpyro {nuts.posterior['n_clusters'].mean():.2f}; NUTS divergences "
+          f"{int(np.sum(nuts.sample_stats['diverging']))}, mean tree size {nuts.sample_stats['n_steps'].mean():.1f}")
 
 
 if __name__ == "__main__":

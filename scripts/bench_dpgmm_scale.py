@@ -9,6 +9,13 @@ same number of EM iterations. Printed per case: seconds (sampling, compilation, 
 NMI of the last draw (the fit's labels for scikit-learn) against the true components, clusters found, and the
 ratios of each sampler's seconds to scikit-learn's; the load average before and after the run.
 
+Threads: XLA's CPU runtime by default runs independent operations of a compiled function concurrently on its
+thread pool. Collapsed Gibbs is a loop of small per-point updates, so on a 2-core machine that hand-off costs
+more than it gains (10k points, 30 sweeps: 10.7 s sampling with it, 8.5 s pinned to one core, 6.5 s without it;
+the sub-cluster sampler 1.85 s -> 1.24 s; the draws are bit for bit the same). The bench therefore sets
+``XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false`` before jax starts (``--xla-default`` keeps
+XLA's default); the same variable speeds up ``spatialzoo fit dpgmm``.
+
     .venv/bin/python scripts/bench_dpgmm_scale.py                          # the full grid (long: N = 1e5 Gibbs)
     .venv/bin/python scripts/bench_dpgmm_scale.py --sizes 1000 10000 --dims 2 --samplers subcluster sklearn
     .venv/bin/python scripts/bench_dpgmm_scale.py --cpus 1                 # pinned to one core
@@ -17,6 +24,8 @@ ratios of each sampler's seconds to scikit-learn's; the load average before and 
 import argparse
 import os
 import time
+
+XLA_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
 def parse_args():
@@ -29,6 +38,8 @@ def parse_args():
                         choices=["exact", "subcluster", "sklearn"])
     parser.add_argument("--cpus", type=int, default=None, help="pin the process to this many cores")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--xla-default", action="store_true",
+                        help=f"keep XLA's concurrent scheduler (do not add {XLA_FLAG})")
     return parser.parse_args()
 
 
@@ -37,8 +48,8 @@ def run_sampler(name, x, config, iterations, seed):
 
     sample = {"exact": dpgmm.sample_gibbs, "subcluster": dpgmm_subcluster.sample_subcluster}[name]
     draws = sample(x, config, chains=1, draws=iterations, warmup=0, seed=seed, progress=False)
-    return (draws["sampling_seconds"], draws["compile_seconds"], draws["assignment"][0, -1],
-            int(draws["n_clusters"][0, -1]))
+    return (draws.attrs["sampling_seconds"], draws.attrs["compile_seconds"], draws.posterior["assignment"][0, -1],
+            int(draws.posterior["n_clusters"][0, -1]))
 
 
 def run_sklearn(x, k, iterations, seed):
@@ -55,6 +66,8 @@ def main() -> None:
     args = parse_args()
     if args.cpus:
         os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[: args.cpus]))
+    if not args.xla_default and "concurrency_optimized_scheduler" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_FLAG}".strip()
     import jax
     import numpy as np
     from sklearn.metrics import normalized_mutual_info_score
@@ -64,7 +77,8 @@ def main() -> None:
 
     load_before = os.getloadavg()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {len(os.sched_getaffinity(0))} cores; "
-          f"K = {args.components}, {args.iterations} iterations, one chain; load average before "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; K = {args.components}, {args.iterations} iterations, "
+          "one chain; load average before "
           + " ".join(f"{v:.2f}" for v in load_before))
     header = f"{'N':>7} {'d':>2} {'sampler':>10} {'sampling s':>10} {'compile s':>9} {'total s':>8} {'NMI':>6} {'K':>4}"
     for n in args.sizes:

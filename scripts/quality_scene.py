@@ -177,7 +177,7 @@ def main():
     report["major_types_source"] = source
     report["true_types"] = true_types(train_truth)
     report["train_ari"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth)
-    Z.plot({"exact": idata}, None, None, args.out)
+    Z.report({"exact": idata}, None, None, args.out)
     for name in ("test", "incomplete"):
         t1 = time.perf_counter()
         data = sd.load(paths[name])

@@ -82,16 +82,16 @@ class ZooModel:
         observed_data; the posterior's attrs carry ``sampling_seconds`` (and ``compile_seconds`` if any);
         ``compare`` adds ``wall_seconds``, the time of the whole call.
     compare_vars: posterior variables both samplers report, summarised by ``compare``.
-    plot(idatas, data, config, out_dir) -> list of written figure paths (the model's own picture).
+    report(idatas, data, config, out_dir, quick=False) -> Report: the one hook ``compare`` calls for the model's
+        own figures and text (the figures written under out_dir and markdown with the model's own metrics);
+        ``quick`` (set by ``demo``) leaves out extra sampler runs, saying so in the text.
     demo_settings: the (small) settings ``spatialzoo demo`` uses: one ``RunSettings`` for every sampler, or a
         mapping sampler -> ``RunSettings`` (e.g. longer exact chains than the twin's).
     demo_first: whether ``spatialzoo demo`` puts this model first (its centrepiece).
     check(data, config): optional; validates data and config together (e.g. dimensions), raising ValueError,
         before any output is written or sampling starts.
-    describe(idatas, data, config) -> markdown: optional extra report text (model-specific metrics).
-    report(idatas, data, config, out_dir, quick=False) -> Report: optional; the one hook ``compare`` calls for
-        the model's own figures and text, for adapters whose figures and text share work (default: ``plot``
-        then ``describe``); ``quick`` (set by ``demo``) leaves out extra sampler runs, saying so in the text.
+    plot(idatas, data, config, out_dir) -> list of figure paths: instead of ``report``, for a model (a test's,
+        say) whose report is one figure and no text.
     add_commands(subparsers): optional hook adding chapter-specific subcommands.
     """
 
@@ -102,21 +102,23 @@ class ZooModel:
     load_config: Callable[[Mapping | None], Any]
     fit: Callable[[str, Any, Any, RunSettings], Any]  # -> az.InferenceData
     compare_vars: tuple[str, ...]
-    plot: Callable[[Mapping[str, Any], Any, Any, Path], list[Path]]
+    report: Callable[..., Report] | None = None
     demo_settings: RunSettings | Mapping[str, RunSettings] = field(default_factory=RunSettings)
     demo_first: bool = False
     check: Callable[[Any, Any], None] | None = None
-    describe: Callable[[Mapping[str, Any], Any, Any], str] | None = None
     add_commands: Callable[[Any], None] | None = None
-    report: Callable[[Mapping[str, Any], Any, Any, Path], Report] | None = None
+    plot: Callable[[Mapping[str, Any], Any, Any, Path], list[Path]] | None = None
+
+    def __post_init__(self):
+        if self.report is None and self.plot is None:
+            raise ValueError(f"ZooModel {self.name!r}: give report (or, for a figure without text, plot)")
 
     def make_report(self, idatas: Mapping[str, Any], data, config, out_dir: Path, quick: bool = False) -> Report:
-        """The model's figures and text for ``compare``: ``report`` when given (``quick``, the demo's: without
-        the extra sampler runs a report may make), else ``plot`` and ``describe``."""
+        """The model's figures and text for ``compare`` (``quick``, the demo's: without the extra sampler runs a
+        report may make)."""
         if self.report is not None:
             return self.report(idatas, data, config, out_dir, quick=quick)
-        figures = self.plot(idatas, data, config, out_dir)
-        return Report(list(figures), self.describe(idatas, data, config) if self.describe else "")
+        return Report(list(self.plot(idatas, data, config, out_dir)), "")
 
 
 class Report(NamedTuple):

@@ -9,11 +9,12 @@ import numpy as np
 from spatialzoo.data import dpgmm as data
 from spatialzoo.inference import dpgmm as inference
 from spatialzoo.inference import dpgmm_subcluster
-from spatialzoo.inference.arviz_bridge import to_inference_data
 from spatialzoo.models import dpgmm as model
-from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import Report, RunSettings, ZooModel
 
 POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
+RUN_ATTRS = ("sampling_seconds", "compile_seconds", "capacity", "interrupted")
+"""The ``Draws.attrs`` written on the posterior group (with ``sampler``)."""
 
 
 SAMPLERS = {
@@ -26,23 +27,17 @@ SAMPLERS = {
 def fit(sampler: str, x: np.ndarray, config: model.DPGMMConfig, settings: RunSettings) -> az.InferenceData:
     """Run ``exact`` (collapsed Gibbs), ``numpyro`` (NUTS on the truncated twin) or ``subcluster`` (the
     sub-cluster split/merge sampler); same posterior variables. ValueError before sampling when the run would
-    not fit in memory."""
-    check(x, config)
+    not fit in memory (mu0, T0 or nu0 that do not fit the data are refused by ``check`` when loading, and by the
+    sampler's ``config.prior``)."""
     inference.check_memory(sampler, *x.shape, settings.chains, settings.draws, config.truncation)
     draws = SAMPLERS[sampler](x, config, chains=settings.chains, draws=settings.draws, warmup=settings.warmup,
                               seed=settings.seed, progress=settings.progress)
-    attrs = {"sampling_seconds": draws.pop("sampling_seconds"), "sampler": sampler}
-    for key in ("compile_seconds", "capacity", "interrupted"):
-        if key in draws:
-            attrs[key] = draws.pop(key)
-    posterior = {name: draws.pop(name) for name in POSTERIOR_VARS}
-    return to_inference_data(
-        posterior,
-        sample_stats=draws,
-        observed_data={"x": x},
-        dims={"assignment": ["point"], "x": ["point", "dim"]},
-        attrs=attrs,
-    )
+    # the exact-scale variables only (NUTS' twin sites stay out of the file), the run attributes the file has
+    # always carried
+    draws = draws._replace(posterior={name: draws.posterior[name] for name in POSTERIOR_VARS},
+                           attrs={k: v for k, v in draws.attrs.items() if k in RUN_ATTRS})
+    return draws.to_inference_data(observed_data={"x": x}, dims={"assignment": ["point"], "x": ["point", "dim"]},
+                                   attrs={"sampler": sampler})
 
 
 def check(x: np.ndarray, config: model.DPGMMConfig) -> None:
@@ -134,6 +129,13 @@ def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
 
 DEMO_MCMC = RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False)  # exact and subcluster
 
+
+def report(idatas, x, config, out_dir: Path, quick: bool = False) -> Report:
+    """``compare``'s hook: the figures of ``plot`` and the text of ``describe`` (no extra runs, so ``quick`` is
+    not needed)."""
+    return Report(plot(idatas, x, config, out_dir), describe(idatas, x, config))
+
+
 MODEL = ZooModel(
     name="dpgmm",
     summary=("Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs, sub-cluster split/merge "
@@ -143,11 +145,10 @@ MODEL = ZooModel(
     load_config=model.load_config,
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
-    plot=plot,
+    report=report,
     # NUTS warm-up of 150 iterations: numpyro's adaptation schedule in full (75 iterations to find the typical
     # set, a mass-matrix window, 50 to tune the step size); shorter warm-ups squeeze it into one window
     demo_settings={"exact": DEMO_MCMC, "subcluster": DEMO_MCMC,
                    "numpyro": RunSettings(chains=4, draws=100, warmup=150, seed=0, progress=False)},
     check=check,
-    describe=describe,
 )

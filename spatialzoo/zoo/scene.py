@@ -8,6 +8,7 @@ from pathlib import Path
 
 import arviz as az
 import numpy as np
+import pandas as pd
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
@@ -20,6 +21,7 @@ from spatialzoo.inference import scene_completion as SC
 from spatialzoo.inference import scene_twin as T
 from spatialzoo.inference.scene_completion import completion, posterior_completion  # noqa: F401 (the zoo API)
 from spatialzoo.models import scene as M
+from spatialzoo.runner import markdown_table
 from spatialzoo.zoo import Report, RunSettings, ZooModel
 
 RUN_ATTR = "scene_run"
@@ -170,11 +172,8 @@ def plot_types(problem: I.Problem, state: I.State, max_types: int = 3, axes=None
     for ax, t in zip(axes.flat, types):
         ts = state.types[t]
         for k, part in ts.parts.items():
-            kn = cfg.nw_kappa0 + part.n
-            mu = part.sx / kn
-            t_n = cfg.nw_t0 * np.eye(2) + part.sxx - kn * np.outer(mu, mu)
-            df = cfg.nw_nu0 + part.n - 1
-            _ellipse(ax, mu, t_n * (kn + 1) / (kn * df), color=plt.cm.Set2(k % 8), lw=2)
+            _, mu, scale = M.part_predictive(cfg, part.n, part.sx, part.sxx)
+            _ellipse(ax, mu, scale, color=plt.cm.Set2(k % 8), lw=2)
             p_act = part.n / (ts.n_instances + cfg.c_p)
             probs = (part.counts + cfg.label_beta) / (part.n + len(problem.data.labels) * cfg.label_beta)
             lab = int(np.argmax(probs))
@@ -228,12 +227,12 @@ def _exact_text(idata) -> str:
     head = (f"Scene model: posterior mode of the number of cover types {int(values[np.argmax(counts)])} "
             f"(P = {counts.max() / counts.sum():.2f}); mean covers per scene "
             f"{float(post['n_covers'].values.mean()):.2f}; mean parts {float(post['n_parts'].values.mean()):.1f}.")
-    lines = [head, "", "| move | proposed | accepted | rate |", "|---|---|---|---|"]
+    rows = []
     for move in I.MOVES:
         p = int(idata.sample_stats[f"proposed_{move}"].values.sum())
         a = int(idata.sample_stats[f"accepted_{move}"].values.sum())
-        lines.append(f"| {move} | {p} | {a} | {a / p if p else float('nan'):.3f} |")
-    return "\n".join(lines)
+        rows.append({"move": move, "proposed": p, "accepted": a, "rate": a / p if p else float("nan")})
+    return f"{head}\n\n{markdown_table(pd.DataFrame(rows), digits=3)}"
 
 
 def report(idatas, data, config, out_dir: Path, quick: bool = False) -> Report:
@@ -255,11 +254,6 @@ def report(idatas, data, config, out_dir: Path, quick: bool = False) -> Report:
                    if quick and "numpyro" in idatas and C.default_truth(data) is not None else "")
         text = f"{result.markdown}{skipped}\n\n### Exact sampler: moves\n\n{text}"
     return Report(figures, text)
-
-
-def plot(idatas, data, config, out_dir: Path) -> list[Path]:
-    """The figures of ``report`` (which also writes the comparison tables when ``data`` are given)."""
-    return report(idatas, data, config, out_dir).figures
 
 
 # --- the comparison of the samplers ----------------------------------------------------------------------------
@@ -323,7 +317,7 @@ def _cmd_parse(args, models) -> int:
     idata, _, _ = parse(train, new, args.draws, args.warmup, args.seed, args.progress, args.workers)
     out = Path(args.out)
     arviz_bridge.save(idata, out / "exact.nc")
-    plot({"exact": idata}, None, None, out)
+    report({"exact": idata}, None, None, out)
     print(f"parsed {len(new.scenes)} scenes; wrote {out / 'exact.nc'} and figures in {out}")
     return 0
 
@@ -401,7 +395,6 @@ MODEL = ZooModel(
     load_config=M.load_config,
     fit=fit,
     compare_vars=("log_joint", "n_types", "n_parts", "total_covers"),
-    plot=plot,
     demo_settings={"exact": RunSettings(chains=4, draws=40, warmup=40, seed=0, progress=False),
                    "numpyro": RunSettings(chains=4, draws=12, warmup=20, seed=0, progress=False)},
     demo_first=True,

@@ -17,14 +17,13 @@ held-out MaxEnt rows beside the thesis setting). ``spatialzoo search run --marke
 --strategy {maxent,tree,exploration} [--train PATH ...] --seed S --out DIR`` runs one search from the entrance
 and writes ``DIR/path.json`` (format ``spatialzoo.search.path/1``: visited nodes, length in m, found, optimal
 length, ratio) and ``DIR/path.png`` (Fig. 4.9 style). The experiments live in ``spatialzoo.experiments.search``,
-the config in ``models.search``; this module holds dispatch, fit and figures.
+the config in ``models.search``, the samplers (``sample_map``, ``nuts``) in ``inference.search``; this module
+holds dispatch, fit and the report (figures and text).
 """
 
 import json
-import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,10 +31,9 @@ from spatialzoo.data import search as ds
 from spatialzoo.experiments import search as experiments
 from spatialzoo.figures import axes_or_new, save
 from spatialzoo.inference import search as si
-from spatialzoo.inference.runner import Draws
 from spatialzoo.models import search as sm
 from spatialzoo.models.search import SearchConfig, load_config
-from spatialzoo.zoo import RunSettings, ZooModel
+from spatialzoo.zoo import Report, RunSettings, ZooModel
 
 
 # ===================================================================== data
@@ -55,31 +53,17 @@ def feature_names(kind: str) -> list[str]:
 
 
 # ===================================================================== fit
-def _map_draws(ts, cfg: SearchConfig, settings: RunSettings) -> Draws:
-    """RPROP MAP and draws from its Laplace approximation, with the exact log posterior of each draw as lp."""
-    nlp = si.negative_log_posterior(ts, cfg.feature, cfg.prior_scale)
-    t0 = time.perf_counter()
-    mfit = si.fit_map(ts, cfg.feature, cfg.prior_scale, steps=cfg.map_steps)
-    draws, _ = si.laplace_draws(ts, mfit, cfg.feature, cfg.prior_scale, settings.chains, settings.draws,
-                                settings.seed)
-    seconds = time.perf_counter() - t0 - mfit.compile_seconds
-    lp = -np.asarray(jax.vmap(jax.vmap(nlp))(jnp.asarray(draws))) * len(ts)
-    return Draws({"weights": draws}, {"lp": lp},
-                 {"sampling_seconds": float(seconds), "compile_seconds": float(mfit.compile_seconds),
-                  "map_grad_norm": mfit.grad_norm, "method": "RPROP MAP + Laplace draws"})
-
-
 def fit(sampler: str, markets, cfg: SearchConfig, settings: RunSettings):
     if sampler not in MODEL.samplers:
         raise ValueError(f"sampler: search has samplers {', '.join(MODEL.samplers)}, not {sampler!r}")
     ts = si.cached_training_set(markets, cfg)
     ex, loc, w = ts.observations()
     if sampler == "map":
-        result = _map_draws(ts, cfg, settings)
+        result = si.sample_map(ts, cfg.feature, cfg.prior_scale, settings.chains, settings.draws, settings.seed,
+                               steps=cfg.map_steps)
     else:
         result = si.nuts(ts, cfg.feature, cfg.prior_scale, settings.chains, settings.draws, settings.warmup,
                          settings.seed, settings.progress)
-        result.attrs["method"] = "NUTS"
     return result.to_inference_data(
         observed_data={"location": loc, "example": ex, "share": w},
         dims={"weights": ["local_model"], "location": ["observation"], "example": ["observation"],
@@ -127,6 +111,12 @@ def describe(idatas, markets, cfg) -> str:
         lines += [(f"Largest difference of posterior means between the samplers: "
                   f"{np.max(np.abs(a.mean(0) - b.mean(0))):.3g} (posterior sd up to {b.std(0).max():.3g})."), ""]
     return "\n".join(lines)
+
+
+def report(idatas, markets, cfg, out_dir, quick: bool = False) -> Report:
+    """The ``compare`` report hook: the figures of :func:`plot` and the text of :func:`describe` (no extra
+    sampler runs, so ``quick`` changes nothing)."""
+    return Report(plot(idatas, markets, cfg, out_dir), describe(idatas, markets, cfg))
 
 
 # ===================================================================== chapter verb
@@ -217,8 +207,7 @@ MODEL = ZooModel(
     load_config=load_config,
     fit=fit,
     compare_vars=("weights",),
-    plot=plot,
     demo_settings=RunSettings(chains=2, draws=200, warmup=200, seed=0, progress=False),
-    describe=describe,
+    report=report,
     add_commands=add_commands,
 )
