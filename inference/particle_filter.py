@@ -55,6 +55,8 @@ class FilterOutput(NamedTuple):
     n_resampled: np.ndarray  # (B,) how many times each filter resampled
     summaries: list  # what ``summarize(t, x, log_w)`` returned at every step (empty without it)
     history: tuple | None = None  # with ``trace``: (traces (T, B, N, k), ancestors (T, B, N)); ``ancestral_path``
+    interrupted: bool = False  # a KeyboardInterrupt stopped the filter after ``n_steps_done`` steps
+    n_steps_done: int = 0  # steps filtered (``model.n_steps`` unless interrupted)
 
 
 def ancestral_path(history: tuple, index: np.ndarray) -> np.ndarray:
@@ -130,8 +132,10 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
     Step t: (t >= 1) resample the filters whose n_eff < ess_fraction * N (Liu-West move if ``model.static``),
     propagate by ``transition``, then reweight by ``log_observation``. ``trace(x)`` (B, N, k), when given, is
     kept at every step together with each particle's ancestor index (memory T * B * N * (k + 1) numbers; trace
-    float32 to halve it): ``FilterOutput.history``. An interruption (KeyboardInterrupt) returns the state reached
-    so far.
+    float32 to halve it): ``FilterOutput.history``. A KeyboardInterrupt stops the filter at the end of the last
+    finished step and returns that state, with ``interrupted`` True and ``n_steps_done`` the steps finished (and a
+    line saying so); one before the first step finished is re-raised. The progress bar (``progress``) advances
+    once per step.
     """
     if not isinstance(n_particles, (int, np.integer)) or n_particles < 2:
         raise ValueError(f"n_particles must be an integer >= 2, got {n_particles!r}")
@@ -148,37 +152,54 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
     log_evidence = np.zeros(n_batch)
     n_resampled = np.zeros(n_batch, dtype=int)
     summaries, traces, ancestors = [], [], []
-    steps = tqdm(range(model.n_steps), disable=not progress, desc="particle filter", leave=False)
+    done, interrupted = 0, False
+    bar = tqdm(total=model.n_steps, disable=not progress, desc="particle filter", leave=False)
     try:
-        for t in steps:
-            parent = np.broadcast_to(np.arange(n_particles, dtype=np.int32), (n_batch, n_particles))
+        for t in range(model.n_steps):
+            # a step works on its own names and is committed at its end, so that an interruption inside it
+            # leaves the state of the steps finished before
+            x_t, log_w_t, parent = x, log_w, np.broadcast_to(np.arange(n_particles, dtype=np.int32),
+                                                            (n_batch, n_particles))
+            resampled = None
             if t > 0:
-                w = np.exp(log_w)  # normalized
+                w = np.exp(log_w_t)  # normalized
                 need = 1.0 / np.sum(w * w, axis=-1) < ess_fraction * n_particles
                 if need.any():
-                    x, log_w, idx = _resample_rows(rng, model, x, log_w, need, liu_west_gamma)
-                    n_resampled += need
+                    x_t, log_w_t, idx = _resample_rows(rng, model, x_t, log_w_t, need, liu_west_gamma)
+                    resampled = need
                     if trace is not None:
                         parent = parent.copy()
                         parent[need] = idx
-                x = model.transition(rng, t, x)
+                x_t = model.transition(rng, t, x_t)
+            traced = np.asarray(trace(x_t)) if trace is not None else None
+            log_g = np.asarray(model.log_observation(t, x_t), dtype=float)
+            log_w_t = log_w_t + log_g
+            norm = logsumexp(log_w_t, axis=-1)
+            log_w_t = log_w_t - norm[:, None]
+            summary = summarize(t, x_t, log_w_t) if summarize is not None else None
+            x, log_w, log_evidence = x_t, log_w_t, log_evidence + norm  # commit step t
+            if resampled is not None:
+                n_resampled = n_resampled + resampled
             if trace is not None:
-                traces.append(np.asarray(trace(x)))
+                traces.append(traced)
                 ancestors.append(parent)
-            log_g = np.asarray(model.log_observation(t, x), dtype=float)
-            log_w = log_w + log_g
-            norm = logsumexp(log_w, axis=-1)
-            log_evidence += norm
-            log_w = log_w - norm[:, None]
             if summarize is not None:
-                summaries.append(summarize(t, x, log_w))
+                summaries.append(summary)
+            done = t + 1
+            bar.update(1)
     except KeyboardInterrupt:
-        pass
+        interrupted = True
+        if done == 0:
+            raise KeyboardInterrupt("particle filter interrupted before its first step finished") from None
+        tqdm.write(f"particle filter interrupted after {done} of {model.n_steps} steps: keeping the state reached "
+                   "(filtered on those steps' observations only)")
+    finally:
+        bar.close()
     history = None
     if trace is not None and traces:
         steps_done = min(len(traces), len(ancestors))
         history = (np.stack(traces[:steps_done]), np.stack(ancestors[:steps_done]))
-    return FilterOutput(x, log_w, log_evidence, n_resampled, summaries, history)
+    return FilterOutput(x, log_w, log_evidence, n_resampled, summaries, history, interrupted, done)
 
 
 def _resample_rows(rng, model, x, log_w, need, gamma):

@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from spatialzoo.config import check_values
 from spatialzoo.data.rfid import RFIDLog, check_tags_known, relative_position
 from spatialzoo.inference import particle_filter as pf
 from spatialzoo.inference import runner
@@ -246,6 +247,15 @@ class TagMap(NamedTuple):
     particles: np.ndarray  # (R, G, N, 2)
     log_weights: np.ndarray  # (R, G, N)
     undetected: list  # tags of the world never detected (not mapped)
+    interrupted: bool = False  # a KeyboardInterrupt stopped the filters early (``particle_filter.run``)
+    n_steps_done: int | None = None  # filter steps finished, of ``n_steps`` (None: not recorded)
+    n_steps: int | None = None
+
+
+# ``MappingSettings``' checks: the rules of ``fit rfid``'s config keys (``models.rfid.CONFIG_RULES``, one copy)
+# under ``MappingSettings``' names (its ``outlier`` is the config's ``map_outlier``)
+MAPPING_RULES = {"init": sensor_models.CONFIG_RULES["init"], "max_range": sensor_models.CONFIG_RULES["max_range"],
+                 "outlier": sensor_models.CONFIG_RULES["map_outlier"]}
 
 
 @dataclass(frozen=True)
@@ -254,12 +264,13 @@ class MappingSettings:
     half-width ``max_range`` around the first detection pose, then one reading after the other) or "readings"
     (``ReadingsTagMapping``: from all of a tag's detections at once; it cannot be stranded by an early, far
     reading). The defaults are the thesis' (4 m box, as in its experiments); ``fit rfid`` and ``rfid bootstrap``
-    use ``models.rfid.READ_RANGE`` and "readings". ``outlier`` (eps in [0, 1); 0 = the thesis' Eq. 3.3, which the NUTS twin also
-    targets): score detections by (1 - eps) p(z | Delta) + eps p_out(z). A tag first detected from far away
-    (through a shelf, down an aisle) otherwise pulls the whole cloud of its filter into the antenna's lobe, and
-    the Liu-West moves cannot bring it back metres later: in the simulated supermarket 28 of 348 tags ended more
-    than 1 m off (mostly 2-4 m, at shelf ends), with a batch log-likelihood ~1000 below that of the true
-    location (issue 5)."""
+    use ``models.rfid.READ_RANGE`` and "readings". ``init``, ``max_range`` (0.5-20 m) and ``outlier`` are checked
+    by the rules of ``fit rfid``'s config (``MAPPING_RULES``). ``outlier`` (eps in [0, 1); 0 = the thesis' Eq.
+    3.3, which the NUTS twin also targets): score detections by (1 - eps) p(z | Delta) + eps p_out(z). A tag
+    first detected from far away (through a shelf, down an aisle) otherwise pulls the whole cloud of its filter
+    into the antenna's lobe, and the Liu-West moves cannot bring it back metres later: in the simulated
+    supermarket 28 of 348 tags ended more than 1 m off (mostly 2-4 m, at shelf ends), with a batch
+    log-likelihood ~1000 below that of the true location (issue 5)."""
 
     n_particles: int = 500
     negative: bool = False
@@ -269,12 +280,7 @@ class MappingSettings:
     init: str = "first"  # "first": the thesis' filter (``TagMapping``); "readings": ``ReadingsTagMapping``
 
     def __post_init__(self):
-        if self.init not in sensor_models.INITS:
-            raise ValueError(f"init must be one of {sensor_models.INITS}, got {self.init!r}")
-        if not (isinstance(self.max_range, (int, float)) and self.max_range > 0):
-            raise ValueError(f"max_range must be a positive number of metres, got {self.max_range!r}")
-        if not (isinstance(self.outlier, (int, float)) and 0.0 <= self.outlier < 1.0):
-            raise ValueError(f"outlier must be a number in [0, 1), got {self.outlier!r}")
+        check_values(vars(self), MAPPING_RULES)
 
 
 def mapped_tag_ids(log: RFIDLog) -> list:
@@ -298,7 +304,36 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
     lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)
     mean, _ = pf.weighted_mean_cov(parts[0], lw[0])
-    return TagMap(ids, mean, parts, lw, undetected)
+    return TagMap(ids, mean, parts, lw, undetected, out.interrupted, out.n_steps_done, model.n_steps)
+
+
+def sample_pf(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingSettings, *, chains: int,
+              draws: int, seed: int = 0, progress: bool = False) -> Draws:
+    """``fit rfid --sampler pf``: ``chains`` independent runs of the tag filters (``map_tags`` replicas, seed
+    ``seed``), each tag's weighted particles resampled into ``draws`` equally weighted draws
+    (``particle_filter.resample_draws``, generator ``default_rng([seed, 1])``). Returns ``Draws``: posterior
+    tag_x, tag_y (chain, draw, G) (tags in ``mapped_tag_ids`` order), sample_stats final_ess (each filter's
+    effective sample size at its end, repeated over the draws), attrs sampling_seconds (filters and resampling),
+    compile_seconds 0.0, n_particles and interrupted (0/1: a KeyboardInterrupt stopped the filters, whose draws
+    then hold the readings of the finished steps only; a warning says so)."""
+    import time
+    import warnings
+
+    start = time.perf_counter()
+    tm = map_tags(log, sensor, settings, seed=seed, replicas=chains, progress=progress)
+    n_tags, n = len(tm.tag_ids), settings.n_particles
+    rng = np.random.default_rng([seed, 1])
+    flat = pf.resample_draws(rng, tm.particles.reshape(-1, n, 2), tm.log_weights.reshape(-1, n), draws)
+    xy = flat.reshape(chains, n_tags, draws, 2).transpose(0, 2, 1, 3)
+    seconds = time.perf_counter() - start
+    if tm.interrupted:
+        warnings.warn(f"rfid pf: interrupted after {tm.n_steps_done} of {tm.n_steps} filter steps; the draws are "
+                      "of the partly filtered posterior (attrs interrupted = 1)", RuntimeWarning, stacklevel=2)
+    ess = np.stack([pf.effective_sample_size(w) for w in tm.log_weights])  # (chain, tag)
+    return Draws({"tag_x": xy[..., 0], "tag_y": xy[..., 1]},
+                 {"final_ess": np.broadcast_to(ess[:, None, :], xy.shape[:3])},
+                 {"sampling_seconds": float(seconds), "compile_seconds": 0.0, "n_particles": n,
+                  "interrupted": int(tm.interrupted)})
 
 
 def tag_spreads(tag_map: TagMap) -> np.ndarray:
@@ -568,7 +603,14 @@ class Localization(pf.StateSpaceModel):
 
 
 def _wrap_small(a: np.ndarray) -> np.ndarray:
-    """Angles into [-pi, pi) (in place) for angles that lie within one turn of it, as after one motion step."""
+    """Angles into [-pi, pi) (in place) for angles that lie within one turn of it, as after one motion step.
+
+    A deliberate variant of ``spatialzoo.numeric.wrap_angle``, kept for the MCL's inner loop (every particle,
+    every cycle, per antenna): in place and only the few angles outside [-pi, pi) shifted, ~8x faster (5 us
+    against 41 us for 2,500 headings), and exact where ``wrap_angle`` rounds: an angle a outside the interval
+    becomes a -/+ 2 pi here, (a + pi) mod 2 pi - pi there, which differ in the last bit for ~3 % of the wrapped
+    angles; the inside ones are left untouched. Swapping would change the MCL's draws (resampling decisions
+    follow the weights to the last bit)."""
     for out, shift in ((a >= np.pi, -2 * np.pi), (a < -np.pi, 2 * np.pi)):
         if out.any():
             a[out] += shift

@@ -196,3 +196,44 @@ def test_ancestral_paths_follow_the_genealogy():
     assert np.array_equal(np.diff(path), np.ones(29)) and path[0] % 1000 == 0
     assert any(not np.array_equal(a[0], np.arange(50)) for a in ancestors)
     assert out.summaries == [] and pf.run(Counter(3), 5).history is None
+
+
+def _interrupt_on_update(monkeypatch, at):
+    """Make the particle filter's progress bar raise KeyboardInterrupt on its ``at``-th update (one per step)."""
+    from tqdm.auto import tqdm
+
+    calls = {"n": 0}
+    original = tqdm.update
+
+    def interrupting_update(self, k=1):
+        calls["n"] += 1
+        if calls["n"] == at:
+            raise KeyboardInterrupt
+        return original(self, k)
+
+    monkeypatch.setattr(tqdm, "update", interrupting_update)
+
+
+def test_interrupt_keeps_the_steps_finished_and_says_so(monkeypatch, capsys):
+    """A KeyboardInterrupt during the third step returns the state after that step, flagged ``interrupted``
+    with ``n_steps_done`` 3 and a line saying so, the same state as a filter over the first three steps only;
+    one before the first step finished is re-raised."""
+    ys = _simulate(40)
+    whole = pf.run(Counter(30), 50, seed=0, trace=lambda x: x.copy(), summarize=lambda t, x, lw: t)
+    assert not whole.interrupted and whole.n_steps_done == 30
+    _interrupt_on_update(monkeypatch, 3)
+    out = pf.run(Counter(30), 50, seed=0, trace=lambda x: x.copy(), summarize=lambda t, x, lw: t)
+    assert out.interrupted and out.n_steps_done == 3
+    assert out.summaries == [0, 1, 2] and out.history[0].shape == (3, 1, 50, 1)
+    assert "interrupted after 3 of 30 steps" in capsys.readouterr().out
+    monkeypatch.undo()
+    short = pf.run(Counter(3), 50, seed=0)
+    assert np.array_equal(out.particles, short.particles) and np.array_equal(out.log_weights, short.log_weights)
+    assert np.array_equal(out.log_evidence, short.log_evidence)
+
+    class InterruptedAtOnce(LinearGaussian):
+        def log_observation(self, t, x):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        pf.run(InterruptedAtOnce(ys, 2), 100, seed=0)

@@ -94,8 +94,8 @@ def _pf_idata(log, sensor, chains=4, draws=1000, n_particles=3000, seed=0):
 def _nuts_idata(log, sensor, chains=4, draws=400, warmup=300, seed=0):
     settings = inf.MappingSettings()  # the prior box of ``_pf_idata``'s filter
     low, high = inf.prior_boxes(log.antenna_poses(), inf.detections(log, ["A"]), 1, settings.max_range, settings.init)
-    samples, _, _ = inf.nuts_tag_locations(log, sensor, ["A"], low, high, chains=chains, draws=draws, warmup=warmup,
-                                           seed=seed, chain_method="vectorized")
+    samples = inf.nuts_tag_locations(log, sensor, ["A"], low, high, chains=chains, draws=draws, warmup=warmup,
+                                     seed=seed, chain_method="vectorized").posterior
     return az.from_dict(posterior={k: v[..., 0] for k, v in samples.items()})
 
 

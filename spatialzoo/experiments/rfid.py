@@ -55,8 +55,17 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
                   table=None, map_outlier=MAP_OUTLIER, max_range=READ_RANGE, init="first"):
     """Bootstrapping on ``log`` for each kind (skipped when ``table`` holds earlier results), plus the
     semi-autonomous reference errors; returns (table, reference). ``init``: the tag filters' initial law
-    (``inference.rfid.MappingSettings``; "first" reproduces the measurements below). A log without true tags
-    gives NaN errors and divergences and no reference (``bootstrap_runs``).
+    (``inference.rfid.MappingSettings``). A log without true tags gives NaN errors and divergences and no
+    reference (``bootstrap_runs``).
+
+    ``init`` defaults to "first", the thesis' sequential filter (Sec. 3.3), unlike ``rfid bootstrap``'s
+    "readings", on purpose: this is the bootstrap of ``rfid evaluate`` (Fig. 3.6), which reproduces the thesis'
+    setting, and on the office log "first" is also the better-measured one for bootstrapping (300 particles,
+    (7 m, 0.3), iteration 25, seeds 0/100/200: combined 0.164/0.153/0.177 m with "first" against
+    0.304/0.314/0.267 m with "readings", detection 0.284/0.291/0.308 against 0.495/0.483/0.575 m, RSSI
+    0.109/0.109/0.112 against 0.109/0.110/0.110 m; the semi-autonomous reference, combined, 0.078/0.078/0.079
+    against 0.071/0.072/0.073 m). "readings" is ``rfid bootstrap``'s default for a user's log because it cannot
+    be stranded by a tag's first, far reading (issue 13).
 
     The tags are mapped, in the bootstrap and in the reference alike, (a) from an initial box of half-width
     ``max_range`` (Sec. 3.3: "bounded by the maximum reading range of the antenna"; ``MappingSettings``'
@@ -64,10 +73,11 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
     read 4.3-6.3 m away, misses the true location) and (b) robustly, ``MappingSettings.outlier`` =
     ``map_outlier`` (0 = the thesis' Eq. 3.3; an addition): a tag first read far away otherwise pulls its cloud
     into the lobe of a learned model. Which tag then ends metres off changes from seed to seed and iteration to
-    iteration, and that one tag decided the combined curve. Office log, 300 particles, combined, mean tag error
-    at iteration 25 for seeds 0/100/200: 0.642/0.378/0.365 m with (4 m, 0), 0.256/0.306/0.281 m with (4 m, 0.3),
-    0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off). With (7 m, 0.3), seed 0, detection ends at 0.291 m
-    and RSSI at 0.110 m (semi-autonomous: 0.081/0.202/0.081 m): unlike Fig. 3.6 the combined bootstrap still
+    iteration, and that one tag decided the combined curve. Office log, 300 particles, combined, init "first",
+    mean tag error at iteration 25 for seeds 0/100/200: 0.642/0.378/0.365 m with (4 m, 0), 0.256/0.306/0.281 m
+    with (4 m, 0.3), 0.167/0.167/0.159 m with (7 m, 0.3) (no tag > 1 m off; 0.164/0.153/0.177 m remeasured with
+    the current code, above). With (7 m, 0.3), seed 0, detection ends at 0.291 m and RSSI at 0.110 m
+    (semi-autonomous: 0.081/0.202/0.081 m): unlike Fig. 3.6 the combined bootstrap still
     ends behind RSSI-only: it converges more slowly from the cone model (0.53 m at iteration 0 against 0.32 m,
     still 0.14 m after 50 iterations) to a worse model (mapped by its RSSI part alone: 0.155 m; the RSSI
     bootstrap's model mapped as combined: 0.116 m; 3 seeds each)."""
@@ -327,7 +337,10 @@ def evaluate(out, *, iterations=25, map_particles=300, particles=2500, scale=1.0
              pose_noise=inference.DEFAULT_POSE_NOISE[0], outlier=inference.DEFAULT_OUTLIER, reuse_bootstrap=False,
              seed=0, progress=True) -> str:
     """Figs. 3.6 and 3.8 (``spatialzoo rfid evaluate``): bootstrapping on the office log, negative information,
-    localization on the supermarket test logs; writes bootstrap.csv/.png, negative_information.csv,
+    localization on the supermarket test logs. The bootstrap maps the tags with the thesis' sequential filter
+    (init "first", ``run_bootstrap``'s default, not ``rfid bootstrap``'s "readings"): Fig. 3.6 reproduces the
+    thesis' setting, and on the office log "first" bootstraps better (combined 0.16 against 0.30 m at iteration
+    25; measurements in ``run_bootstrap``). Writes bootstrap.csv/.png, negative_information.csv,
     localization.csv/.png, localization_summary.csv, trajectory.png and evaluation.md in ``out``; returns the
     markdown. ``reuse_bootstrap`` takes bootstrap.csv and negative_information.csv from ``out``."""
     import pandas as pd
@@ -346,7 +359,7 @@ def evaluate(out, *, iterations=25, map_particles=300, particles=2500, scale=1.0
         except FileNotFoundError:
             raise ValueError(f"--reuse-bootstrap: no bootstrap.csv and negative_information.csv in {out}") from None
     boot, reference = run_bootstrap(office, iterations, map_particles, seed, progress=progress,
-                                    table=earlier)
+                                    table=earlier, init="first")  # the thesis' filter: see the docstring
     boot.to_csv(out / "bootstrap.csv", index=False)
     save(plot_bootstrap(boot, reference), out / "bootstrap.png")
     if earlier is None:
@@ -371,7 +384,8 @@ def evaluate(out, *, iterations=25, map_particles=300, particles=2500, scale=1.0
     last = boot[boot.iteration == boot.iteration.max()]
     text = ["# RFID evaluation (simulated)", "",
             (f"Office log: {office.duration:.0f} s, {len(office.readings)} detections; bootstrapping "
-             f"{iterations} iterations, {map_particles} particles per tag."), "",
+             f"{iterations} iterations, {map_particles} particles per tag (init first, the thesis' sequential "
+             "filter)."), "",
             markdown_table(last.drop(columns=["iteration"])), "",
             "Semi-autonomous reference tag error [m]: " + ", ".join(f"{k} {v:.3f}" for k, v in reference.items()),
             "", "Negative information (semi-autonomous model):", "", markdown_table(neg), "",

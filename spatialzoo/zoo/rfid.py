@@ -13,7 +13,6 @@ Both samplers put the same uniform prior on each tag, the box of ``inference.rfi
 (the experiments live in ``spatialzoo.experiments.rfid``; this module holds config, dispatch and the fit).
 """
 
-import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -22,9 +21,7 @@ import numpy as np
 from spatialzoo.data import rfid as data
 from spatialzoo.experiments import rfid as experiments
 from spatialzoo.figures import save
-from spatialzoo.inference import particle_filter as pf
 from spatialzoo.inference import rfid as inference
-from spatialzoo.inference.runner import Draws
 from spatialzoo.models import rfid as models
 from spatialzoo.models.rfid import RFIDConfig, load_config
 from spatialzoo.zoo import Report, RunSettings, ZooModel
@@ -57,23 +54,6 @@ def mapping_settings(cfg: RFIDConfig) -> inference.MappingSettings:
                                      cfg.map_outlier, cfg.init)
 
 
-def _pf_draws(log, sensor, cfg: RFIDConfig, settings: RunSettings, n_tags: int) -> Draws:
-    mapping = mapping_settings(cfg)
-    start = time.perf_counter()
-    tm = inference.map_tags(log, sensor, mapping, seed=settings.seed, replicas=settings.chains,
-                            progress=settings.progress)
-    rng = np.random.default_rng([settings.seed, 1])
-    flat_p = tm.particles.reshape(-1, cfg.n_particles, 2)
-    flat_w = tm.log_weights.reshape(-1, cfg.n_particles)
-    draws = pf.resample_draws(rng, flat_p, flat_w, settings.draws)
-    draws = draws.reshape(settings.chains, n_tags, settings.draws, 2).transpose(0, 2, 1, 3)
-    seconds = time.perf_counter() - start
-    ess = np.stack([pf.effective_sample_size(w) for w in tm.log_weights])  # (chain, tag)
-    return Draws({"tag_x": draws[..., 0], "tag_y": draws[..., 1]},
-                 {"final_ess": np.broadcast_to(ess[:, None, :], draws.shape[:3])},
-                 {"sampling_seconds": float(seconds), "compile_seconds": 0.0, "n_particles": cfg.n_particles})
-
-
 def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings):
     if sampler not in MODEL.samplers:
         raise ValueError(f"sampler: rfid has samplers {', '.join(MODEL.samplers)}, not {sampler!r}")
@@ -85,7 +65,8 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
     ids = inference.mapped_tag_ids(log)
     det = inference.detections(log, ids)
     if sampler == "pf":
-        result = _pf_draws(log, sensor, cfg, settings, len(ids))
+        result = inference.sample_pf(log, sensor, mapping_settings(cfg), chains=settings.chains,
+                                     draws=settings.draws, seed=settings.seed, progress=settings.progress)
     else:
         low, high = inference.prior_boxes(log.antenna_poses(), det, len(ids), cfg.max_range, cfg.init)
         result = inference.nuts_tag_locations(
@@ -219,7 +200,8 @@ def add_commands(subparsers) -> None:
                       help="unit of readings.rssi: linear (received power, positive) or dbm")
     boot.add_argument("--init", default="readings", choices=models.INITS,
                       help="tag filters' initial law: readings (all of a tag's detections; cannot be stranded by "
-                           "an early far reading) or first (the thesis: box around the first detection)")
+                           "an early far reading) or first (the thesis: box around the first detection; rfid "
+                           "evaluate's, which bootstraps the office log better)")
     boot.add_argument("--kind", default="all", choices=("all",) + models.KINDS)
     boot.add_argument("--iterations", type=int, default=25)
     boot.add_argument("--particles", type=int, default=300)
@@ -261,7 +243,13 @@ def add_commands(subparsers) -> None:
     _add_mcl_arguments(loc)
     loc.add_argument("--out", type=Path, required=True)
     loc.set_defaults(func=_cmd_localize)
-    ev = sub.add_parser("evaluate", help="Figs. 3.6 and 3.8: bootstrapping and localization, CSV and plots")
+    ev = sub.add_parser("evaluate", help="Figs. 3.6 and 3.8: bootstrapping and localization, CSV and plots",
+                        description="Figs. 3.6 and 3.8 on the simulated office log and supermarket. The bootstrap "
+                                    "maps the tags with the thesis' sequential filter (init first), not rfid "
+                                    "bootstrap's default (init readings): Fig. 3.6 reproduces the thesis' "
+                                    "setting, and on the office log init first also bootstraps better (combined "
+                                    "0.16 m against 0.30 m after 25 iterations, 3 seeds; "
+                                    "spatialzoo.experiments.rfid.run_bootstrap).")
     ev.add_argument("--iterations", type=int, default=25)
     ev.add_argument("--map-particles", type=int, default=300)
     ev.add_argument("--particles", type=int, default=2500)
@@ -274,7 +262,6 @@ def add_commands(subparsers) -> None:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", type=Path, required=True)
     ev.set_defaults(func=_cmd_evaluate)
-
 
 
 def report(idatas, log, config, out_dir: Path, quick: bool = False) -> Report:
