@@ -7,6 +7,7 @@ import arviz as az
 import numpy as np
 
 from spatialzoo.data import dpgmm as data
+from spatialzoo.figures import save
 from spatialzoo.inference import dpgmm as inference
 from spatialzoo.inference import dpgmm_subcluster
 from spatialzoo.models import dpgmm as model
@@ -54,7 +55,7 @@ def co_assignment(idata: az.InferenceData) -> np.ndarray:
 
 def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=120):
     """Fig. 2.5's two panels for one state: the posterior predictive density of a new point given (x, c), and
-    the most likely cluster of a new point (red: a new cluster)."""
+    the most likely cluster of a new point (red: a new cluster). Returns the two axes."""
     import matplotlib.pyplot as plt
 
     lo, hi = x.min(axis=0) - 0.02, x.max(axis=0) + 0.02
@@ -72,6 +73,7 @@ def plot_predictive(ax_density, ax_cluster, x, assignment, config, resolution=12
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
+    return ax_density, ax_cluster
 
 
 def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> list[Path]:
@@ -79,7 +81,7 @@ def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> li
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)
-    fig, axes = plt.subplots(len(idatas), 2, figsize=(8, 4 * len(idatas)), squeeze=False)
+    _, axes = plt.subplots(len(idatas), 2, figsize=(8, 4 * len(idatas)), squeeze=False)
     for row, (sampler, idata) in enumerate(idatas.items()):
         lj = idata.posterior["log_joint"].values
         chain, draw = np.unravel_index(np.argmax(lj), lj.shape)
@@ -87,12 +89,9 @@ def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> li
         plot_predictive(axes[row, 0], axes[row, 1], x, assignment, config)
         axes[row, 0].set_title(f"{sampler}: predictive density (best draw)")
         axes[row, 1].set_title(f"{sampler}: most likely cluster (red = new)")
-    fig.tight_layout()
-    paths = [out_dir / "dpgmm_predictive.png"]
-    fig.savefig(paths[0], dpi=90)
-    plt.close(fig)
+    paths = [save(axes, out_dir / "dpgmm_predictive.png", dpi=90)]
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    _, ax = plt.subplots(figsize=(6, 3.5))
     top = max(int(idata.posterior["n_clusters"].max()) for idata in idatas.values())
     ks = np.arange(1, top + 1)
     width = 0.8 / len(idatas)
@@ -102,10 +101,7 @@ def plot(idatas: Mapping[str, az.InferenceData], x, config, out_dir: Path) -> li
     ax.set_xlabel("occupied clusters")
     ax.set_ylabel("posterior probability")
     ax.legend()
-    fig.tight_layout()
-    paths.append(out_dir / "dpgmm_n_clusters.png")
-    fig.savefig(paths[1], dpi=90)
-    plt.close(fig)
+    paths.append(save(ax, out_dir / "dpgmm_n_clusters.png", dpi=90))
     return paths
 
 
