@@ -11,6 +11,8 @@ import math
 import numpy as np
 from numba import njit
 
+from spatialzoo.numeric import wrap_angle
+
 LOG_PI = math.log(math.pi)
 
 
@@ -211,9 +213,7 @@ def match_log_q(pair_t, logpm, centre, theta, t, cx, cy, th, var, log_norm, kapp
     return logsumexp(g[:m]) if m else -np.inf
 
 
-@njit(cache=True)
-def _wrap(theta):
-    return (theta + math.pi) % (2 * math.pi) - math.pi
+_wrap = njit(cache=True)(wrap_angle)  # ``spatialzoo.numeric.wrap_angle``, compiled
 
 
 @njit(cache=True)
