@@ -765,23 +765,16 @@ def summarize(state: State, problem: Problem) -> dict:
 
 # --- chains ---------------------------------------------------------------------------------------------------
 
-class ChainResult(Draws):
-    """``run_chains``' result, a ``runner.Draws``: posterior = ``summarize``'s variables, sample_stats = ``lp``
-    (the log joint) and per move ``proposed_<move>`` / ``accepted_<move>`` counts per draw, attrs =
-    sampling_seconds, compile_seconds (0: nothing is compiled ahead) and interrupted, last_state = each chain's
-    final ``State``, extra["kept"] = per chain ``keep(state, problem)`` of each kept draw (None without ``keep``).
-    The properties name these fields as the chapter's code does."""
+class SceneDraws(Draws):
+    """A scene sampler's ``runner.Draws`` with read-only properties in the chapter's names: ``draws`` (the
+    posterior: ``summarize``'s variables), ``final_states`` (last_state: each chain's final ``State``),
+    ``sampling_seconds`` and ``interrupted`` (attrs)."""
 
     __slots__ = ()
 
     @property
     def draws(self) -> dict:
         return self.posterior
-
-    @property
-    def counts(self) -> dict:
-        """move -> (proposed (chain, draw), accepted (chain, draw))."""
-        return {m: (self.sample_stats[f"proposed_{m}"], self.sample_stats[f"accepted_{m}"]) for m in MOVES}
 
     @property
     def final_states(self) -> list:
@@ -794,6 +787,20 @@ class ChainResult(Draws):
     @property
     def interrupted(self) -> bool:
         return bool(self.attrs["interrupted"])
+
+
+class ChainResult(SceneDraws):
+    """``run_chains``' result: posterior = ``summarize``'s variables, sample_stats = ``lp`` (the log joint) and
+    per move ``proposed_<move>`` / ``accepted_<move>`` counts per draw, attrs = sampling_seconds,
+    compile_seconds (0: nothing is compiled ahead) and interrupted, last_state = each chain's final ``State``,
+    extra["kept"] = per chain ``keep(state, problem)`` of each kept draw (None without ``keep``)."""
+
+    __slots__ = ()
+
+    @property
+    def counts(self) -> dict:
+        """move -> (proposed (chain, draw), accepted (chain, draw))."""
+        return {m: (self.sample_stats[f"proposed_{m}"], self.sample_stats[f"accepted_{m}"]) for m in MOVES}
 
     @property
     def kept(self) -> list | None:

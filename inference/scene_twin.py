@@ -96,7 +96,7 @@ class Truncation(NamedTuple):
 DEFAULT_TRUNCATION = Truncation()
 
 
-class TwinResult(runner.Draws):
+class TwinResult(I.SceneDraws):
     """``run_twin``'s result, a ``runner.Draws``: posterior = each kept draw converted to the exact model's
     variables (``inference.scene.summarize``), sample_stats = the NUTS statistics as az.from_numpyro names them
     (``runner.numpyro_stats``: acceptance_rate, step_size, tree_depth, n_steps, diverging, energy, lp), attrs =
@@ -104,13 +104,9 @@ class TwinResult(runner.Draws):
     the block in which warm-up ends), compile_seconds (initial states and ahead-of-time compilation) and
     interrupted, last_state = the exact ``State`` of each chain's last draw, extra = {"samples": the numpyro sites
     (constrained, (chain, draw, ...)), "final_structures": per chain the last draw's structure in the twin's
-    labels (type k, part p)}. The properties name these fields as the chapter's code does."""
+    labels (type k, part p)}."""
 
     __slots__ = ()
-
-    @property
-    def draws(self) -> dict:
-        return self.posterior
 
     @property
     def stats(self) -> dict:
@@ -125,24 +121,12 @@ class TwinResult(runner.Draws):
         return self.extra["final_structures"]
 
     @property
-    def final_states(self) -> list:
-        return self.last_state
-
-    @property
-    def sampling_seconds(self) -> float:
-        return self.attrs["sampling_seconds"]
-
-    @property
     def warmup_seconds(self) -> float:
         return self.attrs["warmup_seconds"]
 
     @property
     def compile_seconds(self) -> float:
         return self.attrs["compile_seconds"]
-
-    @property
-    def interrupted(self) -> bool:
-        return bool(self.attrs["interrupted"])
 
 
 # --- the circular angle ----------------------------------------------------------------------------------

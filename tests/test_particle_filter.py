@@ -198,30 +198,14 @@ def test_ancestral_paths_follow_the_genealogy():
     assert out.summaries == [] and pf.run(Counter(3), 5).history is None
 
 
-def _interrupt_on_update(monkeypatch, at):
-    """Make the particle filter's progress bar raise KeyboardInterrupt on its ``at``-th update (one per step)."""
-    from tqdm.auto import tqdm
-
-    calls = {"n": 0}
-    original = tqdm.update
-
-    def interrupting_update(self, k=1):
-        calls["n"] += 1
-        if calls["n"] == at:
-            raise KeyboardInterrupt
-        return original(self, k)
-
-    monkeypatch.setattr(tqdm, "update", interrupting_update)
-
-
-def test_interrupt_keeps_the_steps_finished_and_says_so(monkeypatch, capsys):
+def test_interrupt_keeps_the_steps_finished_and_says_so(monkeypatch, capsys, interrupt_progress):
     """A KeyboardInterrupt during the third step returns the state after that step, flagged ``interrupted``
     with ``n_steps_done`` 3 and a line saying so, the same state as a filter over the first three steps only;
     one before the first step finished is re-raised."""
     ys = _simulate(40)
     whole = pf.run(Counter(30), 50, seed=0, trace=lambda x: x.copy(), summarize=lambda t, x, lw: t)
     assert not whole.interrupted and whole.n_steps_done == 30
-    _interrupt_on_update(monkeypatch, 3)
+    interrupt_progress(3)
     out = pf.run(Counter(30), 50, seed=0, trace=lambda x: x.copy(), summarize=lambda t, x, lw: t)
     assert out.interrupted and out.n_steps_done == 3
     assert out.summaries == [0, 1, 2] and out.history[0].shape == (3, 1, 50, 1)

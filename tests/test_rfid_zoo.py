@@ -135,23 +135,12 @@ def test_cli_localize_refuses_unmapped_tags_before_the_setup(tmp_path, monkeypat
     assert "readings.tag: 1 tag(s) not in the tag map" in err and "X999" in err
 
 
-def test_fit_pf_reports_an_interrupt(office, monkeypatch):
+def test_fit_pf_reports_an_interrupt(office, monkeypatch, interrupt_progress):
     """An interrupted ``fit rfid --sampler pf`` (KeyboardInterrupt on the filters' third step, init first) keeps
     the partly filtered draws, with attrs interrupted = 1 and a warning; a finished one has interrupted = 0."""
-    from tqdm.auto import tqdm
-
     cfg = zoo_rfid.load_config({"n_particles": 50, "init": "first"})
     settings = RunSettings(chains=1, draws=20, seed=0, progress=False)
-    calls = {"n": 0}
-    original = tqdm.update
-
-    def interrupting_update(self, k=1):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return original(self, k)
-
-    monkeypatch.setattr(tqdm, "update", interrupting_update)
+    interrupt_progress(3)
     with pytest.warns(RuntimeWarning, match="interrupted after 3 of"):
         idata = zoo_rfid.fit("pf", office, cfg, settings)
     assert idata.posterior.attrs["interrupted"] == 1 and idata.posterior.tag_x.shape == (1, 20, 28)
