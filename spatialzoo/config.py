@@ -72,6 +72,11 @@ def number(low: float | None = None, high: float | None = None, *, low_open: boo
     return Constraint(check, expected)
 
 
+def optional(rule: Constraint) -> Constraint:
+    """``rule``, or None."""
+    return Constraint(lambda v: v is None or rule.check(v), f"{rule.expected} or null", rule.convert)
+
+
 def boolean() -> Constraint:
     return Constraint(lambda v: isinstance(v, bool), "true or false")
 
@@ -104,10 +109,12 @@ def load_dataclass(cls, raw: Mapping | None, constraints: Mapping[str, Constrain
     return obj
 
 
-def check_values(values: Mapping[str, Any], constraints: Mapping[str, Constraint], where: str | None = None):
+def check_values(values: Mapping[str, Any], constraints: Mapping[str, Constraint], where: str | None = None,
+                 sep: str = ": "):
     """Check ``values[name]`` by each constraint in the order of ``constraints`` (the same table as
     ``load_dataclass``'s, for function arguments and settings objects; ``values`` may hold more names);
-    ValueError("WHERE.NAME: must be EXPECTED, got VALUE") (no "WHERE." when None) on the first that fails."""
+    ValueError("WHERE.NAME: must be EXPECTED, got VALUE") (no "WHERE." when None; ``sep`` in place of ": ") on
+    the first that fails."""
     for name, rule in constraints.items():
         value = values[name]
         try:
@@ -115,7 +122,7 @@ def check_values(values: Mapping[str, Any], constraints: Mapping[str, Constraint
         except (TypeError, ValueError, IndexError):
             ok = False
         if not ok:
-            raise ValueError(f"{where + '.' if where else ''}{name}: must be {rule.expected}, got {value!r}")
+            raise ValueError(f"{where + '.' if where else ''}{name}{sep}must be {rule.expected}, got {value!r}")
 
 
 def read_json(path, fmt: str | None = None, what: str = "file"):

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from spatialzoo.config import check_values, integer, optional
+
 
 class Entry(NamedTuple):
     """One line of ``REGISTRY``: the adapter module and what the CLI prints before importing it."""
@@ -46,6 +48,13 @@ REGISTRY: dict[str, Entry] = {
 """Every model by name, in the order ``spatialzoo list`` prints them."""
 
 
+_POSITIVE = integer(low=1)._replace(expected="a positive integer")
+_NON_NEGATIVE = integer(low=0)._replace(expected="a non-negative integer")
+RUN_SETTINGS_RULES = {"chains": _POSITIVE, "draws": _POSITIVE, "warmup": _NON_NEGATIVE, "seed": _NON_NEGATIVE,
+                      "workers": optional(_POSITIVE)._replace(expected="a positive integer")}
+"""``RunSettings``' checks (``spatialzoo.config.check_values``): "NAME must be ..., got VALUE"."""
+
+
 @dataclass(frozen=True)
 class RunSettings:
     """Settings shared by every sampler: ``spatialzoo fit``'s --chains, --draws, --warmup, --seed, --workers
@@ -60,16 +69,7 @@ class RunSettings:
     workers: int | None = None
 
     def __post_init__(self):
-        for name in ("chains", "draws"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        if not isinstance(self.warmup, int) or self.warmup < 0:
-            raise ValueError(f"warmup must be a non-negative integer, got {self.warmup!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int)
-                                         or self.workers < 1):
-            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+        check_values(vars(self), RUN_SETTINGS_RULES, sep=" ")
 
 
 @dataclass(frozen=True)
