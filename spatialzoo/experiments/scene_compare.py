@@ -314,6 +314,7 @@ def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, ha
 
 
 RHAT_LIMIT = RHAT_FAIR  # the demo's 'fair' flag (spatialzoo.runner)
+EXACT_SWEEPS_TO_AGREE = 1500  # measured by scripts/bench_scene.py from the all-noise start (README)
 
 
 def convergence_verdict(variables: pd.DataFrame) -> str:
@@ -325,8 +326,11 @@ def convergence_verdict(variables: pd.DataFrame) -> str:
         bad = {v: r for v, r in zip(rows["variable"], rows["r_hat"]) if not r < RHAT_LIMIT}
         if bad:
             worst = ", ".join(f"{v} {r:.2f}" for v, r in bad.items())
+            hint = (f" On the 25 default tables, 4 exact chains of about {EXACT_SWEEPS_TO_AGREE} sweeps each agree "
+                    f"(rank R-hat < {RHAT_LIMIT} on log_joint, n_types and total_covers: scripts/bench_scene.py, "
+                    "10 minutes on 2 cores)." if sampler == "exact" else "")
             lines.append(f"**{sampler}: NOT CONVERGED** (rank R-hat >= {RHAT_LIMIT}: {worst}); its numbers below "
-                         "describe where its chains happen to be, not the posterior: run longer before comparing.")
+                         f"describe where its chains happen to be, not the posterior: run longer before comparing.{hint}")
         else:
             lines.append(f"{sampler}: chains agree (rank R-hat < {RHAT_LIMIT} on {', '.join(rows['variable'])}).")
     return "\n\n".join(lines)
