@@ -196,9 +196,8 @@ def run(model: StateSpaceModel, n_particles: int, seed: int | np.random.Generato
     finally:
         bar.close()
     history = None
-    if trace is not None and traces:
-        steps_done = min(len(traces), len(ancestors))
-        history = (np.stack(traces[:steps_done]), np.stack(ancestors[:steps_done]))
+    if trace is not None and traces:  # committed with each step: one trace and one ancestor row per step done
+        history = (np.stack(traces), np.stack(ancestors))
     return FilterOutput(x, log_w, log_evidence, n_resampled, summaries, history, interrupted, done)
 
 

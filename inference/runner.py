@@ -13,9 +13,10 @@ API
     chain; what a resumed run starts from), like numpyro's ``MCMC.last_state``; ``extra``: a sampler's outputs
     that are not per-draw arrays (e.g. values kept per draw, the twin's raw numpyro sites). ``draws[name]``
     looks a variable up in posterior, then sample_stats, then attrs. A chapter may subclass ``Draws`` to add
-    read-only properties naming these fields in its own terms (``inference.scene.ChainResult``). numpyro samplers name their statistics as ``az.from_numpyro`` does
-    (``acceptance_rate``, ``step_size``, ``tree_depth``, ``n_steps``, ``diverging``, ``energy``, ``lp``);
-    variables on the exact model's scale are added to the dicts after those.
+    read-only properties naming these fields in its own terms (``inference.scene.SceneDraws``). numpyro
+    samplers name their statistics as ``az.from_numpyro`` does (``acceptance_rate``, ``step_size``,
+    ``tree_depth``, ``n_steps``, ``diverging``, ``energy``, ``lp``); variables on the exact model's scale are
+    added to the dicts after those.
     ``draws.to_inference_data(observed_data=, dims=, coords=, attrs=)``: arviz InferenceData (attrs on the
     posterior group); ``draws.get_samples(group_by_chain=False)``: the posterior like numpyro's
     ``MCMC.get_samples``; ``draws.n_chains`` / ``draws.n_draws``.

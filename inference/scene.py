@@ -29,6 +29,7 @@ import numpy as np
 from scipy.special import i0e
 from tqdm.auto import tqdm
 
+from spatialzoo.config import WORKERS, check_values
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference.runner import Draws, numpy_seeds
@@ -913,8 +914,7 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     ``on_sweep(chain, state)``, called after every sweep, runs all chains in this process. ``keep(state,
     problem)`` (picklable) is evaluated on every kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps
     every completed draw, cut to the shortest chain."""
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    check_values({"workers": workers}, {"workers": WORKERS}, sep=" ")
     rngs = [np.random.default_rng(ss) for ss in numpy_seeds(seed, chains)]
     states = list(init_states) if init_states is not None else [empty_state(problem)] * chains
     if len(states) != chains:

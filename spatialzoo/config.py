@@ -72,9 +72,13 @@ def number(low: float | None = None, high: float | None = None, *, low_open: boo
     return Constraint(check, expected)
 
 
-def optional(rule: Constraint) -> Constraint:
-    """``rule``, or None."""
-    return Constraint(lambda v: v is None or rule.check(v), f"{rule.expected} or null", rule.convert)
+def count(low: int = 1) -> Constraint:
+    """An integer >= ``low`` (0 or 1), said as "a positive integer" / "a non-negative integer"."""
+    return integer(low=low)._replace(expected="a positive integer" if low == 1 else "a non-negative integer")
+
+
+WORKERS = Constraint(lambda v: v is None or count(1).check(v), "a positive integer")
+"""The processes running a sampler's chains: a positive integer, or None (one per chain, at most one per core)."""
 
 
 def boolean() -> Constraint:

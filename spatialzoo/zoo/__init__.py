@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from spatialzoo.config import check_values, integer, optional
+from spatialzoo.config import WORKERS, check_values, count
 
 
 class Entry(NamedTuple):
@@ -48,10 +48,7 @@ REGISTRY: dict[str, Entry] = {
 """Every model by name, in the order ``spatialzoo list`` prints them."""
 
 
-_POSITIVE = integer(low=1)._replace(expected="a positive integer")
-_NON_NEGATIVE = integer(low=0)._replace(expected="a non-negative integer")
-RUN_SETTINGS_RULES = {"chains": _POSITIVE, "draws": _POSITIVE, "warmup": _NON_NEGATIVE, "seed": _NON_NEGATIVE,
-                      "workers": optional(_POSITIVE)._replace(expected="a positive integer")}
+RUN_SETTINGS_RULES = {"chains": count(1), "draws": count(1), "warmup": count(0), "seed": count(0), "workers": WORKERS}
 """``RunSettings``' checks (``spatialzoo.config.check_values``): "NAME must be ..., got VALUE"."""
 
 
@@ -126,6 +123,15 @@ class Report(NamedTuple):
 
     figures: list
     markdown: str
+
+
+def report_of(plot: Callable, describe: Callable) -> Callable[..., Report]:
+    """The ``report`` hook of a model whose report is the figures of ``plot(idatas, data, config, out_dir)`` and
+    the text of ``describe(idatas, data, config)`` (no extra sampler runs, so ``quick`` changes nothing)."""
+    def report(idatas, data, config, out_dir, quick: bool = False) -> Report:
+        return Report(list(plot(idatas, data, config, out_dir)), describe(idatas, data, config))
+
+    return report
 
 
 def settings_for(settings: RunSettings | Mapping[str, RunSettings], sampler: str) -> RunSettings:

@@ -11,7 +11,7 @@ from spatialzoo.figures import save
 from spatialzoo.inference import dpgmm as inference
 from spatialzoo.inference import dpgmm_subcluster
 from spatialzoo.models import dpgmm as model
-from spatialzoo.zoo import Report, RunSettings, ZooModel
+from spatialzoo.zoo import RunSettings, ZooModel, report_of
 
 POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
 RUN_ATTRS = ("sampling_seconds", "compile_seconds", "capacity", "interrupted")
@@ -126,12 +126,6 @@ def describe(idatas: Mapping[str, az.InferenceData], x, config) -> str:
 DEMO_MCMC = RunSettings(chains=4, draws=300, warmup=200, seed=0, progress=False)  # exact and subcluster
 
 
-def report(idatas, x, config, out_dir: Path, quick: bool = False) -> Report:
-    """``compare``'s hook: the figures of ``plot`` and the text of ``describe`` (no extra runs, so ``quick`` is
-    not needed)."""
-    return Report(plot(idatas, x, config, out_dir), describe(idatas, x, config))
-
-
 MODEL = ZooModel(
     name="dpgmm",
     summary=("Dirichlet-process Gaussian mixture (Sec. 2.5.1, Fig. 2.5): collapsed Gibbs, sub-cluster split/merge "
@@ -141,7 +135,7 @@ MODEL = ZooModel(
     load_config=model.load_config,
     fit=fit,
     compare_vars=("n_clusters", "log_joint"),
-    report=report,
+    report=report_of(plot, describe),
     # NUTS warm-up of 150 iterations: numpyro's adaptation schedule in full (75 iterations to find the typical
     # set, a mass-matrix window, 50 to tune the step size); shorter warm-ups squeeze it into one window
     demo_settings={"exact": DEMO_MCMC, "subcluster": DEMO_MCMC,

@@ -24,7 +24,7 @@ from spatialzoo.figures import save
 from spatialzoo.inference import rfid as inference
 from spatialzoo.models import rfid as models
 from spatialzoo.models.rfid import RFIDConfig, load_config
-from spatialzoo.zoo import Report, RunSettings, ZooModel
+from spatialzoo.zoo import RunSettings, ZooModel, report_of
 
 
 def load_data(path: str | None) -> data.RFIDLog:
@@ -264,12 +264,6 @@ def add_commands(subparsers) -> None:
     ev.set_defaults(func=_cmd_evaluate)
 
 
-def report(idatas, log, config, out_dir: Path, quick: bool = False) -> Report:
-    """``compare``'s hook: the figures of ``plot`` and the text of ``describe`` (no extra runs, so ``quick`` is
-    not needed)."""
-    return Report(plot(idatas, log, config, out_dir), describe(idatas, log, config))
-
-
 MODEL = ZooModel(
     name="rfid",
     summary="RFID tag mapping from known poses (Ch. 3): per-tag particle filters vs NUTS",
@@ -278,7 +272,7 @@ MODEL = ZooModel(
     load_config=load_config,
     fit=fit,
     compare_vars=("tag_x", "tag_y"),
-    report=report,
+    report=report_of(plot, describe),
     demo_settings=RunSettings(chains=2, draws=200, warmup=200, seed=0, progress=False),
     check=in_unit,  # the readings in the config's RSSI unit, refused before any output is written
     add_commands=add_commands,

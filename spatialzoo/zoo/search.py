@@ -33,7 +33,7 @@ from spatialzoo.figures import axes_or_new, save
 from spatialzoo.inference import search as si
 from spatialzoo.models import search as sm
 from spatialzoo.models.search import SearchConfig, load_config
-from spatialzoo.zoo import Report, RunSettings, ZooModel
+from spatialzoo.zoo import RunSettings, ZooModel, report_of
 
 
 # ===================================================================== data
@@ -111,12 +111,6 @@ def describe(idatas, markets, cfg) -> str:
         lines += [(f"Largest difference of posterior means between the samplers: "
                   f"{np.max(np.abs(a.mean(0) - b.mean(0))):.3g} (posterior sd up to {b.std(0).max():.3g})."), ""]
     return "\n".join(lines)
-
-
-def report(idatas, markets, cfg, out_dir, quick: bool = False) -> Report:
-    """The ``compare`` report hook: the figures of :func:`plot` and the text of :func:`describe` (no extra
-    sampler runs, so ``quick`` changes nothing)."""
-    return Report(plot(idatas, markets, cfg, out_dir), describe(idatas, markets, cfg))
 
 
 # ===================================================================== chapter verb
@@ -208,6 +202,6 @@ MODEL = ZooModel(
     fit=fit,
     compare_vars=("weights",),
     demo_settings=RunSettings(chains=2, draws=200, warmup=200, seed=0, progress=False),
-    report=report,
+    report=report_of(plot, describe),
     add_commands=add_commands,
 )
