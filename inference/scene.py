@@ -39,7 +39,8 @@ from spatialzoo.numeric import wrap_angle
 NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
-         "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb")
+         "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb", "divide", "unite",
+         "single_scale")
 
 
 class Instance(NamedTuple):
@@ -638,14 +639,14 @@ SWITCH_FRACTION = 0.25  # of the instances get a switch (5.18) each sweep; every
 
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
     """One iteration of every move, each fed to ``accept``. Per movable scene: two birth-or-death moves (5.17),
-    a cover split-or-merge, a single-object birth-or-death and a shed-or-absorb (``scene_retype``). Per
-    instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
+    a cover split-or-merge, a divide-or-unite, a single-object birth-or-death and a shed-or-absorb
+    (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
     proposal (``scene_pose``), the Gibbs association of every existing part (5.20) and a new-part +/- move
     (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
     part merge-or-split, one part detach-or-attach (``scene_singletons``) and one collective group shed-or-absorb
     (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
     move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
-    (``scene_merge``).
+    (``scene_merge``) and a scale move of every single-object type (``scene_singletons``).
     ``counts`` accumulates [proposed, accepted] per move."""
     from spatialzoo.inference import (  # built on this module
         scene_groups,
@@ -678,6 +679,12 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
                 run("cover_split", propose_cover_split(rng, problem, state, s))
         elif "cover_merge" in moves:
             run("cover_merge", propose_cover_merge(rng, problem, state, s))
+        if "divide" in moves or "unite" in moves:  # (no draw without them: the other move sets keep their draws)
+            if rng.random() < 0.5:
+                if "divide" in moves:
+                    run("divide", scene_retype.propose_divide(rng, problem, state, s))
+            elif "unite" in moves:
+                run("unite", scene_retype.propose_unite(rng, problem, state, s))
         if rng.random() < 0.5:
             if "single_birth" in moves:
                 run("single_birth", scene_retype.propose_single_birth(rng, problem, state, s))
@@ -727,6 +734,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     if "type_frame" in moves:
         for t in sorted(state.types):
             run("type_frame", scene_merge.propose_type_frame(rng, problem, state, t))
+    if "single_scale" in moves:
+        for t in sorted(state.types):
+            run("single_scale", scene_singletons.propose_scale(rng, problem, state, t))
     return state
 
 

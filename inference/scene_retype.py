@@ -23,6 +23,18 @@ Moves (each returns (new state, log proposal ratio) for the shared ``accept``):
 
       log r_shed = log p(new) - log p(old) - log(n_m + 1) + log q_absorb(d_D | S0) - log(k_D / m) - log q(C | S0).
 
+* ``propose_divide`` / ``propose_unite`` (a composite instance that covers two real covers of *other* types):
+  a uniform instance j (1 / n_m) and a uniform seed o choose D(o) as for the shed; j's objects are released
+  (state S0), the rest A = objects(j) - D becomes C1 ~ ``_typed`` at position j, then D becomes the new last
+  instance C2 ~ ``_typed`` on the state with C1. Unlike the shed, neither part keeps j's pose or type, so a
+  plate-plus-cereal instance of a composite type becomes a plate cover and a cereal cover of the big types in
+  one step. The reverse unites the last instance with the instance at a uniform position j < n_m - 1: both are
+  released and their objects U become C ~ ``_typed`` at j. The choices of j cancel (1 / n_m both ways), so
+
+      log r_divide = log p(new) - log p(old) - log(n_m + 1) + log q(j_old | S0) - log(k_D / m)
+                     - log q(C1 | S0) - log q(C2 | S0 + C1),
+
+  and log r_unite is its negative for the same pair of states (k_D and m read at C's pose).
 * ``propose_single_birth`` / ``propose_single_death`` (clutter as noise or as a cover of its own, issue 10): a
   uniform one of the N noise objects o becomes the instance C ~ ``_typed({o})`` at a uniform one of the n_m + 1
   positions; the reverse removes a uniform one of the N1' single-object instances. The uniform insertion
@@ -250,6 +262,53 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     edit.detach(s, j)
     edit.attach(s, joined, j)
     return edit.finish(), log_choice + log_q - log_absorb + math.log(n_m)
+
+
+def propose_divide(rng, problem: I.Problem, state: I.State, s: int, j=None, seed=None):
+    """Divide a uniform (or the given) instance j at D(seed) into two re-typed instances (see the module
+    docstring; None where D(seed) does not hold the seed or takes all of j's objects)."""
+    insts = state.scenes[s].instances
+    n_m = len(insts)
+    if n_m == 0:
+        return None
+    j = int(rng.integers(n_m)) if j is None else j
+    inst = insts[j]
+    if len(inst.parts) < 2:
+        return None
+    seed = inst.parts[int(rng.integers(len(inst.parts)))][1] if seed is None else seed
+    shed = shed_set(problem, s, inst, seed)
+    if seed not in shed or len(shed) == len(inst.parts):
+        return None
+    objects, rest = sorted(shed), sorted(set(_objects_of(inst)) - shed)
+    _, s0 = I.detached(problem, state, s, j)
+    first, log_q1 = _typed(problem, s0, s, rest, rng=rng)
+    s1 = I.attached(problem, s0, s, first, j)
+    second, log_q2 = _typed(problem, s1, s, objects, rng=rng)
+    _, log_old = _typed(problem, s0, s, _objects_of(inst), target=_target(s0, inst))
+    return (I.attached(problem, s1, s, second, n_m), log_old - _shed_log_choice(problem, s, inst, objects)
+            - log_q1 - log_q2 - math.log(n_m + 1))
+
+
+def propose_unite(rng, problem: I.Problem, state: I.State, s: int, j=None):
+    """Unite the last instance with the instance at a uniform (or the given) position j < n_m - 1 into one
+    re-typed instance (reverse of ``propose_divide``; None where the divide could not propose the pair)."""
+    insts = state.scenes[s].instances
+    n_m = len(insts)
+    if n_m < 2:
+        return None
+    j = int(rng.integers(n_m - 1)) if j is None else j
+    last, inst = insts[-1], insts[j]
+    if not last.parts or not inst.parts:
+        return None
+    _, s1 = I.detached(problem, state, s, n_m - 1)
+    _, s0 = I.detached(problem, s1, s, j)
+    united, log_q = _typed(problem, s0, s, sorted(_objects_of(inst) + _objects_of(last)), rng=rng)
+    log_choice = _shed_log_choice(problem, s, united, _objects_of(last))
+    if not np.isfinite(log_choice):
+        return None
+    _, log_q1 = _typed(problem, s0, s, _objects_of(inst), target=_target(s0, inst))
+    _, log_q2 = _typed(problem, s1, s, _objects_of(last), target=_target(s1, last))
+    return I.attached(problem, s0, s, united, j), log_choice + log_q1 + log_q2 - log_q + math.log(n_m)
 
 
 def _singles(state: I.State, s: int) -> list:

@@ -21,6 +21,17 @@ On ordered instance lists (the joint / prod n_s!) the uniform insertions cancel 
     log r_detach = log p(new) - log p(old) - log(K + 1) - log K + log K + log P_t + m log(2 pi) - log q(delta)
 
 and log r_attach is its reverse, with the K, P_t and delta of the detached state.
+
+*Scale* (``propose_scale``): the poses of the m >= 2 covers of a single-object type, given the structure, follow
+the part's collapsed normal-Wishart predictive (5.15) of their objects' relative positions u_i; its spread is
+integrated out, so single-cover shifts meet a funnel (few members, a free spread) and the spread changes
+slowly. The scale move draws log lambda ~ N(0, SCALE_SD^2) and moves every cover's centre (its angle and object
+fixed) so that u_i' = ubar + lambda (u_i - ubar), ubar the mean of the u_i. The map keeps ubar and scales the
+2(m - 1) other directions of the u's, and each cover's centre is an isometry of its u, so
+
+    log r_scale = log p(new) - log p(old) + 2 (m - 1) log lambda,
+
+its reverse being the same move with 1 / lambda (a symmetric draw of log lambda).
 """
 
 import math
@@ -32,6 +43,7 @@ from spatialzoo.models import scene as M
 
 OFFSET_SD = 0.05  # m: the common offset of the objects from their new covers' centres
 SPREAD_SD = 0.01  # m: the offsets' spread around it
+SCALE_SD = 0.5  # sd of log lambda in the scale move
 
 
 def _log_q_offsets(deltas: np.ndarray) -> float:
@@ -127,3 +139,24 @@ def propose_detach_attach(rng, problem: I.Problem, state: I.State):
     if not _is_singleton(state.types[singles]):
         return "attach", None
     return "attach", attach(problem, state, singles, t)
+
+
+def propose_scale(rng, problem: I.Problem, state: I.State, t):
+    """Scale the relative positions of the covers of single-object type t about their mean (see the module
+    docstring): (new state, log ratio), or None where t is not a single-object type of >= 2 covers."""
+    ts = state.types[t]
+    if ts.n_instances < 2 or not _is_singleton(ts):
+        return None
+    members = [(s, j, inst) for s, sc in enumerate(state.scenes) for j, inst in enumerate(sc.instances)
+               if inst.type == t]
+    xy = np.array([problem.data.scenes[s].xy[inst.parts[0][1]] for s, _, inst in members])
+    u = np.array([M.to_cover_frame(x, inst.pose) for x, (_, _, inst) in zip(xy, members)])
+    log_lam = float(rng.normal(0.0, SCALE_SD))
+    ubar = u.mean(axis=0)
+    u_new = ubar + math.exp(log_lam) * (u - ubar)
+    edit = I.Edit(problem, state)
+    for (s, j, inst), x, v in zip(members, xy, u_new):
+        c = x - M.rotation(inst.pose[2]) @ v
+        edit.detach(s, j)
+        edit.attach(s, inst._replace(pose=(float(c[0]), float(c[1]), inst.pose[2])), j)
+    return edit.finish(), 2 * (len(members) - 1) * log_lam

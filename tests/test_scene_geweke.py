@@ -117,6 +117,12 @@ def test_geweke_group_moves():
     _check(n_prior=3000, n_chains=150, n_steps=15, seed=13, moves=("group_shed", "group_absorb"), sweeps=6)
 
 
+def test_geweke_divide_unite():
+    """The divide / unite pair alone (``scene_retype``), several proposals per step: the covers it splits and
+    joins, and their re-drawn poses, must keep the prior's statistics."""
+    _check(n_prior=3000, n_chains=150, n_steps=15, seed=14, moves=("divide", "unite"), sweeps=6)
+
+
 @pytest.mark.slow
 def test_geweke_long():
     _check(n_prior=20000, n_chains=800, n_steps=40, seed=12)

@@ -350,3 +350,39 @@ def test_detach_attach_keep_the_exact_odds_of_the_two_explanations():
         hits.append(1 if objs == [(0, 1)] else (2 if objs == [(0,), (1,)] and len(state.types) == 2 else 0))
     assert counts["detach"][1] > 200 and counts["attach"][1] > 200
     assert_time_odds(hits, log_odds)
+
+
+def _spread(problem, state) -> float:
+    """Sum over the covers of their object's squared distance (cover frame) from the covers' mean."""
+    u = np.array([M.to_cover_frame(problem.data.scenes[s].xy[inst.parts[0][1]], inst.pose)
+                  for s, sc in enumerate(state.scenes) for inst in sc.instances])
+    return float(np.sum((u - u.mean(axis=0)) ** 2))
+
+
+def test_scale_move_keeps_the_predictive_law_of_a_single_object_types_spread():
+    """Three single-object covers of one type on a large table, the structure fixed: their objects' relative
+    positions follow the part's normal-Wishart predictive (5.15), so the spread of the u's about their mean has
+    the law of three draws from the prior's part; with the scale move and shifts alone the chain's time average
+    of log spread and of (spread < the exact median) must match it (batch means, 4 standard errors)."""
+    cfg = M.SceneConfig()
+    xy = np.array([[0.0, 0.0], [0.3, 0.1], [-0.2, 0.25]])
+    data = SceneData(("a",), (Scene("s", 3.0, 3.0, xy, np.array([0, 0, 0])),))
+    problem = I.make_problem(data, cfg)
+    state = I.state_from_structure(problem, [[{"pose": (x - 0.01, y, 0.0), "type": 0, "parts": {0: i}}
+                                              for i, (x, y) in enumerate(xy)]])
+    rng = np.random.default_rng(16)
+    from scipy import stats
+    covs = stats.invwishart(df=cfg.nw_nu0, scale=cfg.nw_t0 * np.eye(2)).rvs(200000, random_state=rng)
+    u = np.einsum("nij,nkj->nki", np.linalg.cholesky(covs), rng.normal(size=(200000, 3, 2)))
+    exact = np.sum((u - u.mean(axis=1, keepdims=True)) ** 2, axis=(1, 2))  # the part mean cancels
+    median = float(np.median(exact))
+    counts, rec = {}, []
+    for _ in range(20000):
+        state = I.sweep(rng, problem, state, counts, moves=("single_scale", "shift"))
+        rec.append(_spread(problem, state))
+    rec = np.array(rec)
+    assert counts["single_scale"][1] > 2000
+    for stat, want in ((np.log(rec), np.log(exact).mean()), (rec < median, 0.5)):
+        blocks = np.array([b.mean() for b in np.array_split(stat, 20)])
+        se = blocks.std(ddof=1) / math.sqrt(20)
+        assert abs(blocks.mean() - want) < 4 * se + 0.01, (blocks.mean(), want, se)
