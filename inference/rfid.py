@@ -422,7 +422,11 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
     model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the
     tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model).
     Needs no true tags: for a log without them (``RFIDLog.has_true_tags`` False) and no ``reference`` the errors
-    and divergences are NaN."""
+    and divergences are NaN. A KeyboardInterrupt in an iteration's filters ends the bootstrap there, with a
+    warning: the returned map is that iteration's partly filtered one (``TagMap.interrupted``), the model the one
+    it mapped with, and its record the last."""
+    import warnings
+
     from tqdm.auto import tqdm
 
     if iterations < 0:
@@ -438,6 +442,11 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
               else {"detection": np.nan, "rssi": np.nan})
         records.append(BootstrapRecord(it, kind, float(err.mean()), float(np.median(err)), kl["detection"],
                                        kl["rssi"]))
+        if tm.interrupted:
+            warnings.warn(f"rfid bootstrap ({kind}): interrupted in iteration {it} after {tm.n_steps_done} of "
+                          f"{tm.n_steps} filter steps; stopping with that iteration's model and partly filtered map",
+                          RuntimeWarning, stacklevel=2)
+            break
         if it == iterations:
             break
         d = detections(log, tm.tag_ids)

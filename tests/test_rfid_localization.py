@@ -237,3 +237,15 @@ def test_grid_observation_from_the_carts_equals_the_antenna_pose_path():
     loc._cos_sin(th)
     th += 0.5
     assert np.array_equal(loc._cos_sin(th)[1], np.sin(th))
+
+
+def test_bootstrap_stops_at_an_interrupt_and_keeps_what_it_did(office, interrupt_progress):
+    """A KeyboardInterrupt in the second iteration's filters (after its third step; each filter step is one
+    progress update, as in ``test_fit_pf_reports_an_interrupt``) ends the bootstrap there with a warning: two
+    records (iterations 0 and 1) and the partly filtered map."""
+    settings = inf.MappingSettings(n_particles=50)
+    n_steps = inf.map_tags(office, inf.semi_autonomous_model([office]), settings).n_steps
+    interrupt_progress(n_steps + 3)
+    with pytest.warns(RuntimeWarning, match="interrupted in iteration 1 after 3 of"):
+        _, tm, records = inf.bootstrap(office, "combined", iterations=3, settings=settings)
+    assert [r.iteration for r in records] == [0, 1] and tm.interrupted and tm.n_steps_done == 3

@@ -103,6 +103,8 @@ def bootstrap_runs(log, iterations=25, n_particles=300, seed=0, kinds=models.KIN
                                                       seed=seed, progress=progress)
             rows += [r._asdict() for r in records]
             finals[kind] = (sensor.with_kind(kind), tm)
+            if tm.interrupted:
+                break  # a Ctrl-C: keep what is done, map no further kind
         if reference_model is not None:
             tm = inference.map_tags(log, reference_model.with_kind(kind), settings, seed=seed)
             reference[kind] = float(inference.tag_errors(tm, log).mean())
