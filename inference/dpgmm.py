@@ -7,16 +7,25 @@ an occupied cluster k with probability proportional to n_k t(x_i | x[k]) or a ne
 proportional to alpha t(x_i | prior), the t densities being the normal-Wishart predictives of Eq. A.7. The state
 keeps, per cluster slot, the sufficient statistics (n, sum x, sum x x^T) and the inverse Cholesky factor of
 the predictive scale, so moving a point refreshes two slots (O(d^3)) and evaluates every slot in one vectorized
-matrix-vector product. There are ``capacity`` slots, a few more than the occupied clusters, so a point costs
-O(K d^2), not O(N d^2). Empty slots carry the prior predictive and only the first empty one is offered as "the
-new cluster". A point that finds no empty slot marks the state ``overflow``; the runner then doubles the
-capacity and repeats the block from the same keys. Each point's draw inverts the CDF of its conditional with one
-uniform, and empty slots past the last occupied one weigh nothing, so the draws do not depend on the capacity:
-the repeated block is the block an unbounded sampler would have run, and the kernel stays exact.
+matrix-vector product: a point costs O(capacity d^2). Empty slots carry the prior predictive and only the first
+empty one is offered as "the new cluster"; a cluster opened during a sweep takes the lowest empty slot.
+
+Slots (``compact``, ``run_chains``). Every sweep starts by compacting the state: the occupied slots move to the
+front in their slot order and every empty slot is reset to zero statistics and the prior predictive. A sweep
+therefore never uses more slots than the most clusters it holds at once plus the new-cluster slot, and between
+blocks the runner keeps the capacity near the occupied count (never below the ``capacity`` asked for): it
+shrinks the slots (``slots_for``: room for a few more clusters, a power of two) when the clusters have died out,
+grows them when they no longer fit, and repeats a block, from the same keys with more slots, in which a point
+found no empty slot (the state's ``overflow``). Each point's draw inverts the CDF of its conditional, over the
+slots in slot order, with one uniform; compaction keeps the clusters' order and empty slots past the
+new-cluster slot weigh nothing, so a sweep's draws depend on the partition and the order of its clusters only,
+not on the capacity or on where the empty slots were: growing, shrinking or repeating a block changes no draw,
+and the kernel stays exact.
 
 The sampler follows blackjax's shape: ``build_kernel(config, n, d, capacity)`` returns ``init(x, assignment) ->
 GibbsState`` and ``step(key, state) -> (GibbsState, GibbsInfo)``; chains are vmapped and sweeps run in jitted
-blocks (``run_chains``, compiled ahead of time so that ``compile_seconds`` is reported apart).
+blocks (``run_chains``, compiled ahead of time so that ``compile_seconds``, the seconds a run spends compiling,
+is reported apart).
 """
 
 import functools
@@ -28,6 +37,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 from numpyro.infer import NUTS
 
 from spatialzoo.inference.runner import Draws, run_blocks, run_kernel
@@ -86,10 +96,38 @@ class GibbsKernel(NamedTuple):
     visit: Callable  # (key, GibbsState, order (M,)) -> (GibbsState, GibbsInfo): Eq. 2.82 for the points in order
 
 
+def empty_slots(prior: NormalWishart, shape: tuple) -> tuple:
+    """(counts, sx, sxx, pred) of empty slots, batch shape ``shape``: zero statistics and the prior predictive."""
+    d = prior.dim
+    counts, sx, sxx = jnp.zeros(shape), jnp.zeros(shape + (d,)), jnp.zeros(shape + (d, d))
+    return counts, sx, sxx, predictive_cache(prior, counts, sx, sxx)
+
+
+def compact(state: GibbsState, prior: NormalWishart) -> GibbsState:
+    """The same partition with its occupied slots first, in their slot order (a stable compaction), and every
+    empty slot reset to zero statistics and the prior predictive (a slot emptied by removing points keeps
+    round-off in its sums). O(N + K d^2); the order of the clusters, which is all a sweep's draws depend on
+    besides the keys, is unchanged."""
+    occupied = state.counts > 0
+    order = jnp.argsort(~occupied, stable=True)  # occupied slots, then empty ones, each in slot order
+    slot_of = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0]))
+    keep = occupied[order]
+    empty = empty_slots(prior, ())
+
+    def pack(a, e):
+        return jnp.where(keep.reshape(keep.shape + (1,) * (a.ndim - 1)), a[order], e)
+
+    counts, sx, sxx = (pack(a, e) for a, e in zip((state.counts, state.sx, state.sxx), empty[:3]))
+    pred = jax.tree_util.tree_map(pack, state.pred, empty[3])
+    return state._replace(assignment=slot_of[state.assignment].astype(state.assignment.dtype), counts=counts,
+                          sx=sx, sxx=sxx, pred=pred)
+
+
 def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None = None) -> GibbsKernel:
     """The collapsed Gibbs kernel of Eq. 2.82 for N = ``n`` points in d = ``d`` dimensions over ``capacity``
-    cluster slots (default n: never overflows). The data live in the state, so a joint-distribution test can
-    regenerate them between sweeps."""
+    cluster slots (default n: never overflows). ``step`` compacts the state (``compact``), then sweeps;
+    ``visit`` and ``point_conditional`` take the slots as they are. The data live in the state, so a
+    joint-distribution test can regenerate them between sweeps."""
     capacity = n if capacity is None else capacity
     prior = config.prior(d)
     log_alpha = jnp.log(config.alpha)
@@ -150,26 +188,9 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
 
     def step(key, state: GibbsState):
         key_order, key_points = jax.random.split(key)
-        return visit(key_points, state, jax.random.permutation(key_order, n))
+        return visit(key_points, compact(state, prior), jax.random.permutation(key_order, n))
 
     return GibbsKernel(init, step, point_conditional, visit)
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def grow(states: GibbsState, capacity: int, prior: NormalWishart) -> GibbsState:
-    """Chain-batched states with empty slots appended up to ``capacity`` (statistics kept as accumulated)."""
-    chains, old = states.counts.shape
-    d = prior.dim
-    extra = (chains, capacity - old)
-    counts = jnp.zeros(extra)
-    sx, sxx = jnp.zeros(extra + (d,)), jnp.zeros(extra + (d, d))
-    empty = predictive_cache(prior, counts, sx, sxx)
-
-    def cat(a, b):
-        return jnp.concatenate([a, b], axis=1)
-
-    return states._replace(counts=cat(states.counts, counts), sx=cat(states.sx, sx), sxx=cat(states.sxx, sxx),
-                           pred=jax.tree_util.tree_map(cat, states.pred, empty))
 
 
 def log_joint_of_state(state: GibbsState, config: model.DPGMMConfig):
@@ -178,13 +199,30 @@ def log_joint_of_state(state: GibbsState, config: model.DPGMMConfig):
     return model.log_joint_from_stats(state.counts, state.sx, state.sxx, config.alpha, prior)
 
 
+def slots_for(k: int, minimum: int) -> int:
+    """The capacity the runner keeps for ``k`` occupied clusters: the smallest power of two that holds k +
+    max(4, k // 4) slots (the new-cluster slot and room for clusters opened during a block), at least
+    ``minimum``."""
+    return max(minimum, 1 << (k + max(4, k // 4) - 1).bit_length())
+
+
+def _shapes(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, chains: int,
+            options: tuple):
+    """The kernel of ``build``, and the shapes of the data, of (chains, N) assignments and of the chain-batched
+    state that its ``init`` makes from them."""
+    kernel = build(config, n, d, capacity, **dict(options))
+    x = jax.ShapeDtypeStruct((n, d), jnp.float64)
+    assignment = jax.ShapeDtypeStruct((chains, n), jnp.int32)
+    return kernel, x, assignment, jax.eval_shape(jax.vmap(kernel.init, in_axes=(None, 0)), x, assignment)
+
+
 @functools.lru_cache(maxsize=16)
 def _compiled_block(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, block: int,
                     chains: int, options: tuple):
-    """The kernel ``build(config, n, d, capacity, **options)`` and its ahead-of-time compiled function running
-    ``block`` iterations of every chain, with the compile seconds (cached: a repeated run with the same shapes
-    compiles nothing; warm-up and kept draws run the same compiled block)."""
-    kernel = build(config, n, d, capacity, **dict(options))
+    """The function running ``block`` iterations of every chain of the kernel ``build(config, n, d, capacity,
+    **options)``, compiled ahead of time (cached: a repeated run with the same shapes compiles nothing; warm-up
+    and kept draws run the same compiled block)."""
+    kernel, _, _, states = _shapes(build, config, n, d, capacity, chains, options)
 
     def one_iteration(carry, _):
         key, state = carry
@@ -200,80 +238,134 @@ def _compiled_block(build: Callable, config: model.DPGMMConfig, n: int, d: int, 
         (keys, states), records = jax.vmap(per_chain)(keys, states)
         return keys, states, records
 
-    x = jax.ShapeDtypeStruct((n, d), jnp.float64)
-    assignment = jax.ShapeDtypeStruct((chains, n), jnp.int32)
-    states = jax.eval_shape(jax.vmap(kernel.init, in_axes=(None, 0)), x, assignment)
     keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), chains))
-    start = time.perf_counter()
-    compiled = jax.jit(run_block).lower(keys, states).compile()
-    return kernel, compiled, time.perf_counter() - start
+    # numpyro's argument checks of the distributions a kernel builds (the sub-cluster sampler's Wishart draws)
+    # cannot act on traced values, but would run their own constant operations eagerly, each compiled apart
+    with numpyro.validation_enabled(False):
+        lowered = jax.jit(run_block).lower(keys, states)
+    return lowered.compile()
 
 
 @functools.lru_cache(maxsize=16)
 def _compiled_init(build: Callable, config: model.DPGMMConfig, n: int, d: int, capacity: int, chains: int,
                    options: tuple):
     """The kernel's ``init`` batched over chains ((N, d) data, (chains, N) assignments), compiled ahead of time
-    (cached), with the compile seconds."""
-    kernel = build(config, n, d, capacity, **dict(options))
-    x = jax.ShapeDtypeStruct((n, d), jnp.float64)
-    assignment = jax.ShapeDtypeStruct((chains, n), jnp.int32)
-    start = time.perf_counter()
-    compiled = jax.jit(jax.vmap(kernel.init, in_axes=(None, 0))).lower(x, assignment).compile()
-    return compiled, time.perf_counter() - start
+    (cached)."""
+    kernel, x, assignment, _ = _shapes(build, config, n, d, capacity, chains, options)
+    return jax.jit(jax.vmap(kernel.init, in_axes=(None, 0))).lower(x, assignment).compile()
+
+
+@functools.lru_cache(maxsize=16)
+def _empty_slot(config: model.DPGMMConfig, d: int):
+    """``empty_slots`` of one slot as numpy arrays, computed by a compiled function (cached)."""
+    return tuple(np.asarray(a) for a in jax.tree_util.tree_leaves(
+        jax.jit(lambda: empty_slots(config.prior(d), ()))()))
+
+
+def resize(states: GibbsState, new: int, empty: tuple) -> GibbsState:
+    """Chain-batched states with their occupied slots first, in slot order (as ``compact`` orders them), cut or
+    padded to ``new`` slots (which must hold every chain's clusters); the slots past the clusters get the empty
+    slot ``empty`` (``_empty_slot``'s leaves). Plain numpy on the host: O(chains (N + slots d^2)), nothing to
+    compile. A kernel's step compacts its state first, so resizing changes no draw."""
+    counts = np.asarray(states.counts)
+    chains, old = counts.shape
+    order = np.argsort(counts <= 0, axis=1, kind="stable")  # occupied slots, then empty ones, each in slot order
+    slot_of = np.argsort(order, axis=1)
+    m = min(old, new)
+    keep = np.take_along_axis(counts > 0, order[:, :m], axis=1)
+    rows = np.arange(chains)[:, None]
+
+    def pack(a, e):
+        a = np.asarray(a)[rows, order[:, :m]]
+        e = np.broadcast_to(e, (chains, new) + a.shape[2:])
+        return jnp.asarray(np.concatenate([np.where(keep.reshape(keep.shape + (1,) * (a.ndim - 2)), a,
+                                                    e[:, :m]), e[:, m:]], axis=1))
+
+    stats = jax.tree_util.tree_leaves((states.counts, states.sx, states.sxx, states.pred))
+    leaves = [pack(a, e) for a, e in zip(stats, empty)]
+    pred = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(states.pred), leaves[3:])
+    assignment = jnp.asarray(slot_of[rows, np.asarray(states.assignment)].astype(np.int32))
+    return states._replace(assignment=assignment, counts=leaves[0], sx=leaves[1], sxx=leaves[2], pred=pred)
+
+
+def check_initial_assignment(initial_assignment, n: int) -> np.ndarray:
+    """``initial_assignment`` as a (chains, N) int32 array; ValueError unless it is one, with labels >= 0."""
+    a = np.asarray(initial_assignment)
+    if a.ndim != 2 or a.shape[1] != n or a.shape[0] < 1:
+        raise ValueError(f"initial_assignment: must be a (chains, {n}) array (a label per chain and point), got "
+                         f"shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.integer) or a.min() < 0:
+        raise ValueError("initial_assignment: must hold integer cluster labels >= 0")
+    return a.astype(np.int32)
 
 
 def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment, *, warmup: int, draws: int,
                seed: int, block: int, capacity: int, progress: bool, desc: str, options: tuple = ()):
     """Run the chains of the kernel ``build`` makes (from ``initial_assignment`` (chains, N)) for ``warmup`` +
-    ``draws`` iterations in blocks; the capacity doubles when a block overflows (the block is repeated from
-    its start with the same keys) and ahead of time when fewer than max(8, K / 4) slots are free.
+    ``draws`` iterations in blocks. The chains start with max(``capacity``, largest label + 2) cluster slots;
+    after each block the slots are resized (``resize``) to ``slots_for`` the most
+    clusters a chain holds, at least ``capacity``, when the clusters no longer fit or when fewer than half the
+    slots would hold them (a cluster count that wavers does not resize every block), and a block in which a
+    point found no empty slot is repeated from its start, with the same keys, with more. The kernel's step must
+    compact its state first, so that none of this changes a draw.
 
     Returns a ``runner.Draws``: posterior assignment (relabelled by first appearance), n_clusters and log_joint,
     sample_stats the kernel's info fields, (chain, draw, ...) numpy arrays; attrs sampling_seconds,
-    compile_seconds (recompilations for a grown capacity included), interrupted and the final capacity;
-    last_state the chain-batched state after the last block run (slots not relabelled; a last block that runs
-    past ``draws`` has its surplus iterations dropped from the draws, not from the state) and
-    ``extra["rng_key"]`` the per-chain keys that continue from it. A KeyboardInterrupt stops at the end of
-    the current block and keeps the draws made.
+    compile_seconds (the seconds this run spent compiling: 0 for the functions an earlier run in this process
+    compiled, the resized blocks included), interrupted and the final capacity; last_state the chain-batched
+    state after the last block run (slots not relabelled; a last block that runs past ``draws`` has its surplus
+    iterations dropped from the draws, not from the state) and ``extra["rng_key"]`` the per-chain keys that
+    continue from it. A KeyboardInterrupt stops at the end of the current block and keeps the draws made.
     """
     x = jnp.asarray(x, dtype=jnp.float64)
     n, d = x.shape
-    initial_assignment = jnp.asarray(initial_assignment, dtype=jnp.int32)
+    initial_assignment = check_initial_assignment(initial_assignment, n)
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"capacity: must be an integer >= 1, got {capacity!r}")
     chains = initial_assignment.shape[0]
-    capacity = max(capacity, int(initial_assignment.max()) + 2)
-    init, init_seconds = _compiled_init(build, config, n, d, capacity, chains, options)
-    _, run, compile_seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
-    compile_seconds += init_seconds
-    states = init(x, initial_assignment)
+    minimum = int(capacity)
+    capacity = max(minimum, int(initial_assignment.max()) + 2)
+    spent = {"compiling": 0.0}  # seconds spent getting compiled functions (nothing when cached)
+
+    def compiled(get, *args):
+        start = time.perf_counter()
+        function = get(*args)
+        spent["compiling"] += time.perf_counter() - start
+        return function
+
+    init = compiled(_compiled_init, build, config, n, d, capacity, chains, options)
+    current = {"run": compiled(_compiled_block, build, config, n, d, capacity, block, chains, options)}
+    compile_seconds = spent["compiling"]
+    states = init(x, jnp.asarray(initial_assignment))
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
-    prior = config.prior(d)
-    grown = {"run": run, "recompiling": 0.0}  # the block compiled for the current capacity; its compile seconds
+
+    def resized(states: GibbsState, new: int) -> GibbsState:
+        empty = compiled(_empty_slot, config, d)
+        current["run"] = compiled(_compiled_block, build, config, n, d, new, block, chains, options)
+        return resize(states, new, empty)
 
     def advance(carry):
         keys, states = carry
         while True:
-            capacity = states.counts.shape[1]
-            new_keys, new_states, records = grown["run"](keys, states)
-            n_clusters = int(np.max(records[1]))
-            overflow = bool(np.any(new_states.overflow))
-            if overflow or n_clusters + max(8, n_clusters // 4) > capacity:
-                capacity *= 2
-                _, grown["run"], seconds = _compiled_block(build, config, n, d, capacity, block, chains, options)
-                grown["recompiling"] += seconds
-                if overflow:  # repeat the block from its start, same keys
-                    states = grow(states, capacity, prior)
-                    continue
-                new_states = grow(new_states, capacity, prior)
+            new_keys, new_states, records = current["run"](keys, states)
+            slots = states.counts.shape[1]
+            n_clusters = np.asarray(records[1])  # (chains, block), read on the host
+            if np.any(np.asarray(new_states.overflow)):  # repeat the block from its start, same keys, more slots
+                states = resized(states, slots_for(max(int(n_clusters.max()), slots), minimum))
+                continue
+            target = slots_for(int(n_clusters[:, -1].max()), minimum)
+            if target > slots or 2 * target < slots:
+                new_states = resized(new_states, target)
             return (new_keys, new_states), records
 
     out = run_blocks(advance, (keys, states), warmup=warmup, draws=draws, block=block, desc=desc, unit="iteration",
                      progress=progress)
     assignment, n_clusters, log_joint, info = out.records
     keys, states = out.state
+    recompiling = spent["compiling"] - compile_seconds
     posterior = {"assignment": relabel_by_first_appearance(assignment), "n_clusters": n_clusters,
                  "log_joint": log_joint}
-    attrs = {"sampling_seconds": float(out.seconds - grown["recompiling"]),
-             "compile_seconds": float(compile_seconds + grown["recompiling"]),
+    attrs = {"sampling_seconds": float(out.seconds - recompiling), "compile_seconds": float(spent["compiling"]),
              "interrupted": int(out.interrupted), "capacity": int(states.counts.shape[1])}
     return Draws(posterior, info._asdict(), attrs, last_state=states, extra={"rng_key": keys})
 
@@ -283,7 +375,7 @@ def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=2
     """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps (``run_chains``).
 
     Chains start from independent CRP(alpha) draws (over-dispersed starts for R-hat) unless
-    ``initial_assignment`` (chains, N) is given; ``capacity`` is the initial number of cluster slots. Returns a
+    ``initial_assignment`` (chains, N) is given; ``capacity`` is the fewest cluster slots kept. Returns a
     ``runner.Draws`` (``run_chains``): posterior assignment (relabelled by first appearance), n_clusters,
     log_joint; sample_stats the GibbsInfo fields; attrs sampling_seconds, compile_seconds, interrupted,
     capacity; the final GibbsState as last_state.

@@ -37,10 +37,11 @@ One iteration (``step``) is three kernels, each leaving the collapsed posterior 
    chosen independently of the state): the only kernel that opens or closes clusters point by point, so
    singletons (outliers) can appear and vanish, which the restricted step forbids.
 
-The state is the collapsed sampler's ``GibbsState`` (capacity, overflow and growth work the same; every draw uses
-per-slot keys or per-point uniforms, so a larger capacity repeats the same trajectory), the runner is
-``spatialzoo.inference.dpgmm.run_chains``. Chains start from one cluster holding every point; splits build
-the clusters (merges of fragments are rare: the reverse split must recreate them).
+The state is the collapsed sampler's ``GibbsState`` and the runner is ``spatialzoo.inference.dpgmm.run_chains``:
+``step`` first compacts the state (``dpgmm.compact``: occupied slots first, in their order), and every draw uses
+per-slot keys or per-point uniforms, so the slots' capacity, and the runner's resizing of it, change no draw.
+Chains start from one cluster holding every point; splits build the clusters (merges of fragments are rare: the
+reverse split must recreate them).
 """
 
 from collections.abc import Callable
@@ -92,10 +93,10 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
     prior = config.prior(d)
     alpha = config.alpha
     n_blocks = min(blocks, n)
-    block_of = jnp.arange(n) % n_blocks
+    block_of = np.arange(n) % n_blocks  # numpy constants: jnp would compile each operation on its own
     n_visits = int(np.ceil(gibbs_fraction * n))
-    slots = jnp.arange(capacity)
-    points = jnp.arange(n)
+    slots = np.arange(capacity)
+    points = np.arange(n)
 
     def restricted_gibbs(key, state: GibbsState):
         key_theta, key_weight, key_u = jax.random.split(key, 3)
@@ -214,6 +215,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
 
     def step(key, state: GibbsState):
         key_restricted, key_moves, key_order, key_visit = jax.random.split(key, 4)
+        state = collapsed.compact(state, prior)
         assignment, n_moved, n_blocked = restricted_gibbs(key_restricted, state)
         counts, sx, sxx = model.cluster_stats(state.x, assignment, capacity)
         state = state._replace(assignment=assignment, counts=counts, sx=sx, sxx=sxx)

@@ -5,9 +5,10 @@ covariances ~ InvWishart(d + 2, I)), for every N in --sizes and d in --dims. Mod
 kappa0 = 1, nu0 = d + 3, T0 = I), as in DPMMSubClusters' examples. Each sampler runs one chain for --iterations
 iterations (a sweep for collapsed Gibbs, a step for the sub-cluster sampler) from its usual start (a CRP draw;
 one cluster); scikit-learn's BayesianGaussianMixture (5 K components, Dirichlet-process weight prior) gets the
-same number of EM iterations. Printed per case: seconds (sampling, compilation, and sampling + compilation),
-NMI of the last draw (the fit's labels for scikit-learn) against the true components, clusters found, and the
-ratios of each sampler's seconds to scikit-learn's; the load average before and after the run.
+same number of EM iterations. Printed per case: seconds (sampling, the compilation this run did, and sampling +
+compilation), NMI of the last draw (the fit's labels for scikit-learn) against the true components, clusters
+found, the cluster slots a sampler ended with (its per-point cost grows with them), and the ratios of each
+sampler's seconds to scikit-learn's; the load average before and after the run.
 
 Threads: XLA's CPU runtime by default runs independent operations of a compiled function concurrently on its
 thread pool. Collapsed Gibbs is a loop of small per-point updates, so on a 2-core machine that hand-off costs
@@ -49,7 +50,7 @@ def run_sampler(name, x, config, iterations, seed):
     sample = {"exact": dpgmm.sample_gibbs, "subcluster": dpgmm_subcluster.sample_subcluster}[name]
     draws = sample(x, config, chains=1, draws=iterations, warmup=0, seed=seed, progress=False)
     return (draws.attrs["sampling_seconds"], draws.attrs["compile_seconds"], draws.posterior["assignment"][0, -1],
-            int(draws.posterior["n_clusters"][0, -1]))
+            int(draws.posterior["n_clusters"][0, -1]), str(draws.attrs["capacity"]))
 
 
 def run_sklearn(x, k, iterations, seed):
@@ -59,7 +60,7 @@ def run_sklearn(x, k, iterations, seed):
     fit = BayesianGaussianMixture(n_components=5 * k, weight_concentration_prior_type="dirichlet_process",
                                   max_iter=iterations, random_state=seed).fit(x)
     labels = fit.predict(x)
-    return time.perf_counter() - start, 0.0, labels, len(set(labels.tolist()))
+    return time.perf_counter() - start, 0.0, labels, len(set(labels.tolist())), "-"
 
 
 def main() -> None:
@@ -80,7 +81,8 @@ def main() -> None:
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; K = {args.components}, {args.iterations} iterations, "
           "one chain; load average before "
           + " ".join(f"{v:.2f}" for v in load_before))
-    header = f"{'N':>7} {'d':>2} {'sampler':>10} {'sampling s':>10} {'compile s':>9} {'total s':>8} {'NMI':>6} {'K':>4}"
+    header = (f"{'N':>7} {'d':>2} {'sampler':>10} {'sampling s':>10} {'compile s':>9} {'total s':>8} {'NMI':>6} "
+              f"{'K':>4} {'slots':>5}")
     for n in args.sizes:
         for d in args.dims:
             x, truth = data.simulate_benchmark(np.random.default_rng(args.seed), n, d, args.components)
@@ -93,11 +95,11 @@ def main() -> None:
                     result = run_sklearn(x, args.components, args.iterations, args.seed)
                 else:
                     result = run_sampler(name, x, config, args.iterations, args.seed)
-                sampling, compiling, labels, k = result
+                sampling, compiling, labels, k, slots = result
                 rows[name] = (sampling, sampling + compiling)
                 nmi = normalized_mutual_info_score(truth, labels)
                 print(f"{n:>7} {d:>2} {name:>10} {sampling:>10.2f} {compiling:>9.2f} {sampling + compiling:>8.2f} "
-                      f"{nmi:>6.3f} {k:>4}", flush=True)
+                      f"{nmi:>6.3f} {k:>4} {slots:>5}", flush=True)
             if "sklearn" in rows:
                 base = rows["sklearn"][0]
                 for name, (sampling, total) in rows.items():

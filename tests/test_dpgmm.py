@@ -259,14 +259,24 @@ def test_geweke_detects_a_wrong_sampler():
     assert k_score > Z
 
 
-def test_capacity_does_not_change_the_draws():
-    """Two initial slots (the runner doubles them to 16, repeating the blocks that overflow) give the draws of
-    16 slots from the start."""
+def test_capacity_does_not_change_the_draws(monkeypatch):
+    """Two initial slots give the draws of 16 slots from the start: the runner repeats, with more slots, the
+    blocks in which a point found no empty slot (here the first: from one cluster, two slots are full as soon as
+    a chain holds two clusters)."""
+    capacities = []  # the capacity of every block run
+    compiled_block = inference._compiled_block
+
+    def counting(*args):
+        run = compiled_block(*args)
+        return lambda *a: capacities.append(args[4]) or run(*a)
+
+    monkeypatch.setattr(inference, "_compiled_block", counting)
     small = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=40, warmup=0, seed=5, progress=False, block=10,
                                    initial_assignment=np.zeros((2, 6), int), capacity=2)
+    assert capacities[0] == 2 and len(capacities) > 4  # 4 blocks, at least one of them repeated
     large = inference.sample_gibbs(X6, CONFIG6, chains=2, draws=40, warmup=0, seed=5, progress=False, block=10,
                                    initial_assignment=np.zeros((2, 6), int), capacity=16)
-    assert small["capacity"] == large["capacity"] == 16
+    assert small["capacity"] > 2 and large["capacity"] == 16
     assert np.array_equal(small["assignment"], large["assignment"])
     assert np.allclose(small["log_joint"], large["log_joint"], rtol=0, atol=1e-9)
 
