@@ -361,28 +361,40 @@ def _spread(problem, state) -> float:
 
 def test_scale_move_keeps_the_predictive_law_of_a_single_object_types_spread():
     """Three single-object covers of one type on a large table, the structure fixed: their objects' relative
-    positions follow the part's normal-Wishart predictive (5.15), so the spread of the u's about their mean has
-    the law of three draws from the prior's part; with the scale move and shifts alone the chain's time average
-    of log spread and of (spread < the exact median) must match it (batch means, 4 standard errors)."""
+    positions u follow the part's normal-Wishart predictive (5.15), so the spread of the u's about their mean has
+    the law of three draws from the prior's part. Chains started from exact draws of that law (poses from drawn
+    u's and uniform angles) and moved by the scale move and shifts alone stay exact at every sweep: the mean over
+    independent chains of their time averages of log spread and of (spread < the exact median) must match the
+    exact values (4 standard errors of the chain means)."""
+    from scipy import stats
+
     cfg = M.SceneConfig()
     xy = np.array([[0.0, 0.0], [0.3, 0.1], [-0.2, 0.25]])
     data = SceneData(("a",), (Scene("s", 3.0, 3.0, xy, np.array([0, 0, 0])),))
     problem = I.make_problem(data, cfg)
-    state = I.state_from_structure(problem, [[{"pose": (x - 0.01, y, 0.0), "type": 0, "parts": {0: i}}
-                                              for i, (x, y) in enumerate(xy)]])
     rng = np.random.default_rng(16)
-    from scipy import stats
-    covs = stats.invwishart(df=cfg.nw_nu0, scale=cfg.nw_t0 * np.eye(2)).rvs(200000, random_state=rng)
-    u = np.einsum("nij,nkj->nki", np.linalg.cholesky(covs), rng.normal(size=(200000, 3, 2)))
-    exact = np.sum((u - u.mean(axis=1, keepdims=True)) ** 2, axis=(1, 2))  # the part mean cancels
-    median = float(np.median(exact))
-    counts, rec = {}, []
-    for _ in range(20000):
-        state = I.sweep(rng, problem, state, counts, moves=("single_scale", "shift"))
-        rec.append(_spread(problem, state))
-    rec = np.array(rec)
-    assert counts["single_scale"][1] > 2000
-    for stat, want in ((np.log(rec), np.log(exact).mean()), (rec < median, 0.5)):
-        blocks = np.array([b.mean() for b in np.array_split(stat, 20)])
-        se = blocks.std(ddof=1) / math.sqrt(20)
-        assert abs(blocks.mean() - want) < 4 * se + 0.01, (blocks.mean(), want, se)
+    iw = stats.invwishart(df=cfg.nw_nu0, scale=cfg.nw_t0 * np.eye(2))
+
+    def exact_u(n):
+        covs = iw.rvs(n, random_state=rng).reshape(n, 2, 2)
+        mu = np.einsum("nij,nj->ni", np.linalg.cholesky(covs / cfg.nw_kappa0), rng.normal(size=(n, 2)))
+        return mu[:, None] + np.einsum("nij,nkj->nki", np.linalg.cholesky(covs), rng.normal(size=(n, 3, 2)))
+
+    exact = [float(np.sum((u - u.mean(axis=0)) ** 2)) for u in exact_u(200000)]
+    median, want = float(np.median(exact)), (float(np.mean(np.log(exact))), 0.5)
+    counts, means = {}, []
+    for u in exact_u(40):
+        thetas = rng.uniform(-math.pi, math.pi, 3)
+        poses = [tuple(x - M.rotation(th) @ v) + (th,) for x, v, th in zip(xy, u, thetas)]
+        state = I.state_from_structure(problem, [[{"pose": p, "type": 0, "parts": {0: i}} for i, p in enumerate(poses)]])
+        rec = []
+        for _ in range(500):
+            state = I.sweep(rng, problem, state, counts, moves=("single_scale", "shift"))
+            rec.append(_spread(problem, state))
+        rec = np.array(rec)
+        means.append((np.log(rec).mean(), np.mean(rec < median)))
+    means = np.array(means)
+    assert counts["single_scale"][1] > 5000
+    for got, w in zip(means.T, want):
+        se = got.std(ddof=1) / math.sqrt(len(got))
+        assert abs(got.mean() - w) < 4 * se, (got.mean(), w, se)
