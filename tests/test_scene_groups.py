@@ -5,7 +5,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from test_scene_helpers import assert_time_odds, log_pose_integral, trained_state
+from test_scene_helpers import assert_time_odds, one_or_two_covers, trained_state
 
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
@@ -156,21 +156,6 @@ def test_group_moves_keep_the_exact_odds_of_one_cover_and_two():
     """Objects a and b as one cover of two parts (A) or as two covers of their own types (B), every pose
     integrated on a grid: with the group moves (and pose moves within A and B) alone, the chain's time in A and
     in B has the exact odds."""
-    cfg = M.SceneConfig(nw_t0=0.004, nw_kappa0=0.5, alpha_p=1.0, c_p=1.0, label_beta=0.5)
-    data = SceneData(("a", "b"), (Scene("s", 0.6, 0.5, np.array([[0.0, 0.0], [0.1, 0.05]]), np.array([0, 1])),))
-    problem = I.make_problem(data, cfg)
-    pose_a, pose_b = (0.05, 0.02, 0.3), ((0.01, 0.0, 0.2), (0.1, 0.04, -0.5))
-    state_a = I.state_from_structure(problem, [[{"pose": pose_a, "type": 0, "parts": {0: 0, 1: 1}}]])
-    state_b = I.state_from_structure(problem, [[{"pose": pose_b[0], "type": 0, "parts": {0: 0}},
-                                                 {"pose": pose_b[1], "type": 1, "parts": {0: 1}}]])
-    log_a = state_a.log_joint + log_pose_integral(problem, [0, 1], pose_a)
-    log_b = state_b.log_joint + log_pose_integral(problem, [0], pose_b[0]) + log_pose_integral(problem, [1], pose_b[1])
-    rng = np.random.default_rng(14)
-    state, hits, counts = state_a, [], {}
-    for _ in range(20000):
-        state = I.sweep(rng, problem, state, counts, moves=("group_shed", "group_absorb", "shift", "pose"))
-        insts = state.scenes[0].instances
-        sizes = sorted(len(inst.parts) for inst in insts)
-        hits.append(1 if sizes == [2] else (2 if sizes == [1, 1] and len({i.type for i in insts}) == 2 else 0))
+    hits, log_odds, counts = one_or_two_covers((0.1, 0.05), ("group_shed", "group_absorb", "shift", "pose"), seed=14)
     assert counts["group_shed"][1] > 200 and counts["group_absorb"][1] > 200
-    assert_time_odds(hits, log_a - log_b)
+    assert_time_odds(hits, log_odds)

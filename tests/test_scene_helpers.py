@@ -129,6 +129,32 @@ def log_pose_integral(problem, objects, ref_pose) -> float:
     return I.logsumexp(delta) + math.log(cell)
 
 
+def one_or_two_covers(b_xy, moves, seed: int, sweeps: int = 20000):
+    """Object a at the origin and b at ``b_xy`` on a 0.6 x 0.5 table, as one cover of two parts (A) or as two
+    covers of their own types (B), every pose integrated on a grid; a chain of ``moves`` from A. Returns the
+    chain's hits (1 in A, 2 in B, 0 elsewhere, e.g. two covers of one type), the exact log odds of A against B
+    (for ``assert_time_odds``) and the moves' [proposed, accepted] counts."""
+    from spatialzoo.inference import scene as I
+
+    cfg = M.SceneConfig(nw_t0=0.004, nw_kappa0=0.5, alpha_p=1.0, c_p=1.0, label_beta=0.5)
+    data = SceneData(("a", "b"), (Scene("s", 0.6, 0.5, np.array([[0.0, 0.0], b_xy]), np.array([0, 1])),))
+    problem = I.make_problem(data, cfg)
+    pose_a, pose_b = (b_xy[0] / 2, 0.02, 0.3), ((0.01, 0.0, 0.2), (b_xy[0], 0.04, -0.5))
+    state_a = I.state_from_structure(problem, [[{"pose": pose_a, "type": 0, "parts": {0: 0, 1: 1}}]])
+    state_b = I.state_from_structure(problem, [[{"pose": pose_b[0], "type": 0, "parts": {0: 0}},
+                                                 {"pose": pose_b[1], "type": 1, "parts": {0: 1}}]])
+    log_a = state_a.log_joint + log_pose_integral(problem, [0, 1], pose_a)
+    log_b = state_b.log_joint + log_pose_integral(problem, [0], pose_b[0]) + log_pose_integral(problem, [1], pose_b[1])
+    rng = np.random.default_rng(seed)
+    state, hits, counts = state_a, [], {}
+    for _ in range(sweeps):
+        state = I.sweep(rng, problem, state, counts, moves=moves)
+        insts = state.scenes[0].instances
+        sizes = sorted(len(inst.parts) for inst in insts)
+        hits.append(1 if sizes == [2] else (2 if sizes == [1, 1] and len({i.type for i in insts}) == 2 else 0))
+    return hits, log_a - log_b, counts
+
+
 def assert_time_odds(hits, log_odds: float, blocks: int = 20):
     """The chain's time in set A (hits == 1) against set B (hits == 2) has the exact odds exp(log_odds), judged
     over ``blocks`` batches (4 standard errors plus 0.01)."""

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from test_scene_helpers import assert_time_odds, log_integrated_single_cover, log_pose_integral, trained_state
+from test_scene_helpers import assert_time_odds, log_integrated_single_cover, one_or_two_covers, trained_state
 
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
@@ -113,6 +113,16 @@ def test_shed_and_absorb_ratios_are_each_others_negatives(trained):
     assert checked["shed"] >= 5 and checked["absorb"] >= 3
 
 
+def _divide_log_ratio(problem, s, s0, s1, united, first, second, n_divided):
+    """log r of the divide of ``united`` into ``first`` and ``second`` (the new last instance), its pieces scored
+    independently as targets: s0 the state without any of them, s1 = s0 with ``first``, ``n_divided`` the
+    scene's instances after the divide (the joint's new states themselves cancel against ``log_joint``)."""
+    q_united = R._typed(problem, s0, s, R._objects_of(united), target=R._target(s0, united))[1]
+    q1 = R._typed(problem, s0, s, R._objects_of(first), target=R._target(s0, first))[1]
+    q2 = R._typed(problem, s1, s, R._objects_of(second), target=R._target(s1, second))[1]
+    return q_united - R._shed_log_choice(problem, s, united, R._objects_of(second)) - q1 - q2 - math.log(n_divided)
+
+
 def test_divide_and_unite_ratios_are_each_others_negatives(trained):
     """Every divide proposal: the unite that undoes it (its pieces scored independently, as targets) has minus
     its log proposal ratio; and every unite proposal likewise against the divide that undoes it."""
@@ -121,35 +131,27 @@ def test_divide_and_unite_ratios_are_each_others_negatives(trained):
     checked = {"divide": 0, "unite": 0}
     for _ in range(80):
         s = int(rng.integers(len(state.scenes)))
+        insts = state.scenes[s].instances
         out = R.propose_divide(rng, problem, state, s)
         if out is not None:
             new, log_q = out
-            n_m = len(state.scenes[s].instances)
-            j = next(p for p, (a, b) in enumerate(zip(state.scenes[s].instances, new.scenes[s].instances)) if a != b)
-            old, first, second = state.scenes[s].instances[j], new.scenes[s].instances[j], new.scenes[s].instances[-1]
-            s1 = I.detached(problem, new, s, n_m)[1]
+            j = next(p for p, (a, b) in enumerate(zip(insts, new.scenes[s].instances)) if a != b)
+            old, first, second = insts[j], new.scenes[s].instances[j], new.scenes[s].instances[-1]
+            s1 = I.detached(problem, new, s, len(insts))[1]
             s0 = I.detached(problem, s1, s, j)[1]
-            q_old = R._typed(problem, s0, s, R._objects_of(old), target=R._target(s0, old))[1]
-            q1 = R._typed(problem, s0, s, R._objects_of(first), target=R._target(s0, first))[1]
-            q2 = R._typed(problem, s1, s, R._objects_of(second), target=R._target(s1, second))[1]
-            unite = R._shed_log_choice(problem, s, old, R._objects_of(second)) + q1 + q2 - q_old + math.log(n_m + 1)
             assert sorted(R._objects_of(first) + R._objects_of(second)) == R._objects_of(old)
-            assert log_q == pytest.approx(-unite, abs=1e-9)
+            assert log_q == pytest.approx(_divide_log_ratio(problem, s, s0, s1, old, first, second, len(insts) + 1),
+                                          abs=1e-9)
             checked["divide"] += 1
         out = R.propose_unite(rng, problem, state, s)
         if out is not None:
             new, log_q = out
-            n_m = len(state.scenes[s].instances)
-            j = next(p for p, (a, b) in enumerate(zip(state.scenes[s].instances, new.scenes[s].instances)) if a != b)
-            united, first, last = new.scenes[s].instances[j], state.scenes[s].instances[j], state.scenes[s].instances[-1]
+            j = next(p for p, (a, b) in enumerate(zip(insts, new.scenes[s].instances)) if a != b)
             s0 = I.detached(problem, new, s, j)[1]
-            s1 = I.attached(problem, s0, s, first, j)
-            q_united = R._typed(problem, s0, s, R._objects_of(united), target=R._target(s0, united))[1]
-            q1 = R._typed(problem, s0, s, R._objects_of(first), target=R._target(s0, first))[1]
-            q2 = R._typed(problem, s1, s, R._objects_of(last), target=R._target(s1, last))[1]
-            divide = q_united - R._shed_log_choice(problem, s, united, R._objects_of(last)) - q1 - q2 - math.log(n_m)
-            assert log_q == pytest.approx(-divide, abs=1e-9)
-            assert len(new.scenes[s].instances) == n_m - 1
+            s1 = I.attached(problem, s0, s, insts[j], j)
+            assert len(new.scenes[s].instances) == len(insts) - 1
+            assert log_q == pytest.approx(-_divide_log_ratio(problem, s, s0, s1, new.scenes[s].instances[j], insts[j],
+                                                             insts[-1], len(insts)), abs=1e-9)
             checked["unite"] += 1
     assert checked["divide"] >= 5 and checked["unite"] >= 5
 
@@ -294,21 +296,6 @@ def test_divide_and_unite_keep_the_exact_odds_of_one_cover_and_two():
     """Objects a and b (30 cm apart) as one cover of two parts (A) or as two covers of their own types (B), every pose
     integrated on a grid: with divide / unite (and pose moves within A and B) alone, the chain's time in A and
     in B has the exact odds (other states, e.g. two covers of one type, count for neither)."""
-    cfg = M.SceneConfig(nw_t0=0.004, nw_kappa0=0.5, alpha_p=1.0, c_p=1.0, label_beta=0.5)
-    data = SceneData(("a", "b"), (Scene("s", 0.6, 0.5, np.array([[0.0, 0.0], [0.3, 0.05]]), np.array([0, 1])),))
-    problem = I.make_problem(data, cfg)
-    pose_a, pose_b = (0.15, 0.02, 0.3), ((0.01, 0.0, 0.2), (0.3, 0.04, -0.5))
-    state_a = I.state_from_structure(problem, [[{"pose": pose_a, "type": 0, "parts": {0: 0, 1: 1}}]])
-    state_b = I.state_from_structure(problem, [[{"pose": pose_b[0], "type": 0, "parts": {0: 0}},
-                                                 {"pose": pose_b[1], "type": 1, "parts": {0: 1}}]])
-    log_a = state_a.log_joint + log_pose_integral(problem, [0, 1], pose_a)
-    log_b = state_b.log_joint + log_pose_integral(problem, [0], pose_b[0]) + log_pose_integral(problem, [1], pose_b[1])
-    rng = np.random.default_rng(15)
-    state, hits, counts = state_a, [], {}
-    for _ in range(20000):
-        state = I.sweep(rng, problem, state, counts, moves=("divide", "unite", "shift", "pose"))
-        insts = state.scenes[0].instances
-        sizes = sorted(len(inst.parts) for inst in insts)
-        hits.append(1 if sizes == [2] else (2 if sizes == [1, 1] and len({i.type for i in insts}) == 2 else 0))
+    hits, log_odds, counts = one_or_two_covers((0.3, 0.05), ("divide", "unite", "shift", "pose"), seed=15)
     assert counts["divide"][1] > 200 and counts["unite"][1] > 200
-    assert_time_odds(hits, log_a - log_b)
+    assert_time_odds(hits, log_odds)
