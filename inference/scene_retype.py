@@ -201,7 +201,12 @@ def shed_set(problem, s, inst: I.Instance, seed: int) -> frozenset:
 def _shed_log_choice(problem, s, inst: I.Instance, objects) -> float:
     """log of (seeds o of ``inst`` with D(o) = objects) / m: the probability of choosing this D."""
     target = frozenset(objects)
-    hits = sum(o in target and shed_set(problem, s, inst, o) == target for _, o in inst.parts)
+    ids = [i for _, i in inst.parts]
+    xy = problem.data.scenes[s].xy[ids]
+    # near[o, i]: object i is nearer to seed o than to the centre (``shed_set`` of every seed at once)
+    near = np.sum((xy[None] - xy[:, None]) ** 2, axis=2) < np.sum((xy - np.asarray(inst.pose[:2])) ** 2, axis=1)
+    mask = np.array([i in target for i in ids])
+    hits = int(np.sum(mask & np.all(near == mask, axis=1)))
     return math.log(hits / len(inst.parts)) if hits else -math.inf
 
 
