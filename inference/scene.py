@@ -640,9 +640,9 @@ SWITCH_FRACTION = 0.25  # of the instances get a switch (5.18) each sweep; every
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
     """One iteration of every move, each fed to ``accept``. Per movable scene: two birth-or-death moves (5.17),
     a cover split-or-merge, a divide-or-unite, a single-object birth-or-death and a shed-or-absorb
-    (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven re-typing (``scene_retype``), a shift (5.19), a Laplace pose
-    proposal (``scene_pose``), the Gibbs association of every existing part (5.20) and a new-part +/- move
-    (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
+    (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
+    re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
+    association of every existing part (5.20) and a new-part +/- move (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
     part merge-or-split, one part detach-or-attach (``scene_singletons``) and one collective group shed-or-absorb
     (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
     move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type

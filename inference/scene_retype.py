@@ -220,13 +220,13 @@ def without(problem, state, releases):
     return edit.finish()
 
 
-def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
-    """Shed D(o) from a uniform instance as a new last instance (see the module docstring)."""
+def _choose_shed(rng, problem, state: I.State, s: int):
+    """The shed's and the divide's first steps: a uniform instance j of scene s and a uniform seed o of its
+    objects; (j, D(o)), or None where j has fewer than two objects or D(o) would take them all."""
     insts = state.scenes[s].instances
-    n_m = len(insts)
-    if n_m == 0:
+    if not insts:
         return None
-    j = int(rng.integers(n_m))
+    j = int(rng.integers(len(insts)))
     inst = insts[j]
     if len(inst.parts) < 2:
         return None
@@ -234,6 +234,16 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
     shed = shed_set(problem, s, inst, seed)
     if seed not in shed or len(shed) == len(inst.parts):
         return None
+    return j, shed
+
+
+def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
+    """Shed D(o) from a uniform instance as a new last instance (see the module docstring)."""
+    choice = _choose_shed(rng, problem, state, s)
+    if choice is None:
+        return None
+    j, shed = choice
+    n_m, inst = len(state.scenes[s].instances), state.scenes[s].instances[j]
     objects = sorted(shed)
     s0 = without(problem, state, [(s, j, shed)])
     new, log_q = _typed(problem, s0, s, objects, rng=rng)
@@ -269,21 +279,14 @@ def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     return edit.finish(), log_choice + log_q - log_absorb + math.log(n_m)
 
 
-def propose_divide(rng, problem: I.Problem, state: I.State, s: int, j=None, seed=None):
-    """Divide a uniform (or the given) instance j at D(seed) into two re-typed instances (see the module
-    docstring; None where D(seed) does not hold the seed or takes all of j's objects)."""
-    insts = state.scenes[s].instances
-    n_m = len(insts)
-    if n_m == 0:
+def propose_divide(rng, problem: I.Problem, state: I.State, s: int):
+    """Divide a uniform instance j at D(seed) into two re-typed instances (see the module docstring; None where
+    ``_choose_shed`` proposes nothing)."""
+    choice = _choose_shed(rng, problem, state, s)
+    if choice is None:
         return None
-    j = int(rng.integers(n_m)) if j is None else j
-    inst = insts[j]
-    if len(inst.parts) < 2:
-        return None
-    seed = inst.parts[int(rng.integers(len(inst.parts)))][1] if seed is None else seed
-    shed = shed_set(problem, s, inst, seed)
-    if seed not in shed or len(shed) == len(inst.parts):
-        return None
+    j, shed = choice
+    n_m, inst = len(state.scenes[s].instances), state.scenes[s].instances[j]
     objects, rest = sorted(shed), sorted(set(_objects_of(inst)) - shed)
     _, s0 = I.detached(problem, state, s, j)
     first, log_q1 = _typed(problem, s0, s, rest, rng=rng)
@@ -294,14 +297,14 @@ def propose_divide(rng, problem: I.Problem, state: I.State, s: int, j=None, seed
             - log_q1 - log_q2 - math.log(n_m + 1))
 
 
-def propose_unite(rng, problem: I.Problem, state: I.State, s: int, j=None):
-    """Unite the last instance with the instance at a uniform (or the given) position j < n_m - 1 into one
-    re-typed instance (reverse of ``propose_divide``; None where the divide could not propose the pair)."""
+def propose_unite(rng, problem: I.Problem, state: I.State, s: int):
+    """Unite the last instance with the instance at a uniform position j < n_m - 1 into one re-typed instance
+    (reverse of ``propose_divide``; None where the divide could not propose the pair)."""
     insts = state.scenes[s].instances
     n_m = len(insts)
     if n_m < 2:
         return None
-    j = int(rng.integers(n_m - 1)) if j is None else j
+    j = int(rng.integers(n_m - 1))
     last, inst = insts[-1], insts[j]
     if not last.parts or not inst.parts:
         return None
