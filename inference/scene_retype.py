@@ -254,18 +254,27 @@ def propose_shed(rng, problem: I.Problem, state: I.State, s: int):
             - math.log(n_m + 1))
 
 
+def _choose_join(rng, state: I.State, s: int):
+    """The absorb's and the unite's first step: the last instance of scene s and one at a uniform earlier
+    position j; (j, instance j, last), or None where the scene has fewer than two instances or either owns no
+    object."""
+    insts = state.scenes[s].instances
+    if len(insts) < 2:
+        return None
+    j = int(rng.integers(len(insts) - 1))
+    if not insts[-1].parts or not insts[j].parts:
+        return None
+    return j, insts[j], insts[-1]
+
+
 def propose_absorb(rng, problem: I.Problem, state: I.State, s: int):
     """Absorb the last instance's objects into the instance at a uniform earlier position (reverse of
     ``propose_shed``); log r = log p(new) - log p(old) + log n_m + log(k_D / m) + log q(C | S0) - log q_absorb."""
-    insts = state.scenes[s].instances
-    n_m = len(insts)
-    if n_m < 2:
+    choice = _choose_join(rng, state, s)
+    if choice is None:
         return None
-    j = int(rng.integers(n_m - 1))
-    last, inst = insts[-1], insts[j]
-    objects = _objects_of(last)
-    if not objects or not inst.parts:
-        return None
+    j, inst, last = choice
+    n_m, objects = len(state.scenes[s].instances), _objects_of(last)
     _, s0 = I.detached(problem, state, s, n_m - 1)
     parts, log_absorb = absorb_objects(problem, s0, s, j, objects, rng=rng)
     joined = inst._replace(parts=inst.parts + tuple((k, o) for o, k in parts.items()))
@@ -300,14 +309,11 @@ def propose_divide(rng, problem: I.Problem, state: I.State, s: int):
 def propose_unite(rng, problem: I.Problem, state: I.State, s: int):
     """Unite the last instance with the instance at a uniform position j < n_m - 1 into one re-typed instance
     (reverse of ``propose_divide``; None where the divide could not propose the pair)."""
-    insts = state.scenes[s].instances
-    n_m = len(insts)
-    if n_m < 2:
+    choice = _choose_join(rng, state, s)
+    if choice is None:
         return None
-    j = int(rng.integers(n_m - 1))
-    last, inst = insts[-1], insts[j]
-    if not last.parts or not inst.parts:
-        return None
+    j, inst, last = choice
+    n_m = len(state.scenes[s].instances)
     _, s1 = I.detached(problem, state, s, n_m - 1)
     _, s0 = I.detached(problem, s1, s, j)
     united, log_q = _typed(problem, s0, s, sorted(_objects_of(inst) + _objects_of(last)), rng=rng)
