@@ -411,3 +411,130 @@ def typed_association(base, log_new, means, xy, uniforms, fixed, geometry_sd):
             placed_o[n_placed], placed_c[n_placed] = r, c - 1
             n_placed += 1
     return choices, log_q
+
+
+@njit(cache=True)
+def predictive_gaussians(n, sx, sxx, k0, v0, t0):
+    """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive t (Appendix A.7,
+    mu0 = 0, T0 = t0 I) of each part (rows of n, sx, sxx); where df <= 2 (no finite covariance), three times its
+    scale (``scene_pose.predictive_gaussian``)."""
+    m = n.shape[0]
+    mu, prec = np.empty((m, 2)), np.empty((m, 2, 2))
+    for a in range(m):
+        kn = k0 + n[a]
+        m0, m1 = sx[a, 0] / kn, sx[a, 1] / kn
+        df = v0 + n[a] - 1
+        f = (kn + 1) / (kn * df) * (df / (df - 2) if df > 2 else 3.0)
+        c00 = (t0 + sxx[a, 0, 0] - kn * m0 * m0) * f
+        c01 = (sxx[a, 0, 1] - kn * m0 * m1) * f
+        c11 = (t0 + sxx[a, 1, 1] - kn * m1 * m1) * f
+        det = c00 * c11 - c01 * c01
+        mu[a, 0], mu[a, 1] = m0, m1
+        prec[a, 0, 0], prec[a, 0, 1], prec[a, 1, 0], prec[a, 1, 1] = c11 / det, -c01 / det, -c01 / det, c00 / det
+    return mu, prec
+
+
+@njit(cache=True)
+def _cholesky(a):
+    """(lower Cholesky factor of the small symmetric matrix a, True), or (partial factor, False) when a is not
+    positive definite or not finite."""
+    d = a.shape[0]
+    low = np.zeros((d, d))
+    for i in range(d):
+        for j in range(i + 1):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return low, False
+                low[i, i] = math.sqrt(s)
+            else:
+                low[i, j] = s / low[j, j]
+    return low, True
+
+
+@njit(cache=True)
+def _inverse_from_cholesky(low):
+    """A^-1 = L^-T L^-1 from A's lower Cholesky factor L."""
+    d = low.shape[0]
+    inv_low = np.zeros((d, d))
+    for i in range(d):
+        inv_low[i, i] = 1.0 / low[i, i]
+        for j in range(i):
+            s = 0.0
+            for k in range(j, i):
+                s -= low[i, k] * inv_low[k, j]
+            inv_low[i, j] = s / low[i, i]
+    return inv_low.T @ inv_low
+
+
+@njit(cache=True)
+def _log_norm(low):
+    d = low.shape[0]
+    out = -0.5 * d * math.log(2 * math.pi)
+    for i in range(d):
+        out -= math.log(low[i, i])
+    return out
+
+
+@njit(cache=True)
+def laplace_full(hess, inflate, max_theta_sd):
+    """The full (c, theta) proposal of ``scene_pose.Laplace`` from the Gauss-Newton Hessian: (ok, Cholesky
+    factor of INFLATE^2 H^-1, log normaliser); ok is False when H is not positive definite or the angle's sd
+    (times ``inflate``) reaches ``max_theta_sd``."""
+    low, ok = _cholesky(hess)
+    if not ok:
+        return False, low, 0.0
+    cov = _inverse_from_cholesky(low)
+    if not (np.all(np.isfinite(cov)) and math.sqrt(cov[2, 2]) * inflate < max_theta_sd):
+        return False, low, 0.0
+    low, ok = _cholesky(cov * inflate**2)
+    return ok, low, _log_norm(low) if ok else 0.0
+
+
+@njit(cache=True)
+def laplace_given_angle(x, mu, prec, theta, inflate):
+    """The centre's proposal of ``scene_pose.Laplace`` given the angle: the Gaussian conditional of
+    sum_i r_i^T P_i r_i / 2 (r_i = R^T (x_i - c) - mu_i), its covariance inflated: (mean, Cholesky factor,
+    log normaliser); ok False when the summed precision is not positive definite."""
+    c, s = math.cos(theta), math.sin(theta)
+    w = np.zeros((2, 2))
+    b = np.zeros(2)
+    for i in range(x.shape[0]):
+        p = prec[i]
+        # R P R^T with R = [[c, -s], [s, c]]
+        a00 = c * c * p[0, 0] - 2 * c * s * p[0, 1] + s * s * p[1, 1]
+        a01 = c * s * (p[0, 0] - p[1, 1]) + (c * c - s * s) * p[0, 1]
+        a11 = s * s * p[0, 0] + 2 * c * s * p[0, 1] + c * c * p[1, 1]
+        r0 = x[i, 0] - (c * mu[i, 0] - s * mu[i, 1])
+        r1 = x[i, 1] - (s * mu[i, 0] + c * mu[i, 1])
+        w[0, 0] += a00
+        w[0, 1] += a01
+        w[1, 0] += a01
+        w[1, 1] += a11
+        b[0] += a00 * r0 + a01 * r1
+        b[1] += a01 * r0 + a11 * r1
+    low, ok = _cholesky(w)
+    if not ok:
+        return np.zeros(2), low, 0.0, False
+    cov = _inverse_from_cholesky(low)
+    mean = cov @ b
+    low, ok = _cholesky(cov * inflate**2)
+    return mean, low, _log_norm(low) if ok else 0.0, ok
+
+
+@njit(cache=True)
+def laplace_log_q(p0, p1, p2, mean, low, log_norm):
+    """log density of the pose (p0, p1, p2) under N(mean, L L^T): over (c, theta), the angle's density summed
+    over the wraps -2..2 (len(mean) 3), or over the centre alone (len(mean) 2)."""
+    z0 = (p0 - mean[0]) / low[0, 0]
+    z1 = (p1 - mean[1] - low[1, 0] * z0) / low[1, 1]
+    if mean.shape[0] == 2:
+        return log_norm - 0.5 * (z0 * z0 + z1 * z1)
+    vals = np.empty(5)
+    base = _wrap(p2 - mean[2])
+    for w in range(5):
+        z2 = (base + 2 * math.pi * (w - 2) - low[2, 0] * z0 - low[2, 1] * z1) / low[2, 2]
+        vals[w] = -0.5 * (z0 * z0 + z1 * z1 + z2 * z2)
+    return log_norm + logsumexp(vals)

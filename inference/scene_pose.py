@@ -22,21 +22,20 @@ import numpy as np
 
 from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
-from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
 
 INFLATE = 1.5
 GAUSS_NEWTON_STEPS = 3
 MAX_THETA_SD = 0.5
-_WRAPS = 2 * math.pi * np.arange(-2, 3)
 
 
-def predictive_gaussian(config, n, sx, sxx):
-    """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive (Appendix A.7)
-    of a part with statistics (n, sx, sxx); where that t has no finite covariance (df <= 2), three times its
-    scale."""
-    df, mu, scale = M.part_predictive(config, n, sx, sxx)
-    return mu, np.linalg.inv(scale * (df / (df - 2) if df > 2 else 3.0))
+def predictive_gaussians(config, n, sx, sxx):
+    """Means (m, 2) and precisions (m, 2, 2) of the Gaussians with the mean and covariance of the 5.15
+    predictive (Appendix A.7) of parts with statistics (n, sx, sxx) stacked on the leading axis; where that t has
+    no finite covariance (df <= 2), three times its scale (``_scene_kernels.predictive_gaussians``)."""
+    return K.predictive_gaussians(np.asarray(n, dtype=float).reshape(-1), np.asarray(sx, dtype=float).reshape(-1, 2),
+                                  np.asarray(sxx, dtype=float).reshape(-1, 2, 2), float(config.nw_kappa0),
+                                  float(config.nw_nu0), float(config.nw_t0))
 
 
 def _targets(problem, state, s, j):
@@ -45,53 +44,47 @@ def _targets(problem, state, s, j):
     inst = state.scenes[s].instances[j]
     scene = problem.data.scenes[s]
     ts = state.types[inst.type]
-    xs, mus, precs = [], [], []
-    for k, i in inst.parts:
-        part = ts.parts[k]
-        u = M.to_cover_frame(scene.xy[i], inst.pose)
-        mu, prec = predictive_gaussian(problem.config, part.n - 1, part.sx - u, part.sxx - np.outer(u, u))
-        xs.append(scene.xy[i])
-        mus.append(mu)
-        precs.append(prec)
-    return np.array(xs), np.array(mus), np.array(precs)
+    idx = [i for _, i in inst.parts]
+    parts = [ts.parts[k] for k, _ in inst.parts]
+    x = scene.xy[idx]
+    u = K.cover_frame(x, *inst.pose)
+    n = np.array([q.n for q in parts], dtype=float) - 1
+    sx = np.array([q.sx for q in parts]) - u
+    sxx = np.array([q.sxx for q in parts]) - u[:, :, None] * u[:, None, :]
+    mu, prec = predictive_gaussians(problem.config, n, sx, sxx)
+    return x, mu, prec
 
 
 class Laplace:
-    """The proposal for one instance: full (c, theta) Gaussian, or the centre's Gaussian given the angle."""
+    """The proposal for one instance: full (c, theta) Gaussian, or the centre's Gaussian given the angle
+    (``_scene_kernels.laplace_full`` / ``laplace_given_angle``; ``mean`` and the Cholesky factor ``chol`` of the
+    inflated covariance)."""
 
     def __init__(self, x, mu, prec, theta_now):
+        x, mu, prec = (np.ascontiguousarray(a, dtype=float) for a in (x, mu, prec))
         self.full = False
         if len(x) >= 2:
             try:
-                mode, hess = K.laplace_fit(np.ascontiguousarray(x, float), np.ascontiguousarray(mu, float),
-                                           np.ascontiguousarray(prec, float), GAUSS_NEWTON_STEPS)
-                cov = np.linalg.inv(hess)
+                mode, hess = K.laplace_fit(x, mu, prec, GAUSS_NEWTON_STEPS)
+                self.full, self.chol, self.log_norm = K.laplace_full(hess, INFLATE, MAX_THETA_SD)
+                self.mean = mode
             except np.linalg.LinAlgError:
-                cov = None
-            if cov is not None and np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0) \
-                    and math.sqrt(cov[2, 2]) * INFLATE < MAX_THETA_SD:
-                self.full, self.mean, self.cov = True, mode, cov * INFLATE**2
+                pass
         if not self.full:
-            r = M.rotation(theta_now)
-            w = r @ prec @ r.T  # precision of x_i - c given theta
-            cov = np.linalg.inv(w.sum(0))
-            self.mean = cov @ np.einsum("nab,nb->a", w, x - mu @ r.T)
-            self.cov = cov * INFLATE**2
-        self.chol = np.linalg.cholesky(self.cov)
-        self.log_norm = -0.5 * len(self.mean) * math.log(2 * math.pi) - float(np.sum(np.log(np.diag(self.chol))))
+            self.mean, self.chol, self.log_norm, ok = K.laplace_given_angle(x, mu, prec, float(theta_now), INFLATE)
+            if not ok:
+                raise np.linalg.LinAlgError("the summed precision of the instance's objects is not positive definite")
+
+    @property
+    def cov(self) -> np.ndarray:
+        return self.chol @ self.chol.T
 
     def draw(self, rng, theta_now):
         z = self.mean + self.chol @ rng.standard_normal(len(self.mean))
         return (float(z[0]), float(z[1]), float(wrap_angle(z[2]) if self.full else theta_now))
 
     def log_q(self, pose) -> float:
-        if not self.full:
-            d = np.asarray(pose[:2]) - self.mean
-            return self.log_norm - 0.5 * float(d @ np.linalg.solve(self.cov, d))
-        d = np.array([pose[0] - self.mean[0], pose[1] - self.mean[1], 0.0]) + np.zeros((len(_WRAPS), 3))
-        d[:, 2] = wrap_angle(pose[2] - self.mean[2]) + _WRAPS
-        sol = np.linalg.solve(self.chol, d.T)
-        return self.log_norm + float(I.logsumexp(-0.5 * np.sum(sol**2, axis=0)))
+        return K.laplace_log_q(float(pose[0]), float(pose[1]), float(pose[2]), self.mean, self.chol, self.log_norm)
 
 
 def propose_pose(rng, problem: I.Problem, state: I.State, s: int, j: int):

@@ -47,6 +47,7 @@ Moves (each returns (new state, log proposal ratio) for the shared ``accept``):
   predictive, so an object's two explanations swap often.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -105,10 +106,8 @@ def typed_as(problem, state, s, objects, t, rng=None, target=None):
     choices, log_q = K.typed_association(np.ascontiguousarray(base), log_new, np.ascontiguousarray(means),
                                          scene.xy[objects], uniforms, fixed, GEOMETRY_SD)
     parts = [(I.NEW if c == 0 else ids[c - 1], o) for c, o in zip(choices.tolist(), objects)]
-    gauss = [P.predictive_gaussian(cfg, 0, np.zeros(2), np.zeros((2, 2))) if k == I.NEW else
-             _part_gaussian(cfg, ts, k) for k, _ in parts]
     x = scene.xy[objects]
-    mu, prec = np.array([g[0] for g in gauss]), np.array([g[1] for g in gauss])
+    mu, prec = _gaussians(problem, ts, choices)
     theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else target[2][2]
     lap = P.Laplace(x, mu, prec, theta)  # without a fitted angle: theta uniform, the centre given theta
     pose = lap.draw(rng, theta) if rng is not None else target[2]
@@ -128,13 +127,23 @@ def _log_best_label(problem, ts: I.TypeState):
     return ts.arrays["log_best_label"]
 
 
-def _part_gaussian(cfg, ts: I.TypeState, k):
-    """``scene_pose.predictive_gaussian`` of part k of ``ts``, computed once per TypeState."""
-    cache = ts.arrays.setdefault("gauss", {})
-    if k not in cache:
-        q = ts.parts[k]
-        cache[k] = P.predictive_gaussian(cfg, q.n, q.sx, q.sxx)
-    return cache[k]
+def _gaussians(problem, ts: I.TypeState | None, choices):
+    """``scene_pose.predictive_gaussians`` of the chosen parts (choices: 0 a new part, c the c-th of
+    ``type_arrays``): the existing parts' computed once per TypeState, a new part's (the prior predictive) once."""
+    cfg = problem.config
+    if ts is not None and "gauss" not in ts.arrays:
+        _, n, sx, sxx, _ = I.type_arrays(problem, ts)
+        new_mu, new_prec = _new_part_gaussian(cfg)
+        mu, prec = P.predictive_gaussians(cfg, n, sx, sxx)
+        ts.arrays["gauss"] = np.concatenate([new_mu, mu]), np.concatenate([new_prec, prec])
+    mu, prec = ts.arrays["gauss"] if ts is not None else _new_part_gaussian(cfg)
+    return mu[choices], prec[choices]
+
+
+@functools.lru_cache(maxsize=16)
+def _new_part_gaussian(cfg):
+    """``scene_pose.predictive_gaussians`` of a new part (the prior predictive)."""
+    return P.predictive_gaussians(cfg, np.zeros(1), np.zeros((1, 2)), np.zeros((1, 2, 2)))
 
 
 def _target(state, inst: I.Instance):

@@ -264,6 +264,62 @@ def test_laplace_fit_equals_the_numpy_reference():
         np.testing.assert_allclose(hess, ref_hess, rtol=1e-10)
 
 
+def test_predictive_gaussians_equal_the_moments_of_the_reference_predictive():
+    """Mean and inverse covariance of the 5.15 predictive t (models.conjugate.nw_predictive), three times its
+    scale where df <= 2 (no covariance)."""
+    rng = np.random.default_rng(8)
+    n, sx, sxx, _ = _parts(rng, (0, 1, 2, 7, 30))
+    mu, prec = K.predictive_gaussians(n, sx, sxx, CFG.nw_kappa0, CFG.nw_nu0, CFG.nw_t0)
+    for a in range(len(n)):
+        df, ref_mu, scale = (np.asarray(v, dtype=float) for v in conjugate.nw_predictive(
+            CFG.nw, jnp.asarray(n[a]), jnp.asarray(sx[a]), jnp.asarray(sxx[a])))
+        cov = scale * (df / (df - 2) if df > 2 else 3.0)
+        np.testing.assert_allclose(mu[a], ref_mu, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(prec[a], np.linalg.inv(cov), rtol=1e-9)
+
+
+def test_laplace_proposal_kernels_equal_numpy():
+    """The full proposal (inflated inverse Hessian, its Cholesky factor and normaliser; refused when the angle's
+    sd reaches the limit or H is indefinite), the centre's Gaussian given the angle, and the wrapped log
+    density against numpy / scipy on the same arrays."""
+    rng = np.random.default_rng(9)
+    for trial in range(200):
+        m = int(rng.integers(1, 6))
+        x, mu = rng.normal(0, 0.2, (m, 2)), rng.normal(0, 0.1, (m, 2))
+        a = rng.normal(0, 1, (m, 2, 2))
+        prec = 1000 * (np.einsum("nij,nkj->nik", a, a) + 0.5 * np.eye(2))
+        theta, inflate = rng.uniform(-math.pi, math.pi), 1.5
+        r = M.rotation(theta)
+        w = r @ prec @ r.T
+        ref_cov = np.linalg.inv(w.sum(0)) * inflate**2
+        ref_mean = np.linalg.inv(w.sum(0)) @ np.einsum("nab,nb->a", w, x - mu @ r.T)
+        mean, low, log_norm, ok = K.laplace_given_angle(x, mu, prec, theta, inflate)
+        assert ok
+        np.testing.assert_allclose(mean, ref_mean, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(low, np.linalg.cholesky(ref_cov), rtol=1e-9, atol=1e-15)
+        pose = rng.normal(0, 0.3, 3)
+        d = pose[:2] - ref_mean
+        ref_lq = -math.log(2 * math.pi) - 0.5 * np.linalg.slogdet(ref_cov)[1] - 0.5 * d @ np.linalg.solve(ref_cov, d)
+        assert K.laplace_log_q(*pose, mean, low, log_norm) == pytest.approx(ref_lq, rel=1e-9)
+        hess = rng.normal(0, 1, (3, 3))
+        hess = hess @ hess.T + (0.1 if trial % 3 else -3.0) * np.eye(3)
+        hess[2] *= 0.3 if trial % 2 else 3.0  # angle sds from ~0.1 to ~5: the wraps count
+        hess[:, 2] *= 0.3 if trial % 2 else 3.0
+        limit = 0.5 if trial % 4 < 2 else 5.0
+        ok, low, log_norm = K.laplace_full(hess, inflate, limit)
+        eig = np.linalg.eigvalsh(hess)
+        cov = np.linalg.inv(hess) * inflate**2 if eig.min() > 0 else None
+        assert ok == (cov is not None and math.sqrt(cov[2, 2]) < limit)
+        if ok:
+            np.testing.assert_allclose(low @ low.T, cov, rtol=1e-9)
+            mode = rng.normal(0, 0.3, 3)
+            lq = [-1.5 * math.log(2 * math.pi) - 0.5 * np.linalg.slogdet(cov)[1]
+                  - 0.5 * dd @ np.linalg.solve(cov, dd)
+                  for dd in (np.r_[pose[:2] - mode[:2], wrap_angle(pose[2] - mode[2]) + 2 * math.pi * k]
+                             for k in range(-2, 3))]
+            assert K.laplace_log_q(*pose, mode, low, log_norm) == pytest.approx(sp_logsumexp(lq), rel=1e-9)
+
+
 def _allocation_reference(cols, u, labels, start, n_p, uniforms, target, pseudo):
     """scene_merge's former numpy allocation: the same sequential weights, one instance at a time."""
     n, sx = np.zeros((2, n_p)), np.zeros((2, n_p, 2))
