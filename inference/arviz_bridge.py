@@ -4,12 +4,17 @@ Every sampler, hand-written or numpyro, ends in ``to_inference_data`` so that th
 groups, dims and variable names; every diagnostic (ESS, R-hat, traces, ranks, forests) is arviz's own.
 """
 
+from __future__ import annotations
+
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import arviz as az
 import numpy as np
 import pandas as pd
+
+if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
+    import arviz as az
 
 
 def to_inference_data(
@@ -22,6 +27,7 @@ def to_inference_data(
     attrs: Mapping[str, object] | None = None,
 ) -> az.InferenceData:
     """InferenceData from (chain, draw, ...) arrays; ``attrs`` go on the posterior group (JSON-able scalars)."""
+    import arviz as az
     idata = az.from_dict(
         posterior={k: np.asarray(v) for k, v in posterior.items()},
         sample_stats={k: np.asarray(v) for k, v in (sample_stats or {}).items()} or None,
@@ -45,6 +51,7 @@ def save(idata: az.InferenceData, path: Path) -> Path:
 def compare_table(idatas: Mapping[str, az.InferenceData], var_names: list[str]) -> pd.DataFrame:
     """One row per (sampler, variable entry): mean, sd, ess_bulk, ess_tail, r_hat from ``az.summary``, plus the
     sampler's wall seconds and bulk ESS per second of sampling."""
+    import arviz as az
     rows = []
     for sampler, idata in idatas.items():
         summary = az.summary(idata, var_names=list(var_names), kind="all", round_to="none")
@@ -68,6 +75,7 @@ def compare_table(idatas: Mapping[str, az.InferenceData], var_names: list[str]) 
 
 def plot_diagnostics(idatas: Mapping[str, az.InferenceData], var_names: list[str], out_dir: Path) -> list[Path]:
     """arviz trace and rank plots for each sampler and one forest plot of all of them; returns the PNG paths."""
+    import arviz as az
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)

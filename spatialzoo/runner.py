@@ -1,19 +1,24 @@
 """What ``spatialzoo fit``, ``compare`` and ``demo`` do, as functions a script or notebook can call."""
 
+from __future__ import annotations
+
 import dataclasses
 import json
 import time
 from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import arviz as az
 import numpy as np
 import pandas as pd
 
 from spatialzoo.config import read_json
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings, ZooModel, settings_for
+
+if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
+    import arviz as az
 
 _VERSIONED = ("spatialzoo", "numpyro", "jax", "jaxlib", "arviz", "numpy", "scipy", "xarray")
 

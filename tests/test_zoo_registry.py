@@ -2,6 +2,8 @@
 light modules import none of jax, numpyro, arviz or matplotlib."""
 
 import argparse
+import importlib
+import pkgutil
 import subprocess
 import sys
 
@@ -50,9 +52,17 @@ def test_light_modules_stay_light(module):
     assert _loaded(f"import {module}") == []
 
 
-@pytest.mark.parametrize("module", ["spatialzoo.zoo.rfid", "spatialzoo.zoo.search", "spatialzoo.experiments.rfid",
-                                    "spatialzoo.experiments.search", "spatialzoo.inference.arviz_bridge",
-                                    "spatialzoo.inference.scene_twin", "spatialzoo.data.search"])
+def _all_modules() -> list[str]:
+    """Every module of the distribution's packages (pyproject's package list)."""
+    names = []
+    for pkg in ("spatialzoo", "spatialzoo.zoo", "spatialzoo.experiments", "spatialzoo.models", "spatialzoo.inference",
+                "spatialzoo.data"):
+        names += [pkg] + [f"{pkg}.{m.name}" for m in pkgutil.iter_modules(importlib.import_module(pkg).__path__)]
+    return names
+
+
+@pytest.mark.parametrize("module", _all_modules())
 def test_no_pyplot_at_import(module):
+    """No module imports matplotlib's pyplot at import, not even through arviz (0.2x imports pyplot itself)."""
     loaded = _loaded(f"import {module}")
-    assert "matplotlib.pyplot" not in loaded or "arviz" in loaded  # arviz 0.2x itself imports pyplot
+    assert "matplotlib.pyplot" not in loaded and "arviz" not in loaded

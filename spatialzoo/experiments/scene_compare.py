@@ -9,11 +9,12 @@ covers per scene and of the global variables with ESS per second, side-by-side a
 saying where the two posteriors differ (covers merged or split).
 """
 
+from __future__ import annotations
+
 from collections.abc import Mapping
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import arviz as az
 import numpy as np
 import pandas as pd
 from sklearn.metrics import adjusted_rand_score
@@ -21,6 +22,9 @@ from sklearn.metrics import adjusted_rand_score
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.runner import RHAT_FAIR, SUMMARY_ROWS, convergence, format_cell, markdown_table
+
+if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
+    import arviz as az
 
 GLOBAL_VARS = ("n_types", "log_joint", "total_covers")
 DIFFERENCE = 0.5  # posterior mean covers of a scene that differ by more than this count as a merge or a split
@@ -82,6 +86,7 @@ def _seconds(idata):
 def variable_table(idatas: Mapping[str, az.InferenceData], truth: dict | None = None) -> pd.DataFrame:
     """Per sampler: arviz summary (mean, sd, ess_bulk, r_hat) of n_covers of every scene and of n_types,
     log_joint and total_covers, the bulk ESS per second of sampling, and the true value where known."""
+    import arviz as az
     covers = true_covers(truth) if truth is not None else None
     rows = []
     for sampler, idata in idatas.items():
@@ -108,6 +113,7 @@ def sampler_table(idatas: Mapping[str, az.InferenceData], data: sd.SceneData, tr
     time of the whole fit, e.g. with the twin's conversion of its draws; else sampling + compile), bulk ESS per
     second of sampling and per wall second of log_joint and total_covers, ARI against the true covers and plates recovered on the
     incomplete set (NaN: not known), and the posterior mean fraction of objects left as noise."""
+    import arviz as az
     rows = []
     for sampler, idata in idatas.items():
         post = idata.posterior
@@ -219,11 +225,13 @@ def relaxation_paragraph(idatas: Mapping[str, az.InferenceData], truth: dict | N
 
 def _float_posterior(idata, var_names):
     # arviz's rank plot fails on an integer variable that is constant; ranks of a float copy are the same
+    import arviz as az
     return az.InferenceData(posterior=idata.posterior[list(var_names)].astype(float))
 
 
 def _counts_as_int(idata, var_names):
     # the counts are stored as floats; as integers arviz's trace plot shows them as histograms, not as KDEs
+    import arviz as az
     post = idata.posterior[list(var_names)]
     for var in var_names:
         if var != "log_joint" and np.all(post[var].values == np.round(post[var].values)):
@@ -234,6 +242,7 @@ def _counts_as_int(idata, var_names):
 def plot_side_by_side(idatas: Mapping[str, az.InferenceData], var_names, out_dir: Path) -> list[Path]:
     """arviz trace and rank plots of every sampler side by side (one column group per sampler) and a forest plot
     of the covers per scene of all samplers; returns the PNG paths."""
+    import arviz as az
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)

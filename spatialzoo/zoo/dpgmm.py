@@ -1,9 +1,11 @@
 """Zoo adapter for the DP Gaussian mixture (thesis Sec. 2.5.1): data, config, the three samplers, figures."""
 
+from __future__ import annotations
+
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import arviz as az
 import numpy as np
 
 from spatialzoo.data import dpgmm as data
@@ -12,6 +14,9 @@ from spatialzoo.inference import dpgmm as inference
 from spatialzoo.inference import dpgmm_subcluster
 from spatialzoo.models import dpgmm as model
 from spatialzoo.zoo import RunSettings, ZooModel, report_of
+
+if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
+    import arviz as az
 
 POSTERIOR_VARS = ("assignment", "n_clusters", "log_joint")
 RUN_ATTRS = ("sampling_seconds", "compile_seconds", "capacity", "interrupted")

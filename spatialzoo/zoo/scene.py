@@ -1,12 +1,14 @@
 """Zoo adapter of the Chapter 5 scene model: ``fit scene --sampler exact`` plus the ``parse``, ``complete`` and
 ``resume`` verbs, and the figures in the style of thesis Figs. 5.5-5.7 and 5.9."""
 
+from __future__ import annotations
+
 import functools
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import arviz as az
 import numpy as np
 import pandas as pd
 
@@ -23,6 +25,9 @@ from spatialzoo.inference.scene_completion import completion, posterior_completi
 from spatialzoo.models import scene as M
 from spatialzoo.runner import markdown_table
 from spatialzoo.zoo import Report, RunSettings, ZooModel
+
+if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
+    import arviz as az
 
 RUN_ATTR = "scene_run"
 
@@ -292,6 +297,7 @@ def _completion_scores(idatas, data: SceneData, config, samplers=("exact", "nump
 # --- the parse and complete verbs ------------------------------------------------------------------------------
 
 def _load_train(run_dir) -> az.InferenceData:
+    import arviz as az
     path = Path(run_dir) / "exact.nc"
     if not path.exists():
         raise ValueError(f"train: {str(path)!r} not found (run `spatialzoo fit scene --sampler exact --out DIR`)")
