@@ -69,7 +69,7 @@ from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.reparam import Reparam
 from numpyro.infer.util import unconstrain_fn
 
-from spatialzoo.config import check_values, integer, number
+from spatialzoo.config import check_values, count, number
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import runner
 from spatialzoo.inference import scene as I
@@ -358,9 +358,8 @@ def to_structure(assign, cx, cy, theta, cover_type, data: SceneData, P: int) -> 
 
 # --- running ------------------------------------------------------------------------------------------------
 
-RUN_RULES = {"chains": integer(low=1), "draws": integer(low=1), "warmup": integer(low=0), "seed": integer(low=0),
-             "block": integer(low=1), "max_tree_depth": integer(low=1),
-             "target_accept": number(0, 1, low_open=True, high_open=True)}
+RUN_RULES = {"chains": count(1), "draws": count(1), "warmup": count(0), "seed": count(0), "block": count(1),
+             "max_tree_depth": count(1), "target_accept": number(0, 1, low_open=True, high_open=True)}
 
 
 def _check(data: SceneData, trunc, **run):
@@ -368,7 +367,7 @@ def _check(data: SceneData, trunc, **run):
     if not isinstance(trunc, Truncation):
         raise ValueError(f"truncation: expected a Truncation, got {type(trunc).__name__}")
     tw.check_truncation(*(trunc.K, trunc.P, trunc.M, trunc.E))
-    check_values(run, RUN_RULES)
+    check_values(run, RUN_RULES, sep=" ")  # the wording of RunSettings: "chains must be a positive integer"
     if not data.scenes:
         raise ValueError("data: no scenes")
 
