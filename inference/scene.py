@@ -40,7 +40,7 @@ NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
          "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb", "divide", "unite",
-         "single_scale")
+         "single_scale", "single_type_birth", "single_type_death")
 
 
 class Instance(NamedTuple):
@@ -643,7 +643,7 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
     re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
     association of every existing part (5.20) and a new-part +/- move (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
-    part merge-or-split, one part detach-or-attach (``scene_singletons``) and one collective group shed-or-absorb
+    part merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one collective group shed-or-absorb
     (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
     move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
     (``scene_merge``) and a scale move of every single-object type (``scene_singletons``).
@@ -725,6 +725,12 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             run(*scene_merge.propose_part_merge_split(rng, problem, state))
         if "detach" in moves or "attach" in moves:
             run(*scene_singletons.propose_detach_attach(rng, problem, state))
+        if "single_type_birth" in moves or "single_type_death" in moves:
+            if rng.random() < 0.5:
+                if "single_type_birth" in moves:
+                    run("single_type_birth", scene_singletons.propose_single_type_birth(rng, problem, state))
+            elif "single_type_death" in moves:
+                run("single_type_death", scene_singletons.propose_single_type_death(rng, problem, state))
         if "group_shed" in moves or "group_absorb" in moves:
             if rng.random() < 0.5:
                 if "group_shed" in moves:

@@ -32,6 +32,25 @@ fixed) so that u_i' = ubar + lambda (u_i - ubar), ubar the mean of the u_i. The 
     log r_scale = log p(new) - log p(old) + 2 (m - 1) log lambda,
 
 its reverse being the same move with 1 / lambda (a symmetric draw of log lambda).
+
+*Single-type birth / death* (``propose_single_type_birth`` / ``propose_single_type_death``): clutter as noise
+or as the covers of a single-object type. Such a type grows and shrinks one cover at a time (single births,
+deaths, sheds), and because each cover makes the next more likely (the CRP weight of its type, the tighter
+predictive of its part), its size random-walks between 0 and ~20 covers over hundreds of sweeps (issue 10's
+slowest statistic). This pair moves a whole type at once. Birth: a label l uniform among the L_eps labels of
+the noise objects, each of the n_l noise objects of label l joining the set D independently with probability
+``GROUP_RHO`` (|D| >= 2, else no move); in (scene, object) order, each object of D becomes a cover of one new
+type with one part: the angle uniform and the centre from the Laplace conditional of ``scene_pose`` given the
+angle, onto the part's predictive (5.15) of the covers made so far (the first: the prior predictive), inserted
+at a uniform position (which cancels the ordered list's factor, as in ``scene_retype.propose_single_birth``).
+Death: a uniform one of the K_1 single-object types of >= 2 covers that share one label; all its covers go,
+their objects becoming noise. With q_pose the product of the covers' pose densities,
+
+    log r_birth = log p(new) - log p(old) - log K_1' + log L_eps - |D| log rho - (n_l - |D|) log(1 - rho)
+                  - log q_pose,
+
+K_1' counted in the new state, and log r_death is its negative with L_eps, n_l and q_pose of the state
+without the type.
 """
 
 import math
@@ -39,11 +58,13 @@ import math
 import numpy as np
 
 from spatialzoo.inference import scene as I
+from spatialzoo.inference import scene_pose as P
 from spatialzoo.models import scene as M
 
 OFFSET_SD = 0.05  # m: the common offset of the objects from their new covers' centres
 SPREAD_SD = 0.01  # m: the offsets' spread around it
 SCALE_SD = 0.5  # sd of log lambda in the scale move
+GROUP_RHO = 0.5  # probability that a noise object of the chosen label joins a single-type birth
 
 
 def _log_q_offsets(deltas: np.ndarray) -> float:
@@ -160,3 +181,93 @@ def propose_scale(rng, problem: I.Problem, state: I.State, t):
         edit.detach(s, j)
         edit.attach(s, inst._replace(pose=(float(c[0]), float(c[1]), inst.pose[2])), j)
     return edit.finish(), 2 * (len(members) - 1) * log_lam
+
+
+def _label(problem, s, i) -> int:
+    return int(problem.data.scenes[s].labels[i])
+
+
+def _group_types(state: I.State) -> list:
+    """The single-object types of >= 2 covers whose objects share one label (what a single-type death takes)."""
+    out = []
+    for t in sorted(state.types):
+        ts = state.types[t]
+        if ts.n_instances >= 2 and _is_singleton(ts) and np.count_nonzero(next(iter(ts.parts.values())).counts) == 1:
+            out.append(t)
+    return out
+
+
+def _noise_of_label(problem, state: I.State) -> dict:
+    """label -> the noise objects [(scene, object)] of that label, in (scene, object) order."""
+    out: dict = {}
+    for s, sc in enumerate(state.scenes):
+        for i in sorted(sc.noise):
+            out.setdefault(_label(problem, s, i), []).append((s, i))
+    return out
+
+
+def _grow(problem, state: I.State, objects, rng=None, poses=None):
+    """Make each (scene, object) of ``objects`` (noise of ``state``), in order, a cover of one new single-object
+    type: angle uniform, centre from ``scene_pose.Laplace`` given the angle on the predictive of the type's part
+    so far. Samples (rng; uniform insertion positions) or scores ``poses`` (appended at the ends). Returns
+    (state, log q of the poses)."""
+    log_q, t = 0.0, I.NEW
+    cfg = problem.config
+    for r, (s, o) in enumerate(objects):
+        ts = state.types.get(t)
+        q = next(iter(ts.parts.values())) if ts is not None else None
+        n, sx, sxx = (q.n, q.sx, q.sxx) if q is not None else (0, np.zeros(2), np.zeros((2, 2)))
+        mu, prec = P.predictive_gaussians(cfg, [n], [sx], [sxx])
+        theta = float(rng.uniform(-math.pi, math.pi)) if rng is not None else poses[r][2]
+        lap = P.Laplace(problem.data.scenes[s].xy[[o]], mu, prec, theta)
+        pose = lap.draw(rng, theta) if rng is not None else tuple(poses[r])
+        log_q += lap.log_q(pose) - math.log(2 * math.pi)
+        at = int(rng.integers(len(state.scenes[s].instances) + 1)) if rng is not None \
+            else len(state.scenes[s].instances)
+        edit = I.Edit(problem, state)
+        inst = edit.attach(s, I.Instance(pose, t, ((I.NEW if t == I.NEW else 0, o),)), at)
+        state, t = edit.finish(), inst.type
+    return state, log_q
+
+
+def propose_single_type_birth(rng, problem: I.Problem, state: I.State, target=None):
+    """Noise objects of one label become the covers of a new single-object type (module docstring): (new state,
+    log ratio) or None. ``target`` = (objects [(scene, object)] in order, their poses) scores that birth instead
+    of drawing one (its covers appended at the ends of their scenes' lists)."""
+    by_label = _noise_of_label(problem, state)
+    if not by_label:
+        return None
+    if target is None:
+        labels = sorted(by_label)
+        pool = by_label[labels[int(rng.integers(len(labels)))]]
+        objects = [c for c, take in zip(pool, rng.random(len(pool)) < GROUP_RHO) if take]
+        if len(objects) < 2:
+            return None
+        new, log_q = _grow(problem, state, objects, rng=rng)
+    else:
+        objects, poses = target
+        pool = by_label[_label(problem, *objects[0])]
+        new, log_q = _grow(problem, state, objects, poses=poses)
+    log_choice = (-math.log(len(by_label)) + len(objects) * math.log(GROUP_RHO)
+                  + (len(pool) - len(objects)) * math.log(1 - GROUP_RHO))
+    return new, -math.log(len(_group_types(new))) - log_choice - log_q
+
+
+def propose_single_type_death(rng, problem: I.Problem, state: I.State, t=None):
+    """All covers of a uniform (or the given) single-object type of one label go to noise (reverse of
+    ``propose_single_type_birth``, whose scored ratio it negates): (new state, log ratio) or None."""
+    types = _group_types(state)
+    if not types:
+        return None
+    t = types[int(rng.integers(len(types)))] if t is None else t
+    if t not in types:
+        raise ValueError(f"t: type {t} is not a single-object type of >= 2 covers of one label")
+    covers = sorted((s, inst.parts[0][1], j, inst.pose) for s, sc in enumerate(state.scenes)
+                    for j, inst in enumerate(sc.instances) if inst.type == t)
+    edit = I.Edit(problem, state)
+    for s, _, j, _ in sorted(covers, key=lambda c: (c[0], -c[2])):
+        edit.detach(s, j)
+    dead = edit.finish()
+    _, log_r = propose_single_type_birth(None, problem, dead, target=([(s, o) for s, o, _, _ in covers],
+                                                                      [pose for *_, pose in covers]))
+    return dead, -log_r
