@@ -667,6 +667,16 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
         c[0] += 1
         c[1] += ok
 
+    def either(first, propose_first, second, propose_second, *args):
+        """One move of a pair, each with probability 1/2, proposed as propose(rng, problem, state, *args); no
+        draw when neither is in ``moves`` (so that the other move sets keep their draws)."""
+        if first in moves or second in moves:
+            if rng.random() < 0.5:
+                if first in moves:
+                    run(first, propose_first(rng, problem, state, *args))
+            elif second in moves:
+                run(second, propose_second(rng, problem, state, *args))
+
     for s in problem.movable:
         for _ in range(2):
             if rng.random() < 0.5:
@@ -679,12 +689,7 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
                 run("cover_split", propose_cover_split(rng, problem, state, s))
         elif "cover_merge" in moves:
             run("cover_merge", propose_cover_merge(rng, problem, state, s))
-        if "divide" in moves or "unite" in moves:  # (no draw without them: the other move sets keep their draws)
-            if rng.random() < 0.5:
-                if "divide" in moves:
-                    run("divide", scene_retype.propose_divide(rng, problem, state, s))
-            elif "unite" in moves:
-                run("unite", scene_retype.propose_unite(rng, problem, state, s))
+        either("divide", scene_retype.propose_divide, "unite", scene_retype.propose_unite, s)
         if rng.random() < 0.5:
             if "single_birth" in moves:
                 run("single_birth", scene_retype.propose_single_birth(rng, problem, state, s))
@@ -725,18 +730,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             run(*scene_merge.propose_part_merge_split(rng, problem, state))
         if "detach" in moves or "attach" in moves:
             run(*scene_singletons.propose_detach_attach(rng, problem, state))
-        if "single_type_birth" in moves or "single_type_death" in moves:
-            if rng.random() < 0.5:
-                if "single_type_birth" in moves:
-                    run("single_type_birth", scene_singletons.propose_single_type_birth(rng, problem, state))
-            elif "single_type_death" in moves:
-                run("single_type_death", scene_singletons.propose_single_type_death(rng, problem, state))
-        if "group_shed" in moves or "group_absorb" in moves:
-            if rng.random() < 0.5:
-                if "group_shed" in moves:
-                    run("group_shed", scene_groups.propose_group_shed(rng, problem, state))
-            elif "group_absorb" in moves:
-                run("group_absorb", scene_groups.propose_group_absorb(rng, problem, state))
+        either("single_type_birth", scene_singletons.propose_single_type_birth,
+               "single_type_death", scene_singletons.propose_single_type_death)
+        either("group_shed", scene_groups.propose_group_shed, "group_absorb", scene_groups.propose_group_absorb)
     if "type_frame" in moves:
         for t in sorted(state.types):
             run("type_frame", scene_merge.propose_type_frame(rng, problem, state, t))

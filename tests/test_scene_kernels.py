@@ -251,13 +251,17 @@ def _procrustes(x, mu, prec):
     return (c[0], c[1], theta)
 
 
+def _pose_targets(rng, m):
+    """Random scene positions x, predictive means mu and precisions (about (3 cm)^-2) of m objects."""
+    x, mu = rng.normal(0, 0.2, (m, 2)), rng.normal(0, 0.1, (m, 2))
+    a = rng.normal(0, 1, (m, 2, 2))
+    return x, mu, 1000 * (np.einsum("nij,nkj->nik", a, a) + 0.5 * np.eye(2))
+
+
 def test_laplace_fit_equals_the_numpy_reference():
     rng = np.random.default_rng(7)
     for _ in range(100):
-        m = int(rng.integers(2, 6))
-        x, mu = rng.normal(0, 0.2, (m, 2)), rng.normal(0, 0.1, (m, 2))
-        a = rng.normal(0, 1, (m, 2, 2))
-        prec = 1000 * (np.einsum("nij,nkj->nik", a, a) + 0.5 * np.eye(2))
+        x, mu, prec = _pose_targets(rng, int(rng.integers(2, 6)))
         mode, hess = K.laplace_fit(x, mu, prec, 3)
         ref_mode, ref_hess = _gauss_newton(x, mu, prec, _procrustes(x, mu, prec), iterations=3)
         np.testing.assert_allclose(mode, ref_mode, rtol=1e-10, atol=1e-12)
@@ -284,10 +288,7 @@ def test_laplace_proposal_kernels_equal_numpy():
     density against numpy / scipy on the same arrays."""
     rng = np.random.default_rng(9)
     for trial in range(200):
-        m = int(rng.integers(1, 6))
-        x, mu = rng.normal(0, 0.2, (m, 2)), rng.normal(0, 0.1, (m, 2))
-        a = rng.normal(0, 1, (m, 2, 2))
-        prec = 1000 * (np.einsum("nij,nkj->nik", a, a) + 0.5 * np.eye(2))
+        x, mu, prec = _pose_targets(rng, int(rng.integers(1, 6)))
         theta, inflate = rng.uniform(-math.pi, math.pi), 1.5
         r = M.rotation(theta)
         w = r @ prec @ r.T
