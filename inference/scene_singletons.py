@@ -37,19 +37,23 @@ its reverse being the same move with 1 / lambda (a symmetric draw of log lambda)
 or as the covers of a single-object type. Such a type grows and shrinks one cover at a time (single births,
 deaths, sheds), and because each cover makes the next more likely (the CRP weight of its type, the tighter
 predictive of its part), its size random-walks between 0 and ~20 covers over hundreds of sweeps (issue 10's
-slowest statistic). This pair moves a whole type at once. Birth: a label l uniform among the L_eps labels of
-the noise objects, each of the n_l noise objects of label l joining the set D independently with probability
-``GROUP_RHO`` (|D| >= 2, else no move); in (scene, object) order, each object of D becomes a cover of one new
-type with one part: the angle uniform and the centre from the Laplace conditional of ``scene_pose`` given the
-angle, onto the part's predictive (5.15) of the covers made so far (the first: the prior predictive), inserted
-at a uniform position (which cancels the ordered list's factor, as in ``scene_retype.propose_single_birth``).
-Death: a uniform one of the K_1 single-object types of >= 2 covers that share one label; all its covers go,
-their objects becoming noise. With q_pose the product of the covers' pose densities,
+slowest statistic). This pair moves a whole type at once. Birth: a pool, uniform among the L_eps labels of the
+noise objects and "any label" (1 / (L_eps + 1)), and each of the pool's n noise objects joining the set D
+independently with probability ``GROUP_RHO`` (|D| >= 2, else no move); in (scene, object) order, each object of
+D becomes a cover of one new type with one part: the angle uniform and the centre from the Laplace conditional
+of ``scene_pose`` given the angle, onto the part's predictive (5.15) of the covers made so far (the first: the
+prior predictive), inserted at a uniform position (which cancels the ordered list's factor, as in
+``scene_retype.propose_single_birth``). D of one label l can come from both pools, so with N the noise objects
+and n_l those of label l,
 
-    log r_birth = log p(new) - log p(old) - log K_1' + log L_eps - |D| log rho - (n_l - |D|) log(1 - rho)
-                  - log q_pose,
+    q(D) = (rho^|D| (1 - rho)^(n_l - |D|) [D of one label l] + rho^|D| (1 - rho)^(N - |D|)) / (L_eps + 1).
 
-K_1' counted in the new state, and log r_death is its negative with L_eps, n_l and q_pose of the state
+Death: a uniform one of the K_1 single-object types of >= 2 covers; all its covers go, their objects becoming
+noise. With q_pose the product of the covers' pose densities,
+
+    log r_birth = log p(new) - log p(old) - log K_1' - log q(D) - log q_pose,
+
+K_1' counted in the new state, and log r_death is its negative with the q(D) and q_pose of the state
 without the type.
 """
 
@@ -188,13 +192,8 @@ def _label(problem, s, i) -> int:
 
 
 def _group_types(state: I.State) -> list:
-    """The single-object types of >= 2 covers whose objects share one label (what a single-type death takes)."""
-    out = []
-    for t in sorted(state.types):
-        ts = state.types[t]
-        if ts.n_instances >= 2 and _is_singleton(ts) and np.count_nonzero(next(iter(ts.parts.values())).counts) == 1:
-            out.append(t)
-    return out
+    """The single-object types of >= 2 covers (what a single-type death takes)."""
+    return [t for t in sorted(state.types) if state.types[t].n_instances >= 2 and _is_singleton(state.types[t])]
 
 
 def _noise_of_label(problem, state: I.State) -> dict:
@@ -231,37 +230,39 @@ def _grow(problem, state: I.State, objects, rng=None, poses=None):
 
 
 def propose_single_type_birth(rng, problem: I.Problem, state: I.State, target=None):
-    """Noise objects of one label become the covers of a new single-object type (module docstring): (new state,
-    log ratio) or None. ``target`` = (objects [(scene, object)] in order, their poses) scores that birth instead
+    """Noise objects (of one label, or any) become the covers of a new single-object type (module docstring):
+    (new state, log ratio) or None. ``target`` = (objects [(scene, object)] in order, their poses) scores that birth instead
     of drawing one (its covers appended at the ends of their scenes' lists)."""
     by_label = _noise_of_label(problem, state)
     if not by_label:
         return None
+    noise = sorted(c for pool in by_label.values() for c in pool)
     if target is None:
-        labels = sorted(by_label)
-        pool = by_label[labels[int(rng.integers(len(labels)))]]
+        pools = [by_label[lab] for lab in sorted(by_label)] + [noise]
+        pool = pools[int(rng.integers(len(pools)))]
         objects = [c for c, take in zip(pool, rng.random(len(pool)) < GROUP_RHO) if take]
         if len(objects) < 2:
             return None
         new, log_q = _grow(problem, state, objects, rng=rng)
     else:
         objects, poses = target
-        pool = by_label[_label(problem, *objects[0])]
         new, log_q = _grow(problem, state, objects, poses=poses)
-    log_choice = (-math.log(len(by_label)) + len(objects) * math.log(GROUP_RHO)
-                  + (len(pool) - len(objects)) * math.log(1 - GROUP_RHO))
+    labels = {_label(problem, *c) for c in objects}
+    sizes = [len(noise)] + ([len(by_label[labels.pop()])] if len(labels) == 1 else [])
+    log_choice = -math.log(len(by_label) + 1) + I.logsumexp(
+        [len(objects) * math.log(GROUP_RHO) + (n - len(objects)) * math.log(1 - GROUP_RHO) for n in sizes])
     return new, -math.log(len(_group_types(new))) - log_choice - log_q
 
 
 def propose_single_type_death(rng, problem: I.Problem, state: I.State, t=None):
-    """All covers of a uniform (or the given) single-object type of one label go to noise (reverse of
+    """All covers of a uniform (or the given) single-object type of >= 2 covers go to noise (reverse of
     ``propose_single_type_birth``, whose scored ratio it negates): (new state, log ratio) or None."""
     types = _group_types(state)
     if not types:
         return None
     t = types[int(rng.integers(len(types)))] if t is None else t
     if t not in types:
-        raise ValueError(f"t: type {t} is not a single-object type of >= 2 covers of one label")
+        raise ValueError(f"t: type {t} is not a single-object type of >= 2 covers")
     covers = sorted((s, inst.parts[0][1], j, inst.pose) for s, sc in enumerate(state.scenes)
                     for j, inst in enumerate(sc.instances) if inst.type == t)
     edit = I.Edit(problem, state)

@@ -27,10 +27,11 @@ def _five_objects():
 
 
 def _explanations():
-    """Every state the pair reaches from all-noise: a single type of >= 2 of the a's (or none) and one of the
-    two b's (or none)."""
-    a_sets = [()] + [c for r in (2, 3) for c in itertools.combinations((0, 1, 2), r)]
-    return [(a, b) for a in a_sets for b in ((), (3, 4))]
+    """Every state the pair reaches from all-noise: up to two single-object types, each of >= 2 of the five
+    objects (of one label or mixed), as a tuple of object tuples."""
+    subsets = [c for r in range(2, 6) for c in itertools.combinations(range(5), r)]
+    pairs = [tuple(sorted((a, b))) for a, b in itertools.combinations(subsets, 2) if not set(a) & set(b)]
+    return [()] + [(a,) for a in subsets] + pairs
 
 
 def _structure(key):
@@ -57,27 +58,34 @@ def _exact(problem) -> dict:
 
 
 def _explanation(state):
-    covered = sorted(inst.parts[0][1] for inst in state.scenes[0].instances)
-    return tuple(o for o in covered if LABELS[o] == 0), tuple(o for o in covered if LABELS[o] == 1)
+    types: dict = {}
+    for inst in state.scenes[0].instances:
+        types.setdefault(inst.type, []).append(inst.parts[0][1])
+    return tuple(sorted(tuple(sorted(objs)) for objs in types.values()))
 
 
 def test_single_type_moves_keep_the_exact_posterior_of_the_explanations():
-    """A chain of the pair (and the pose moves) from all-noise spends in each of the ten explanations the time
-    of its exact posterior (batch means over 20 blocks, 4 standard errors plus 0.005)."""
+    """A chain of the pair (and the pose moves) from all-noise spends in each of the 52 explanations, and with
+    0, 1 and 2 types, the time of its exact posterior (batch means over 20 blocks, 4 standard errors plus
+    0.005)."""
     problem = _five_objects()
     exact = _exact(problem)
     rng = np.random.default_rng(1)
-    state = I.state_from_structure(problem, _structure(((), ())))
+    state = I.state_from_structure(problem, _structure(()))
     keys = list(exact)
     hits, counts = [], {}
     for _ in range(30000):
         state = I.sweep(rng, problem, state, counts, moves=MOVES)
         hits.append(keys.index(_explanation(state)))
     assert counts["single_type_death"][1] > 1000
-    for c, (key, p) in enumerate(exact.items()):
-        frac = np.array([np.mean(block == c) for block in np.array_split(np.array(hits), 20)])
+    blocks = np.array_split(np.array(hits), 20)
+    events = {key: [key] for key in keys} | {f"{n} types": [k for k in keys if len(k) == n] for n in range(3)}
+    for name, members in events.items():
+        codes = [keys.index(k) for k in members]
+        frac = np.array([np.mean(np.isin(block, codes)) for block in blocks])
+        p = sum(exact[k] for k in members)
         se = frac.std(ddof=1) / math.sqrt(len(frac))
-        assert abs(frac.mean() - p) < 4 * se + 0.005, f"{key}: chain {frac.mean():.4f} vs exact {p:.4f} (se {se:.4f})"
+        assert abs(frac.mean() - p) < 4 * se + 0.005, f"{name}: chain {frac.mean():.4f} vs exact {p:.4f} (se {se:.4f})"
 
 
 @pytest.fixture(scope="module")
@@ -123,8 +131,8 @@ def _covers_of(state):
 
 def test_single_type_death_refuses_a_type_it_cannot_take():
     problem = _five_objects()
-    state = I.state_from_structure(problem, _structure(((0, 1), ())))
-    assert S.propose_single_type_death(np.random.default_rng(0), problem, I.state_from_structure(
-        problem, _structure(((), ())))) is None
+    state = I.state_from_structure(problem, _structure(((0, 1),)))
+    assert S.propose_single_type_death(np.random.default_rng(0), problem,
+                                       I.state_from_structure(problem, _structure(()))) is None
     with pytest.raises(ValueError, match="t: type 7"):
         S.propose_single_type_death(None, problem, state, t=7)
