@@ -16,7 +16,6 @@ Where the angle is not pinned down (one object, or a rotation sd above ``MAX_THE
 and only the centre is drawn from the exact Gaussian conditional of the same approximation given the angle.
 """
 
-
 import numpy as np
 
 from spatialzoo.inference import _scene_kernels as K
