@@ -417,7 +417,7 @@ def typed_association(base, log_new, means, xy, uniforms, fixed, geometry_sd):
 def predictive_gaussians(n, sx, sxx, k0, v0, t0):
     """Mean and precision of the Gaussian with the mean and covariance of the 5.15 predictive t (Appendix A.7,
     mu0 = 0, T0 = t0 I) of each part (rows of n, sx, sxx); where df <= 2 (no finite covariance), three times its
-    scale (``scene_pose.predictive_gaussian``)."""
+    scale (``scene_pose.predictive_gaussians``)."""
     m = n.shape[0]
     mu, prec = np.empty((m, 2)), np.empty((m, 2, 2))
     for a in range(m):
