@@ -40,7 +40,7 @@ NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
          "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb", "divide", "unite",
-         "single_scale", "single_type_birth", "single_type_death")
+         "single_scale", "single_type_birth", "single_type_death", "part_params")
 
 
 class Instance(NamedTuple):
@@ -642,7 +642,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     a cover split-or-merge, a divide-or-unite, a single-object birth-or-death and a shed-or-absorb
     (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
     re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
-    association of every existing part (5.20) and a new-part +/- move (5.21). Then, only when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
+    association of every existing part (5.20) and a new-part +/- move (5.21). Then one blocked pose update of
+    every instance of the movable scenes through explicit part parameters (``scene_part_params``). Then, only
+    when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
     part merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one collective group shed-or-absorb
     (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
     move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
@@ -651,6 +653,7 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     from spatialzoo.inference import (  # built on this module
         scene_groups,
         scene_merge,
+        scene_part_params,
         scene_pose,
         scene_retype,
         scene_singletons,
@@ -720,6 +723,8 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             if "assoc_new" in moves:
                 run("assoc_new", propose_assoc_new(rng, problem, state, s, j))
             j += 1
+    if "part_params" in moves:
+        run("part_params", scene_part_params.propose_part_params(rng, problem, state))
     if len(problem.movable) < len(problem.data.scenes):
         return state  # the type-level moves would change the scenes held fixed
     n_global = max(1, sum(len(sc.instances) for sc in state.scenes) // MERGE_SPLIT_PER_INSTANCES)

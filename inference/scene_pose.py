@@ -58,18 +58,18 @@ class Laplace:
     (``_scene_kernels.laplace_full`` / ``laplace_given_angle``; ``mean`` and the Cholesky factor ``chol`` of the
     inflated covariance)."""
 
-    def __init__(self, x, mu, prec, theta_now):
+    def __init__(self, x, mu, prec, theta_now, inflate=INFLATE):
         x, mu, prec = (np.ascontiguousarray(a, dtype=float) for a in (x, mu, prec))
         self.full = False
         if len(x) >= 2:
             try:
                 mode, hess = K.laplace_fit(x, mu, prec, GAUSS_NEWTON_STEPS)
-                self.full, self.chol, self.log_norm = K.laplace_full(hess, INFLATE, MAX_THETA_SD)
+                self.full, self.chol, self.log_norm = K.laplace_full(hess, inflate, MAX_THETA_SD)
                 self.mean = mode
             except np.linalg.LinAlgError:
                 pass
         if not self.full:
-            self.mean, self.chol, self.log_norm, ok = K.laplace_given_angle(x, mu, prec, float(theta_now), INFLATE)
+            self.mean, self.chol, self.log_norm, ok = K.laplace_given_angle(x, mu, prec, float(theta_now), inflate)
             if not ok:
                 raise np.linalg.LinAlgError("the summed precision of the instance's objects is not positive definite")
 

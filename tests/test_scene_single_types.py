@@ -100,7 +100,7 @@ def test_single_type_birth_is_scored_as_sampled_and_undone_by_the_death(trained)
     problem, state = trained
     rng = np.random.default_rng(4)
     births = deaths = 0
-    for _ in range(400):
+    for _ in range(600):
         res = S.propose_single_type_birth(rng, problem, state)
         if res is None:
             continue
