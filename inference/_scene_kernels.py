@@ -67,6 +67,22 @@ def stats_add(sx, sxx, counts, u, label, sign):
 
 
 @njit(cache=True)
+def stats_move(sx, sxx, u_old, u_new):
+    """A part's (sx, sxx) with point u_old removed, then u_new added (``stats_add`` twice, the same arithmetic):
+    new arrays."""
+    sx, sxx = sx.copy(), sxx.copy()
+    for i in range(2):
+        sx[i] += -1 * u_old[i]
+        for j in range(2):
+            sxx[i, j] += -1 * (u_old[i] * u_old[j])
+    for i in range(2):
+        sx[i] += 1 * u_new[i]
+        for j in range(2):
+            sxx[i, j] += 1 * (u_new[i] * u_new[j])
+    return sx, sxx
+
+
+@njit(cache=True)
 def _pred(u0, u1, label, n, sx, sxx, counts, base, nw):
     """log p(u, label | part) (5.15 x 5.16); ``base`` = the part's own NW marginal."""
     beta, nl = nw[3], counts.shape[0]

@@ -205,6 +205,25 @@ class Edit:
         self.scene_entry(s)[0].insert(position, inst)
         return inst
 
+    def replace(self, s, j, inst: Instance) -> Instance:
+        """Replace instance j of scene s by ``inst`` at the same position (``detach`` then ``attach``). When only
+        the pose changes, each object's statistics move in one step (``_scene_kernels.stats_move``, the same
+        arithmetic as removing and adding it) and the label counts stay."""
+        old = self.scene_entry(s)[0][j]
+        if inst.type != old.type or inst.parts != old.parts or not old.parts:
+            self.detach(s, j)
+            return self.attach(s, inst, j)
+        inst = Instance(tuple(inst.pose), inst.type, inst.parts)
+        xy = self.p.data.scenes[s].xy[[i for _, i in old.parts]]
+        u_old, u_new = K.cover_frame(xy, *old.pose), K.cover_frame(xy, *inst.pose)
+        parts = self.type_entry(old.type)[1]
+        for (k, _), a, b in zip(old.parts, u_old, u_new):
+            q = parts[k]
+            parts[k] = Part(q.n, *K.stats_move(q.sx, q.sxx, a, b), q.counts, 0.0)
+            self.touched_parts.add((old.type, k))
+        self.scene_entry(s)[0][j] = inst
+        return inst
+
     def finish(self) -> State:
         old = self.state
         scenes = list(old.scenes)
@@ -547,8 +566,7 @@ def propose_shift(rng, problem, state, s, j):
     c = np.asarray(inst.pose[:2]) + rng.normal(0, cfg.shift_sd_xy, 2)
     pose = (float(c[0]), float(c[1]), float(wrap_angle(inst.pose[2] + rng.normal(0, cfg.shift_sd_theta))))
     edit = Edit(problem, state)
-    edit.detach(s, j)
-    edit.attach(s, inst._replace(pose=pose), j)
+    edit.replace(s, j, inst._replace(pose=pose))
     return edit.finish(), 0.0
 
 

@@ -338,9 +338,8 @@ class _Renamer:
     def retype(self, refs, pose_map, part_map) -> I.State:
         for s, j in refs:
             inst = self.state.scenes[s].instances[j]
-            self.edit.detach(s, j)
             parts = tuple((part_map(k), i) for k, i in inst.parts)
-            self.edit.attach(s, I.Instance(pose_map(inst.pose), self.t, parts), j)
+            self.edit.replace(s, j, I.Instance(pose_map(inst.pose), self.t, parts))
         return self.edit.finish()
 
 

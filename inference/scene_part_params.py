@@ -88,8 +88,7 @@ def propose_part_params(rng, problem: I.Problem, state: I.State, tally=None):
         log_a = (log_lik(x, pose, mu[rows], prec[rows]) - log_lik(x, inst.pose, mu[rows], prec[rows])
                  + old.log_q(inst.pose) - lap.log_q(pose))
         if M.pose_on_table(pose, problem.data.scenes[s]) and math.log(rng.random() + 1e-300) < log_a:
-            edit.detach(s, j)
-            edit.attach(s, inst._replace(pose=pose), j)
+            edit.replace(s, j, inst._replace(pose=pose))
             moved += 1
     if tally is not None:
         tally[0] += len(refs)

@@ -94,6 +94,5 @@ def propose_pose(rng, problem: I.Problem, state: I.State, s: int, j: int):
     lap = Laplace(x, mu, prec, inst.pose[2])
     pose = lap.draw(rng, inst.pose[2])
     edit = I.Edit(problem, state)
-    edit.detach(s, j)
-    edit.attach(s, inst._replace(pose=pose), j)
+    edit.replace(s, j, inst._replace(pose=pose))
     return edit.finish(), lap.log_q(inst.pose) - lap.log_q(pose)

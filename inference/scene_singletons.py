@@ -182,8 +182,7 @@ def propose_scale(rng, problem: I.Problem, state: I.State, t):
     edit = I.Edit(problem, state)
     for (s, j, inst), x, v in zip(members, xy, u_new):
         c = x - M.rotation(inst.pose[2]) @ v
-        edit.detach(s, j)
-        edit.attach(s, inst._replace(pose=(float(c[0]), float(c[1]), inst.pose[2])), j)
+        edit.replace(s, j, inst._replace(pose=(float(c[0]), float(c[1]), inst.pose[2])))
     return edit.finish(), 2 * (len(members) - 1) * log_lam
 
 

@@ -87,6 +87,10 @@ def test_geometry_statistics_and_logsumexp_equal_numpy():
         got = K.stats_add(sx, sxx, counts, u, 2, sign)
         for g, r in zip(got, (sx + sign * u, sxx + sign * np.outer(u, u), counts + sign * np.eye(L)[2])):
             np.testing.assert_array_equal(g, r)
+    removed = K.stats_add(sx, sxx, counts, u, 2, -1)  # a pose move: Edit.replace's one step is bit-identical
+    moved = K.stats_add(*removed, xy[1], 2, 1)
+    for g, r in zip(K.stats_move(sx, sxx, u, xy[1]), moved):
+        np.testing.assert_array_equal(g, r)
     for x in (np.zeros(0), np.array([-np.inf, -np.inf]), np.array([-np.inf, 3.0]), rng.normal(0, 30, 40)):
         assert K.logsumexp(x) == pytest.approx(sp_logsumexp(x) if len(x) else -np.inf, rel=1e-14)
 
