@@ -323,7 +323,7 @@ def markdown(variables: pd.DataFrame, samplers: pd.DataFrame, paragraph: str, ha
 
 
 RHAT_LIMIT = RHAT_FAIR  # the demo's 'fair' flag (spatialzoo.runner)
-EXACT_SWEEPS_TO_AGREE = 1500  # measured by scripts/bench_scene.py from the all-noise start (README)
+EXACT_SWEEPS_TO_AGREE = 900  # measured by scripts/bench_scene.py from the all-noise start (README)
 
 
 def convergence_verdict(variables: pd.DataFrame) -> str:
@@ -337,7 +337,7 @@ def convergence_verdict(variables: pd.DataFrame) -> str:
             worst = ", ".join(f"{v} {r:.2f}" for v, r in bad.items())
             hint = (f" On the 25 default tables, 4 exact chains of about {EXACT_SWEEPS_TO_AGREE} sweeps each agree "
                     f"(rank R-hat < {RHAT_LIMIT} and bulk ESS >= 100 on log_joint, n_types and total_covers: "
-                    "scripts/bench_scene.py, 7-10 minutes on 2 cores)." if sampler == "exact" else "")
+                    "scripts/bench_scene.py, 2-6 minutes on 2 cores)." if sampler == "exact" else "")
             lines.append(f"**{sampler}: NOT CONVERGED** (rank R-hat >= {RHAT_LIMIT}: {worst}); its numbers below "
                          f"describe where its chains happen to be, not the posterior: run longer before comparing.{hint}")
         else:
