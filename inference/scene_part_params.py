@@ -70,7 +70,10 @@ def propose_part_params(rng, problem: I.Problem, state: I.State, tally=None):
     for t in sorted(state.types):
         ids, n, sx, sxx, _ = I.type_arrays(problem, state.types[t])
         if len(ids):
-            mu, prec = draw_part_params(rng, problem.config, n, sx, sxx)
+            try:
+                mu, prec = draw_part_params(rng, problem.config, n, sx, sxx)
+            except np.linalg.LinAlgError:  # T_n not positive definite in floating point (a tiny nw_t0): no move
+                return None
             params[t] = {k: c for c, k in enumerate(ids)}, mu, prec
     edit, moved = I.Edit(problem, state), 0
     for s, j in refs:
