@@ -2,6 +2,7 @@
 posterior, and a joint-distribution ("getting it right", Geweke 2004) test of the move on a fixed structure."""
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -92,11 +93,18 @@ def _stats(data, poses):
     return np.array(g + spreads + [sum(spreads)])
 
 
+@functools.lru_cache(maxsize=2)
+def _forward(draws, seed):
+    """g of ``draws`` marginal-conditional draws (z uniform, y ~ p(y | z)), shared by the tests of one seed."""
+    rng = np.random.default_rng([seed, 0])
+    return np.array([_stats(_draw_objects(rng, p), p) for p in (_uniform_poses(rng) for _ in range(draws))])
+
+
 def _geweke_z(propose, draws=8000, seed=0):
     """z-scores of the successive-conditional simulator (y ~ p(y | z), z ~ the move) against the
     marginal-conditional one (z uniform, y ~ p(y | z)), batch means for the former's standard errors."""
-    rng = np.random.default_rng(seed)
-    forward = np.array([_stats(_draw_objects(rng, p), p) for p in (_uniform_poses(rng) for _ in range(draws))])
+    forward = _forward(draws, seed)
+    rng = np.random.default_rng([seed, 1])
     poses, chain, moved = _uniform_poses(rng), [], 0
     for _ in range(draws):
         data = _draw_objects(rng, poses)
