@@ -55,13 +55,19 @@ def part_log_ml(n, sx, sxx, counts, nw):
 
 
 @njit(cache=True)
-def stats_add(sx, sxx, counts, u, label, sign):
-    """A part's statistics with point u (label) added (sign 1) or removed (sign -1): new arrays."""
-    sx, sxx, counts = sx.copy(), sxx.copy(), counts.copy()
+def _add_point(sx, sxx, u, sign):
+    """sx += sign u, sxx += sign u u^T, in place."""
     for i in range(2):
         sx[i] += sign * u[i]
         for j in range(2):
             sxx[i, j] += sign * (u[i] * u[j])
+
+
+@njit(cache=True)
+def stats_add(sx, sxx, counts, u, label, sign):
+    """A part's statistics with point u (label) added (sign 1) or removed (sign -1): new arrays."""
+    sx, sxx, counts = sx.copy(), sxx.copy(), counts.copy()
+    _add_point(sx, sxx, u, sign)
     counts[label] += sign
     return sx, sxx, counts
 
@@ -71,14 +77,8 @@ def stats_move(sx, sxx, u_old, u_new):
     """A part's (sx, sxx) with point u_old removed, then u_new added (``stats_add`` twice, the same arithmetic):
     new arrays."""
     sx, sxx = sx.copy(), sxx.copy()
-    for i in range(2):
-        sx[i] += -1 * u_old[i]
-        for j in range(2):
-            sxx[i, j] += -1 * (u_old[i] * u_old[j])
-    for i in range(2):
-        sx[i] += 1 * u_new[i]
-        for j in range(2):
-            sxx[i, j] += 1 * (u_new[i] * u_new[j])
+    _add_point(sx, sxx, u_old, -1)
+    _add_point(sx, sxx, u_new, 1)
     return sx, sxx
 
 

@@ -645,10 +645,14 @@ def accept(rng, state: State, proposal) -> tuple[State, bool]:
     if proposal is None:
         return state, False
     new, log_q = proposal
-    log_a = new.log_joint - state.log_joint + log_q
-    if np.isfinite(log_a) and math.log(rng.random() + 1e-300) < log_a:
+    if mh_accept(rng, new.log_joint - state.log_joint + log_q):
         return new, True
     return state, False
+
+
+def mh_accept(rng, log_a: float) -> bool:
+    """The Metropolis-Hastings decision for log acceptance ratio ``log_a`` (no draw where it is not finite)."""
+    return bool(np.isfinite(log_a) and math.log(rng.random() + 1e-300) < log_a)
 
 
 MERGE_SPLIT_PER_INSTANCES = 10
@@ -662,9 +666,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
     association of every existing part (5.20) and a new-part +/- move (5.21). Then one blocked pose update of
     every instance of the movable scenes through explicit part parameters (``scene_part_params``). Then, only
-    when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one
-    part merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one collective group shed-or-absorb
-    (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
+    when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one part
+    merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one
+    collective group shed-or-absorb (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
     move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
     (``scene_merge``) and a scale move of every single-object type (``scene_singletons``).
     ``counts`` accumulates [proposed, accepted] per move."""

@@ -36,7 +36,8 @@ INFLATE = 1.1  # the Laplace fit's scale: the conditional given the parameters i
 
 def draw_part_params(rng, config: M.SceneConfig, n, sx, sxx):
     """(mu (P, 2), precision (P, 2, 2)) drawn from the normal-Wishart posteriors (A.1-A.6) of parts with
-    statistics n (P,), sx (P, 2), sxx (P, 2, 2)."""
+    statistics n (P,), sx (P, 2), sxx (P, 2, 2): the numpy form of ``models.conjugate.nw_posterior_sample``
+    (mu0 = 0, T0 = t0 I) with the sampler's generator; jax's dispatch (~1 ms a call) stays off the sweep."""
     n, sx, sxx = (np.asarray(a, dtype=float) for a in (n, sx, sxx))
     kn, nun = config.nw_kappa0 + n, config.nw_nu0 + n
     mun = sx / kn[:, None]
@@ -60,9 +61,9 @@ def log_lik(x, pose, mu, prec) -> float:
     return -0.5 * float(np.einsum("ni,nij,nj->", r, prec, r))
 
 
-def propose_part_params(rng, problem: I.Problem, state: I.State, tally=None):
+def propose_part_params(rng, problem: I.Problem, state: I.State):
     """Steps (1)-(3) for every instance with objects in a movable scene: (S', log p(S) - log p(S')), or None
-    when no pose moved. ``tally`` (a list) accumulates [poses proposed, poses accepted]."""
+    when no pose moved."""
     refs = [(s, j) for s in problem.movable for j, inst in enumerate(state.scenes[s].instances) if inst.parts]
     if not refs:
         return None
@@ -88,14 +89,13 @@ def propose_part_params(rng, problem: I.Problem, state: I.State, tally=None):
         except np.linalg.LinAlgError:
             continue
         pose = lap.draw(rng, theta)
-        log_a = (log_lik(x, pose, mu[rows], prec[rows]) - log_lik(x, inst.pose, mu[rows], prec[rows])
-                 + old.log_q(inst.pose) - lap.log_q(pose))
-        if M.pose_on_table(pose, problem.data.scenes[s]) and math.log(rng.random() + 1e-300) < log_a:
+        log_a = -math.inf  # off the table: zero prior
+        if M.pose_on_table(pose, problem.data.scenes[s]):
+            log_a = (log_lik(x, pose, mu[rows], prec[rows]) - log_lik(x, inst.pose, mu[rows], prec[rows])
+                     + old.log_q(inst.pose) - lap.log_q(pose))
+        if I.mh_accept(rng, log_a):
             edit.replace(s, j, inst._replace(pose=pose))
             moved += 1
-    if tally is not None:
-        tally[0] += len(refs)
-        tally[1] += moved
     if not moved:
         return None
     new = edit.finish()

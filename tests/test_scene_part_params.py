@@ -12,6 +12,7 @@ from scipy import stats
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_part_params as PP
+from spatialzoo.models import conjugate as C
 from spatialzoo.models import scene as M
 
 CFG = M.SceneConfig(nw_t0=0.04, nw_kappa0=1.0)  # parts ~20 cm wide: poses wander over the tables within ~100 draws
@@ -21,16 +22,14 @@ LAYOUT = (((0, (0, 1, 2)), (0, (0, 1))), ((0, (1, 2)), (1, (0,))))
 
 
 def test_part_params_follow_the_normal_wishart_posterior():
-    """Mean of mu, mean of Sigma and covariance of mu against Eqs. A.1-A.6 (nu_n = 11: Sigma's variance is
-    finite)."""
+    """Mean of mu, mean of Sigma and covariance of mu against the posterior of ``models.conjugate.nw_posterior``
+    (Eqs. A.1-A.6; nu_n = 11: Sigma's variance is finite)."""
     rng = np.random.default_rng(0)
     u = rng.normal(size=(7, 2)) * [0.02, 0.01] + [0.1, -0.05]
     n, sx, sxx = np.full(4000, 7.0), np.tile(u.sum(0), (4000, 1)), np.tile(u.T @ u, (4000, 1, 1))
     mu, prec = PP.draw_part_params(rng, CFG, n, sx, sxx)
     cov = np.linalg.inv(prec)
-    kn, nun = CFG.nw_kappa0 + 7, CFG.nw_nu0 + 7
-    mun = u.sum(0) / kn
-    tn = CFG.nw_t0 * np.eye(2) + u.T @ u - kn * np.outer(mun, mun)
+    mun, kn, nun, tn = (np.asarray(a) for a in C.nw_posterior(CFG.nw, 7.0, u.sum(0), u.T @ u))
     expect_cov = tn / (nun - 3)
     sd_cov = np.sqrt(np.diag(expect_cov))
     assert np.all(np.abs(cov.mean(0) - expect_cov) < 5 * np.outer(sd_cov, sd_cov) / math.sqrt(4000 * (nun - 6)))
