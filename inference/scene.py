@@ -19,20 +19,17 @@ import math
 import multiprocessing
 import os
 import signal
-import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from queue import Empty
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import NamedTuple
 
 import numpy as np
 from scipy.special import i0e
-from tqdm.auto import tqdm
 
 from spatialzoo.config import WORKERS, check_values
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
-from spatialzoo.inference.runner import Draws, numpy_seeds
+from spatialzoo.inference.runner import Draws, numpy_seeds, run_blocks
 from spatialzoo.models import scene as M
 from spatialzoo.numeric import wrap_angle
 
@@ -847,152 +844,162 @@ class ChainResult(SceneDraws):
         return self.extra.get("kept")
 
 
-class _Group(NamedTuple):
-    """Per chain of a group run by ``_run_group``: summaries, move counts and kept values of the kept draws, and
-    the final states."""
+class _Chain(NamedTuple):
+    """One chain between blocks: its generator and state."""
 
-    out: list
-    counts: list
-    kept: list
-    states: list
-    interrupted: bool
+    rng: np.random.Generator
+    state: State
 
 
-def _run_group(problem, rngs, states, draws, warmup, keep, report, stop=None) -> _Group:
-    """Sweep the chains of ``rngs`` round-robin from ``states``, calling ``report(j, state, kept)`` after each
-    sweep of chain j. A KeyboardInterrupt, or ``stop`` set (checked between rounds), ends the run."""
-    states = list(states)
-    out, cnt, kept = ([[] for _ in states] for _ in range(3))
-    interrupted = False
-    try:
-        for it in range(warmup + draws):
-            if stop is not None and stop.is_set():
-                interrupted = True
-                break
-            for j, rng in enumerate(rngs):
-                counts: dict = {}
-                states[j] = sweep(rng, problem, states[j], counts)
-                if it >= warmup:
-                    out[j].append(summarize(states[j], problem))
-                    cnt[j].append(counts)
-                    if keep is not None:
-                        kept[j].append(keep(states[j], problem))
-                report(j, states[j], it >= warmup)
-    except KeyboardInterrupt:
-        interrupted = True
-    return _Group(out, cnt, kept, states, interrupted)
+def _sweeps(problem, chain: _Chain, n: int, keep_from: int, keep, on_sweep=None, stop=None) -> tuple:
+    """``n`` sweeps of one chain -> (chain, records): per sweep ``summarize``'s variables, the [proposed, accepted]
+    counts of every move (MOVES order) and, from sweep ``keep_from`` of the block on, ``keep(state, problem)``
+    (None before, or without ``keep``). ``on_sweep(state)`` is called after each sweep; ``stop`` (an event) set
+    ends the block early (its records are then discarded by the caller)."""
+    rng, state = chain
+    out, counts, kept = [], [], []
+    for i in range(n):
+        if stop is not None and stop.is_set():
+            break
+        c: dict = {}
+        state = sweep(rng, problem, state, c)
+        out.append(summarize(state, problem))
+        counts.append([c.get(m, [0, 0]) for m in MOVES])
+        kept.append(keep(state, problem) if keep is not None and i >= keep_from else None)
+        if on_sweep is not None:
+            on_sweep(state)
+    records = {"summary": {k: np.array([o[k] for o in out]) for k in out[0]} if out else {},
+               "counts": np.array(counts, dtype=np.int64).reshape(len(out), len(MOVES), 2),
+               "kept": _objects_array(kept)}
+    return _Chain(rng, state), records
 
 
-_WORKER: dict = {}  # in a worker process: its progress queue and stop event (``_init_worker``)
+def _objects_array(values) -> np.ndarray:
+    """A 1-D object array of ``values`` (numpy would nest lists of equal length)."""
+    out = np.empty(len(values), dtype=object)
+    for i, v in enumerate(values):
+        out[i] = v
+    return out
 
 
-def _init_worker(queue, stop) -> None:
+_WORKER: dict = {}  # in a worker process: the problem and the stop event (``_init_worker``)
+
+
+def _init_worker(problem, stop) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it sets ``stop``
-    _WORKER.update(queue=queue, stop=stop)
+    _WORKER.update(problem=problem, stop=stop)
 
 
-def _worker_group(problem, ids, rngs, states, draws, warmup, keep) -> _Group:
-    def report(j, state, kept):
-        _WORKER["queue"].put((ids[j], state.log_joint, len(state.types), kept))
-
-    return _run_group(problem, rngs, states, draws, warmup, keep, report, _WORKER["stop"])
+def _worker_sweeps(chain, n, keep_from, keep):
+    return _sweeps(_WORKER["problem"], chain, n, keep_from, keep, stop=_WORKER["stop"])
 
 
-def _follow(futures, queue, report) -> None:
-    """Pass the workers' progress messages to ``report`` until every future is done or one has failed."""
-    while True:
-        try:
-            report(*queue.get(timeout=0.1))
-        except Empty:
-            if all(f.done() for f in futures) or any(f.done() and f.exception() for f in futures):
-                return
+class _Pipeline:
+    """``runner.run_blocks``' ``advance`` for chains in worker processes: each chain's blocks are separate tasks,
+    and a chain's next block is submitted as soon as its last one returns, so the chains never wait for each
+    other; ``advance`` returns when every chain has finished the next block."""
+
+    def __init__(self, pool, block, warmup, total, keep):
+        self.pool, self.block, self.warmup, self.total, self.keep = pool, block, warmup, total, keep
+        self.pending: dict = {}  # chain -> future of its next block
+        self.done = 0  # sweeps per chain that ``advance`` has returned
+
+    def _submit(self, c, chain, start):
+        n = min(self.block, self.total - start)
+        if n > 0:
+            self.pending[c] = self.pool.submit(_worker_sweeps, chain, n, max(self.warmup - start, 0), self.keep)
+
+    def __call__(self, chains):
+        if not self.pending:
+            for c, chain in enumerate(chains):
+                self._submit(c, chain, self.done)
+        results = {}
+        while len(results) < len(chains):
+            finished, _ = wait([f for c, f in self.pending.items() if c not in results], return_when=FIRST_COMPLETED)
+            for c in [c for c, f in self.pending.items() if f in finished]:
+                results[c] = self.pending.pop(c).result()
+                self._submit(c, results[c][0], self.done + self.block)
+        self.done += self.block
+        return _stack_chains([results[c] for c in range(len(chains))])
 
 
-def _run_parallel(problem, rngs, states, draws, warmup, keep, workers, report) -> dict:
-    """{chain ids: _Group}: chain c runs in process c % ``workers``. The processes come from a forkserver that
-    preloads this module and the one of ``keep`` when it starts, on the first call (forking a process in which
-    jax may have started threads is unsafe; spawning re-imports everything per process). A KeyboardInterrupt
-    tells the workers to stop after their current round and collects what each finished."""
+def _stack_chains(results) -> tuple:
+    """(chains, records with a leading chain axis) from per-chain ``_sweeps`` results."""
+    chains = [c for c, _ in results]
+    recs = [r for _, r in results]
+    return chains, {"summary": {k: np.stack([r["summary"][k] for r in recs]) for k in recs[0]["summary"]},
+                    "counts": np.stack([r["counts"] for r in recs]), "kept": np.stack([r["kept"] for r in recs])}
+
+
+def _pool(problem, workers, keep):
+    """A process pool whose processes come from a forkserver that preloads this module and the one of ``keep``
+    when it starts, on the first call (forking a process in which jax may have started threads is unsafe;
+    spawning re-imports everything per process); and the stop event its tasks check between sweeps."""
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(method)
     if method == "forkserver":
         extra = [getattr(keep, "func", keep).__module__] if keep is not None else []
         ctx.set_forkserver_preload(["__main__", __name__, *extra])
-    queue, stop = ctx.Queue(), ctx.Event()
-    futures: dict = {}
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(queue, stop)) as pool:
-        try:
-            for ids in (tuple(range(w, len(rngs), workers)) for w in range(workers)):
-                futures[ids] = pool.submit(_worker_group, problem, ids, [rngs[c] for c in ids],
-                                           [states[c] for c in ids], draws, warmup, keep)
-            _follow(futures.values(), queue, report)
-        except KeyboardInterrupt:
-            stop.set()
-            _follow(futures.values(), queue, report)
-        stop.set()  # a failed worker stops the others
-        groups = {ids: f.result() for ids, f in futures.items()}
-    while True:  # the last messages, flushed when the workers exited
-        try:
-            report(*queue.get_nowait())
-        except Empty:
-            return groups
+    stop = ctx.Event()
+    return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(problem, stop)), stop
 
 
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+PARALLEL_BLOCK = 5  # sweeps per chain in one task of a worker process (the granularity of progress and interrupts)
+
+
 def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int, progress: bool = True,
                init_states: list | None = None, on_sweep: Callable | None = None, workers: int | None = None,
                keep: Callable | None = None) -> ChainResult:
     """Run ``chains`` chains of ``warmup`` + ``draws`` sweeps, keeping the last ``draws``, from the all-noise
-    state unless ``init_states`` (one per chain) are given. Chain c draws from
-    ``SeedSequence(seed).spawn(chains)[c]``, so the draws do not depend on ``workers``, the number of processes
-    (default: one per chain, at most one per available core; a script using several needs the
-    ``if __name__ == "__main__":`` guard of multiprocessing); each process runs its chains round-robin.
-    ``on_sweep(chain, state)``, called after every sweep, runs all chains in this process. ``keep(state,
-    problem)`` (picklable) is evaluated on every kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps
-    every completed draw, cut to the shortest chain."""
+    state unless ``init_states`` (one per chain) are given, through the shared block runner
+    (``runner.run_blocks``: progress bar, interrupts). Chain c draws from ``SeedSequence(seed).spawn(chains)[c]``,
+    so the draws do not depend on ``workers``, the number of processes (default: one per chain, at most one per
+    available core; a script using several needs the ``if __name__ == "__main__":`` guard of multiprocessing).
+    With several, each chain's blocks of ``PARALLEL_BLOCK`` sweeps are tasks of a process pool (the chains do not
+    wait for each other); with one, or with ``on_sweep(chain, state)`` (called after every sweep), the chains run
+    round-robin in this process, one sweep a block. ``keep(state, problem)`` (picklable) is evaluated on every
+    kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps the draws of every finished block."""
     check_values({"workers": workers}, {"workers": WORKERS}, sep=" ")
     rngs = [np.random.default_rng(ss) for ss in numpy_seeds(seed, chains)]
     states = list(init_states) if init_states is not None else [empty_state(problem)] * chains
     if len(states) != chains:
         raise ValueError(f"init_states: expected {chains} states, got {len(states)}")
     workers = min(chains, workers or _cores())
-    bar = tqdm(total=(warmup + draws) * chains, disable=not progress, desc=f"scene exact ({workers} processes)",
-               unit="sweep")
+    parallel = on_sweep is None and workers > 1
+    start = [_Chain(r, s) for r, s in zip(rngs, states)]
+    def run_with(advance, block):
+        return run_blocks(advance, start, warmup=warmup, draws=draws, block=block, axis=1, progress=progress,
+                          unit="sweep", desc=f"scene exact ({chains} chains, {workers if parallel else 1} processes)",
+                          postfix=lambda rec: {"log_joint": f"{rec['summary']['log_joint'][0, -1]:.1f}",
+                                               "types": int(rec["summary"]["n_types"][0, -1])})
 
-    def report(c, log_joint, n_types, kept):
-        bar.update(1)
-        if c == 0 and kept:
-            bar.set_postfix(log_joint=f"{log_joint:.1f}", types=n_types)
+    if parallel:
+        pool, stop = _pool(problem, workers, keep)
+        try:
+            run = run_with(_Pipeline(pool, PARALLEL_BLOCK, warmup, warmup + draws, keep), PARALLEL_BLOCK)
+        finally:
+            stop.set()  # tasks still running (after an interrupt or a failure) end at their next sweep
+            pool.shutdown(wait=True, cancel_futures=True)
+    else:
+        done = [0]
 
-    start = time.perf_counter()
-    try:
-        if on_sweep is not None or workers == 1:
-            def serial(j, state, kept):
-                report(j, state.log_joint, len(state.types), kept)
-                if on_sweep is not None:
-                    on_sweep(j, state)
+        def advance(chains_now):
+            results = [_sweeps(problem, ch, 1, max(warmup - done[0], 0), keep,
+                               None if on_sweep is None else functools.partial(on_sweep, c))
+                       for c, ch in enumerate(chains_now)]
+            done[0] += 1
+            return _stack_chains(results)
 
-            groups = {tuple(range(chains)): _run_group(problem, rngs, states, draws, warmup, keep, serial)}
-        else:
-            groups = _run_parallel(problem, rngs, states, draws, warmup, keep, workers, report)
-    finally:
-        bar.close()
-    seconds = time.perf_counter() - start
-    per_chain = {c: ([], [], [], states[c]) for c in range(chains)}  # chains an interrupt kept from starting
-    for ids, g in groups.items():
-        per_chain.update({c: (g.out[j], g.counts[j], g.kept[j], g.states[j]) for j, c in enumerate(ids)})
-    out, cnt, kept, finals = (list(x) for x in zip(*(per_chain[c] for c in range(chains))))
-    n = min(len(x) for x in out + cnt + (kept if keep is not None else []))
-    if n == 0:
-        raise KeyboardInterrupt("interrupted before the first kept draw")
-    draws_out = {k: np.array([[d[k] for d in o[:n]] for o in out]) for k in out[0][0]}
+        run = run_with(advance, 1)
+    rec = run.records
+    draws_out = dict(rec["summary"])
     stats = {"lp": draws_out["log_joint"]}
-    for m in MOVES:
-        for i, what in enumerate(("proposed", "accepted")):
-            stats[f"{what}_{m}"] = np.array([[cc.get(m, [0, 0])[i] for cc in c[:n]] for c in cnt])
-    interrupted = any(g.interrupted for g in groups.values()) or sum(map(len, groups)) < chains
-    attrs = {"sampling_seconds": float(seconds), "compile_seconds": 0.0, "interrupted": int(interrupted)}
-    return ChainResult(draws_out, stats, attrs, finals, {"kept": [k[:n] for k in kept] if keep is not None else None})
+    for i, m in enumerate(MOVES):
+        stats[f"proposed_{m}"], stats[f"accepted_{m}"] = rec["counts"][:, :, i, 0], rec["counts"][:, :, i, 1]
+    attrs = {"sampling_seconds": float(run.seconds), "compile_seconds": 0.0, "interrupted": int(run.interrupted)}
+    kept = [list(k) for k in rec["kept"]] if keep is not None else None
+    return ChainResult(draws_out, stats, attrs, [c.state for c in run.state], {"kept": kept})
