@@ -1,7 +1,9 @@
 """Chains of the exact scene sampler in parallel processes (same seed, same draws for any number of workers),
 the --workers refusals, the canonical type_of variable, and completion averaged over the kept draws."""
 
+import _thread
 import functools
+import threading
 
 import numpy as np
 import pytest
@@ -50,6 +52,19 @@ def test_keep_collects_a_value_per_kept_draw_in_every_process(problem):
     assert a.kept == b.kept and [len(k) for k in a.kept] == [3, 3]
     entries = [e for k in a.kept for d in k for e in d]
     assert entries and {e["scene"] for e in entries} == {problem.data.scenes[1].id}
+
+
+def test_an_interrupt_keeps_the_finished_blocks_of_every_worker(problem):
+    timer = threading.Timer(8.0, _thread.interrupt_main)  # Ctrl-C, after the pool has started and run blocks
+    timer.start()
+    try:
+        res = I.run_chains(problem, 3, 100_000, 2, seed=2, progress=False, workers=2)
+    finally:
+        timer.cancel()
+    n = res.draws["log_joint"].shape[1]
+    assert res.interrupted and n > 0 and (n + 2) % I.PARALLEL_BLOCK == 0
+    # every chain stops at the same finished block, and its final state is the one of its last draw
+    assert [s.log_joint for s in res.final_states] == list(res.draws["log_joint"][:, -1])
 
 
 @pytest.mark.parametrize("value", [0, -1, 1.5, True])
