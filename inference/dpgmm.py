@@ -40,6 +40,7 @@ import numpy as np
 import numpyro
 from numpyro.infer import NUTS
 
+from spatialzoo import runs_in_x64
 from spatialzoo.inference.runner import Draws, run_blocks, run_kernel
 from spatialzoo.models import conjugate
 from spatialzoo.models import dpgmm as model
@@ -299,6 +300,7 @@ def check_initial_assignment(initial_assignment, n: int) -> np.ndarray:
     return a.astype(np.int32)
 
 
+@runs_in_x64
 def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment, *, warmup: int, draws: int,
                seed: int, block: int, capacity: int, progress: bool, desc: str, options: tuple = ()):
     """Run the chains of the kernel ``build`` makes (from ``initial_assignment`` (chains, N)) for ``warmup`` +
@@ -370,6 +372,7 @@ def run_chains(build: Callable, x, config: model.DPGMMConfig, initial_assignment
     return Draws(posterior, info._asdict(), attrs, last_state=states, extra={"rng_key": keys})
 
 
+@runs_in_x64
 def sample_gibbs(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
                  block=25, initial_assignment=None, capacity=32):
     """Run ``chains`` collapsed Gibbs chains (vmapped) for ``warmup`` + ``draws`` sweeps (``run_chains``).
@@ -429,6 +432,7 @@ draws that are discarded. Capped at 2^6 (63 steps) the warm-up still adapts: on 
 draws then take 30-50 steps on average, at numpyro's default depth limit of 10."""
 
 
+@runs_in_x64
 def sample_nuts(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=500, seed=0, progress=True,
                 block=50):
     """NUTS on the truncated stick-breaking model (``runner.run_kernel``: chains vectorized, blocks of ``block``

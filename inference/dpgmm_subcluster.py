@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from spatialzoo import runs_in_x64
 from spatialzoo.inference import dpgmm as collapsed
 from spatialzoo.inference.dpgmm import GibbsState, categorical_inverse_cdf, uniform
 from spatialzoo.models import conjugate
@@ -239,6 +240,7 @@ def build_kernel(config: model.DPGMMConfig, n: int, d: int, capacity: int | None
     return SubclusterKernel(gibbs.init, step, restricted_gibbs, propose, launch)
 
 
+@runs_in_x64
 def sample_subcluster(x, config: model.DPGMMConfig, *, chains=4, draws=1000, warmup=200, seed=0, progress=True,
                       block=25, initial_assignment=None, capacity=32, **options):
     """Run ``chains`` sub-cluster chains (vmapped) for ``warmup`` + ``draws`` iterations, from one cluster unless

@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from spatialzoo import runs_in_x64
 from spatialzoo.config import check_values
 from spatialzoo.data.rfid import RFIDLog, check_tags_known, relative_position
 from spatialzoo.inference import particle_filter as pf
@@ -34,6 +35,7 @@ def detections(log: RFIDLog, tag_ids) -> Detections:
                       np.array([index[t] for t in r.tag.astype(str)], dtype=int), log.log_rssi())
 
 
+@runs_in_x64
 def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.DEFAULT_GRID,
                           tag_xy: list[np.ndarray] | None = None, **learn_kwargs) -> sensor_models.SensorModel:
     """Sec. 3.2.1: learn the model of Eq. (3.3) from logs with known poses and the given tag locations (default:
@@ -291,6 +293,7 @@ def mapped_tag_ids(log: RFIDLog) -> list:
     return [t for t in log.world.tags.tag if t in seen] + sorted(seen - set(log.world.tags.tag))
 
 
+@runs_in_x64
 def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingSettings = MappingSettings(),
              seed: int = 0, replicas: int = 1, progress: bool = False) -> TagMap:
     """Map every detected tag of ``log`` from its known poses with one particle filter per tag (Sec. 3.3)."""
@@ -307,6 +310,7 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     return TagMap(ids, mean, parts, lw, undetected, out.interrupted, out.n_steps_done, model.n_steps)
 
 
+@runs_in_x64
 def sample_pf(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingSettings, *, chains: int,
               draws: int, seed: int = 0, progress: bool = False) -> Draws:
     """``fit rfid --sampler pf``: ``chains`` independent runs of the tag filters (``map_tags`` replicas, seed
@@ -369,6 +373,7 @@ def nuts_inputs(log: RFIDLog, tag_ids, box_low, box_high, negative: bool = False
             "detected": jnp.asarray(det), "box_low": jnp.asarray(box_low), "box_high": jnp.asarray(box_high)}
 
 
+@runs_in_x64
 def nuts_tag_locations(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids, box_low, box_high, *,
                        negative=False, chains=4, draws=1000, warmup=500, seed=0, progress=False,
                        chain_method="sequential") -> Draws:
@@ -414,6 +419,7 @@ class BootstrapRecord(NamedTuple):
     kl_rssi: float
 
 
+@runs_in_x64
 def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
               settings: MappingSettings = MappingSettings(), reference: sensor_models.SensorModel | None = None,
               grid: sensor_models.Grid = sensor_models.DEFAULT_GRID, seed: int = 0, progress: bool = False):
@@ -647,6 +653,7 @@ class LocalizationResult(NamedTuple):
     path_pose: np.ndarray | None = None  # (T, 3) ancestral path of the final most likely particle (``path``)
 
 
+@runs_in_x64
 def localize(log: RFIDLog, observation, tag_ids, motion: sensor_models.MotionModel, n_particles: int = 2500,
              seed: int = 0, progress: bool = False, start_sd=(0.3, 0.3, 0.15),
              unknown_tags: str = "error", pose_noise=DEFAULT_POSE_NOISE, start=None,
@@ -730,6 +737,7 @@ class GPObservation:
         return ll[:, :k].sum(1)
 
 
+@runs_in_x64
 def gp_maps_from_logs(logs: list[RFIDLog], tag_ids, kind: str = "pose", **kwargs) -> sensor_models.GPSignalMap:
     """Train one GP map per tag in ``tag_ids`` on the detections of ``logs`` at their (known) antenna poses;
     ``kwargs`` go to ``models.rfid.fit_gp_maps`` (subsample cap, learning steps, starting hyperparameters)."""

@@ -55,6 +55,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from spatialzoo import runs_in_x64
+
 NUTS_FIELDS = ("diverging", "energy", "num_steps", "accept_prob", "adapt_state.step_size", "potential_energy")
 """The HMC/NUTS state fields ``run_kernel`` records (numpyro's names; pass as ``MCMC.run(extra_fields=...)``)."""
 
@@ -210,6 +212,7 @@ def _fields_of(state) -> dict:
     return {name: attrgetter(name)(hmc) for name in NUTS_FIELDS}
 
 
+@runs_in_x64
 def run_kernel(kernel, *, chains: int, draws: int, warmup: int, seed: int = 0, model_args: tuple = (),
                model_kwargs: Mapping | None = None, init_params=None, init: Callable | None = None,
                progress: bool = True, block: int = 25, chain_method: str = "vectorized",

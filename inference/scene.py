@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import i0e
 
+from spatialzoo import enable_x64, runs_in_x64
 from spatialzoo.config import WORKERS, check_values
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import _scene_kernels as K
@@ -887,6 +888,7 @@ _WORKER: dict = {}  # in a worker process: the problem and the stop event (``_in
 
 def _init_worker(problem, stop) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it sets ``stop``
+    enable_x64()  # as in the parent (``run_chains`` runs in 64-bit floats)
     _WORKER.update(problem=problem, stop=stop)
 
 
@@ -951,6 +953,7 @@ def _cores() -> int:
 PARALLEL_BLOCK = 5  # sweeps per chain in one task of a worker process (the granularity of progress and interrupts)
 
 
+@runs_in_x64
 def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int, progress: bool = True,
                init_states: list | None = None, on_sweep: Callable | None = None, workers: int | None = None,
                keep: Callable | None = None) -> ChainResult:

@@ -69,6 +69,7 @@ from numpyro.infer import NUTS, HMCGibbs
 from numpyro.infer.reparam import Reparam
 from numpyro.infer.util import unconstrain_fn
 
+from spatialzoo import runs_in_x64
 from spatialzoo.config import check_values, count, number
 from spatialzoo.data.scene import SceneData
 from spatialzoo.inference import runner
@@ -404,6 +405,7 @@ def _kernel(data, config, trunc, max_tree_depth, target_accept):
     return model, HMCGibbs(nuts, gibbs_fn=fn, gibbs_sites=list(GIBBS_SITES))
 
 
+@runs_in_x64
 def run_twin(data: SceneData, config: M.SceneConfig, chains: int, draws: int, warmup: int, seed: int,
              progress: bool = True, truncation: Truncation = DEFAULT_TRUNCATION, *, block: int = 10,
              max_tree_depth: int = 8, target_accept: float = 0.8) -> TwinResult:
@@ -492,6 +494,7 @@ def completion_entries(res: TwinResult, data: SceneData, first_scene: int) -> li
     return out
 
 
+@runs_in_x64
 def complete_twin(train: SceneData, new: SceneData, config: M.SceneConfig, chains: int, draws: int, warmup: int,
                   seed: int, progress: bool = True, truncation: Truncation = DEFAULT_TRUNCATION, **kwargs):
     """Fit the twin jointly on ``train`` and ``new`` scenes (the twin has no parse with the training scenes held

@@ -36,6 +36,7 @@ from numpyro.infer import NUTS
 from numpyro.infer.util import log_density
 from sklearn.tree import DecisionTreeClassifier
 
+from spatialzoo import runs_in_x64
 from spatialzoo.config import Constraint, check_values, one_of
 from spatialzoo.data.search import CATEGORIES, Market, validate_target
 from spatialzoo.inference import runner
@@ -89,6 +90,7 @@ TRAINING_RULES = {"observed_fraction": sm.CONFIG_RULES["observed_fraction"]}
 """``training_set``'s argument checks: the rule of ``SearchConfig.observed_fraction`` (one copy)."""
 
 
+@runs_in_x64
 def training_set(markets: list[Market], observed_fraction=(0.05, 0.5), n_masks: int = 1, seed: int = 0,
                  products=None, local_models=None) -> TrainingSet:
     """MaxEnt training examples, leaving each market out in turn (see the module docstring); ``local_models``
@@ -156,6 +158,7 @@ class MapFit:
     compile_seconds: float
 
 
+@runs_in_x64
 def fit_map(ts: TrainingSet, kind: str = "log", prior_scale=1.0, steps: int = 600,
             learning_rate: float = 0.01) -> MapFit:
     """MAP of the MaxEnt weights by optax's RPROP (the thesis' optimiser, Sec. 2.4) on the numpyro model."""
@@ -192,6 +195,7 @@ def laplace_draws(ts: TrainingSet, fit: MapFit, kind: str, prior_scale, chains: 
     return fit.weights + z @ chol.T, cov
 
 
+@runs_in_x64
 def sample_map(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500,
                seed: int = 0, steps: int = 600) -> Draws:
     """The ``map`` sampler: the RPROP MAP (:func:`fit_map`, ``steps`` steps) and draws from its Laplace
@@ -209,6 +213,7 @@ def sample_map(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int 
                   "map_grad_norm": fit.grad_norm, "method": "RPROP MAP + Laplace draws"})
 
 
+@runs_in_x64
 def nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, draws: int = 500, warmup: int = 300,
          seed: int = 0, progress: bool = True, chain_method: str = "sequential") -> Draws:
     """NUTS draws of the MaxEnt weights from the numpyro model (``inference.runner.run_kernel``): ``Draws`` with
@@ -227,6 +232,7 @@ def nuts(ts: TrainingSet, kind: str = "log", prior_scale=1.0, chains: int = 2, d
 _TRAINING_CACHE: list = []  # at most one entry: (markets, key, training set); it holds the markets themselves
 
 
+@runs_in_x64
 def cached_training_set(markets, cfg: "sm.SearchConfig", local_models=None) -> TrainingSet:
     """``training_set`` for ``cfg`` (observed_fraction, n_masks, seed), cached for the last markets given (the
     same objects, in the same order) so that a fit, its second sampler and its report share one."""

@@ -14,6 +14,7 @@ import arviz as az
 import jax
 import numpy as np
 
+import spatialzoo
 from spatialzoo.data import dpgmm as data
 from spatialzoo.inference import dpgmm as inference
 from spatialzoo.models import dpgmm as model
@@ -54,4 +55,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

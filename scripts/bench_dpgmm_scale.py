@@ -73,8 +73,11 @@ def main() -> None:
     import numpy as np
     from sklearn.metrics import normalized_mutual_info_score
 
+    import spatialzoo
     from spatialzoo.data import dpgmm as data
     from spatialzoo.models import dpgmm as model
+
+    spatialzoo.enable_x64()
 
     load_before = os.getloadavg()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {len(os.sched_getaffinity(0))} cores; "

@@ -17,6 +17,7 @@ import json
 import os
 import time
 
+import spatialzoo
 from spatialzoo.experiments import rfid as experiments
 from spatialzoo.inference import rfid as inference
 
@@ -72,4 +73,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     raise SystemExit(main())

@@ -12,6 +12,7 @@ import argparse
 import json
 import time
 
+import spatialzoo
 from spatialzoo.experiments import rfid as experiments
 from spatialzoo.inference import rfid as inference
 
@@ -58,4 +59,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     raise SystemExit(main())

@@ -42,6 +42,7 @@ from pathlib import Path
 import arviz as az
 import numpy as np
 
+import spatialzoo
 from spatialzoo.data import scene as sd
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
@@ -378,4 +379,5 @@ def main():
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import pandas as pd
 
+import spatialzoo
 from spatialzoo.data import scene as sd
 from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_twin as T
@@ -89,4 +90,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

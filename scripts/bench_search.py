@@ -15,6 +15,7 @@ import time
 import jax
 import numpy as np
 
+import spatialzoo
 from spatialzoo.data import search as ds
 from spatialzoo.experiments import search as ev_search
 from spatialzoo.inference import search as si
@@ -81,4 +82,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

@@ -17,6 +17,7 @@ import argparse
 
 import numpy as np
 
+import spatialzoo
 from spatialzoo.data import rfid as data
 from spatialzoo.inference import rfid as inf
 from spatialzoo.models import rfid as models
@@ -71,4 +72,5 @@ def main():
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

@@ -6,6 +6,7 @@
 import argparse
 import sys
 
+import spatialzoo
 from spatialzoo.zoo import search as zs
 
 
@@ -22,4 +23,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     sys.exit(main(["evaluate", *sys.argv[1:]]))

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+import spatialzoo
 from spatialzoo import cli
 from spatialzoo.data import rfid as data
 from spatialzoo.runner import markdown_table
@@ -115,4 +116,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

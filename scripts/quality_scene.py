@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+import spatialzoo
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered
@@ -216,4 +217,5 @@ def main():
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     main()

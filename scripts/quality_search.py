@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
+import spatialzoo
 from spatialzoo import cli
 from spatialzoo.data import search as ds
 from spatialzoo.experiments import search as experiments
@@ -122,4 +123,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    spatialzoo.enable_x64()  # 64-bit floats for the samplers (spatialzoo's docstring)
     sys.exit(main())

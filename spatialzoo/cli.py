@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from spatialzoo import zoo
+from spatialzoo import enable_x64, zoo
 
 
 def _add_run_flags(parser: argparse.ArgumentParser) -> None:
@@ -112,6 +112,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     models = zoo.Models()
     args = build_parser(argv).parse_args(argv)
+    if args.func is not _cmd_list:
+        enable_x64()  # the CLI is the application: its samplers run in 64-bit floats (spatialzoo's docstring)
     try:
         return args.func(args, models)
     except ValueError as err:

@@ -1,6 +1,11 @@
-"""Shared test fixtures."""
+"""Shared test fixtures. The tests run in 64-bit floats, as the CLI, the notebooks and the scripts do
+(``spatialzoo.enable_x64`` before any JAX array exists)."""
 
 import pytest
+
+import spatialzoo
+
+spatialzoo.enable_x64()
 
 
 @pytest.fixture

@@ -32,10 +32,18 @@ def test_unknown_model_is_a_value_error():
     assert zoo.command_owner("rfid") == "rfid" and zoo.command_owner("fit") is None
 
 
+def _run(code: str) -> tuple[list[str], str]:
+    """Run ``code`` in a fresh interpreter: the HEAVY modules it loaded, and whether JAX's 64-bit floats are on
+    after it ("none": jax not loaded)."""
+    tail = ("\nimport sys\nprint(' '.join(sorted(sys.modules)))\n"
+            "print(sys.modules['jax'].config.jax_enable_x64 if 'jax' in sys.modules else 'none')")
+    out = subprocess.run([sys.executable, "-c", code + tail], capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    return [m for m in HEAVY if m in out[-2].split()], out[-1]
+
+
 def _loaded(code: str) -> list[str]:
-    out = subprocess.run([sys.executable, "-c", code + "\nimport sys\nprint(' '.join(sorted(sys.modules)))"],
-                         capture_output=True, text=True, check=True).stdout.split()
-    return [m for m in HEAVY if m in out]
+    return _run(code)[0]
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["list"]])
@@ -62,7 +70,19 @@ def _all_modules() -> list[str]:
 
 
 @pytest.mark.parametrize("module", _all_modules())
-def test_no_pyplot_at_import(module):
-    """No module imports matplotlib's pyplot at import, not even through arviz (0.2x imports pyplot itself)."""
-    loaded = _loaded(f"import {module}")
+def test_no_pyplot_and_no_jax_setting_at_import(module):
+    """No module imports matplotlib's pyplot at import, not even through arviz (0.2x imports pyplot itself), and
+    none switches JAX's 64-bit floats on."""
+    loaded, x64 = _run(f"import {module}")
     assert "matplotlib.pyplot" not in loaded and "arviz" not in loaded
+    assert x64 in ("none", "False")
+
+
+def test_a_sampler_started_without_64_bit_floats_switches_them_on_and_says_so():
+    code = ("import warnings, numpy as np\nfrom spatialzoo.inference import dpgmm\nfrom spatialzoo.models import dpgmm as m\n"
+            "with warnings.catch_warnings(record=True) as w:\n    warnings.simplefilter('always')\n"
+            "    d = dpgmm.sample_gibbs(np.random.default_rng(0).normal(size=(12, 2)), m.DPGMMConfig(), chains=1, "
+            "draws=2, warmup=0, progress=False)\n"
+            "assert any('64-bit floats' in str(x.message) for x in w), [str(x.message) for x in w]\n"
+            "assert d.posterior['log_joint'].dtype == np.float64")
+    assert _run(code)[1] == "True"
