@@ -79,6 +79,7 @@ def load_data(path, scenes: int) -> sd.SceneData:
 def _chain_worker(c, seed_seq, data_json, fraction, queue, go, stop):
     """One chain in its own process (``--parallel``): once ``go`` is set, sends (chain, record, sweep seconds)
     after every sweep, and its final structure when ``stop`` is set."""
+    spatialzoo.enable_x64()  # a spawned process does not run the parent's __main__ block
     problem = I.make_problem(sd.validate(data_json), M.SceneConfig())
     rng = np.random.default_rng(seed_seq)
     state = I.empty_state(problem)
