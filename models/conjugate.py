@@ -142,7 +142,7 @@ def nw_posterior_sample(key, prior: NormalWishart, n, sx, sxx):
     mu | Lambda ~ N(mu_n, (kappa_n Lambda)^-1)."""
     mu_n, kappa_n, nu_n, T_n = nw_posterior(prior, n, sx, sxx)
     key_w, key_z = jax.random.split(key)
-    tril = dist.WishartCholesky(nu_n, rate_matrix=T_n).sample(key_w)
+    tril = dist.WishartCholesky(nu_n, rate_matrix=T_n, validate_args=False).sample(key_w)  # checked by callers
     z = jax.random.normal(key_z, mu_n.shape, dtype=mu_n.dtype)
     return mu_n + normal_from_precision_tril(tril, z) / jnp.sqrt(kappa_n)[..., None], tril
 

@@ -106,10 +106,8 @@ def relabel_by_first_appearance(assignment) -> np.ndarray:
     flat = assignment.reshape(-1, assignment.shape[-1])
     out = np.empty_like(flat)
     for row, labels in enumerate(flat):
-        _, first = np.unique(labels, return_index=True)
-        order = labels[np.sort(first)]
-        lookup = {lab: new for new, lab in enumerate(order)}
-        out[row] = [lookup[lab] for lab in labels]
+        _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+        out[row] = np.argsort(np.argsort(first))[inverse]  # each label's rank by its first position
     return out.reshape(assignment.shape)
 
 

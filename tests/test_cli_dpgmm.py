@@ -8,6 +8,7 @@ import pytest
 
 from spatialzoo import cli
 from spatialzoo.data import dpgmm as data
+from spatialzoo.inference import dpgmm as inference
 
 
 def test_list_names_dpgmm_and_its_samplers(capsys):
@@ -16,7 +17,15 @@ def test_list_names_dpgmm_and_its_samplers(capsys):
     assert "exact" in line and "numpyro" in line and "subcluster" in line
 
 
+def _without_compiled_programs():
+    """The compiled blocks are cached per process (``functools.lru_cache``); clearing them makes the next fit
+    compile, whatever ran before it in this process, so that its compile_seconds is positive."""
+    inference._compiled_block.cache_clear()
+    inference._compiled_init.cache_clear()
+
+
 def test_fit_exact_writes_inference_data_and_run_json(tmp_path):
+    _without_compiled_programs()
     out = tmp_path / "run"
     args = ["fit", "dpgmm", "--sampler", "exact", "--chains", "2", "--draws", "15", "--warmup", "5",
             "--seed", "1", "--no-progress", "--out", str(out)]
@@ -39,6 +48,7 @@ def test_fit_exact_writes_inference_data_and_run_json(tmp_path):
 
 
 def test_fit_subcluster_reports_the_same_variables(tmp_path):
+    _without_compiled_programs()
     small = tmp_path / "small.csv"
     data.write(small, data.load()[::10])
     out = tmp_path / "run"
