@@ -9,6 +9,11 @@ Fits the training set, parses the test set and completes the incomplete set with
   state per chain, so a much thinner posterior; the report says which source it used);
 * cover ARI on the training tables (``scene_compare.mean_ari``: sklearn's adjusted Rand index of ``cover_of``
   against the true covers, noise and clutter as singletons, per draw and scene, averaged) and on the test tables;
+  and the same over the true covers' objects only (clutter left out);
+* the model's score of the truth (``scene_compare.truth_log_joint``: the true structure, its poses sampled with
+  the structure fixed, at its best) against the posterior's mean log joint: where the posterior lies far above
+  it, the model itself prefers other explanations (e.g. clutter as cover parts) and a low ARI is not the
+  sampler's failure;
 * completion: the fraction of removed objects of ``--recover-label`` (default: plate) recovered, i.e. a predicted
   missing object with p_missing >= 0.5 and that label with probability >= 0.5 within 10 cm of the true place,
   per chain, averaged over chains (``scene_compare.plates_recovered`` too, where every scene lost one object).
@@ -34,7 +39,7 @@ import numpy as np
 import spatialzoo
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
-from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered
+from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered, truth_log_joint
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
@@ -158,6 +163,8 @@ def main():
     ap.add_argument("--recover-label", default="plate")
     ap.add_argument("--target-ari", type=float, default=0.9)
     ap.add_argument("--target-recovered", type=float, default=0.8)
+    ap.add_argument("--truth-sweeps", type=int, default=150,
+                    help="sweeps of the pose moves that score the true structure (scene_compare.truth_log_joint)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--out", type=Path, default=Path("quality_scene"))
     args = ap.parse_args()
@@ -178,6 +185,9 @@ def main():
     report["major_types_source"] = source
     report["true_types"] = true_types(train_truth)
     report["train_ari"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth)
+    report["train_ari_covers"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth, covers_only=True)
+    report["posterior_log_joint"] = float(idata.posterior["log_joint"].values.mean())
+    report["truth_log_joint"] = truth_log_joint(train, train_truth, Z.M.SceneConfig(), args.truth_sweeps, args.seed)
     Z.report({"exact": idata}, None, None, args.out)
     for name in ("test", "incomplete"):
         t1 = time.perf_counter()
@@ -186,6 +196,7 @@ def main():
         parsed, _, res = Z.parse(idata, data, args.parse_draws, args.parse_warmup, args.seed + 1,
                                        not args.no_progress, workers=args.workers, complete=name == "incomplete")
         report[f"{name}_ari"] = mean_ari(parsed.posterior["cover_of"].values, data, truth)
+        report[f"{name}_ari_covers"] = mean_ari(parsed.posterior["cover_of"].values, data, truth, covers_only=True)
         if name == "incomplete":
             entries = Z.posterior_completion(res)  # averaged over the kept draws
             (args.out / "completion.json").write_text(json.dumps({"entries": entries}))
@@ -211,6 +222,14 @@ def main():
           f"{report['true_types']}: {'MET' if t['major_types']['met'] else 'MISSED'}   [{source}]")
     print(f"cover ARI train {report['train_ari']:.3f} (test {report['test_ari']:.3f}), target >= {args.target_ari}: "
           f"{'MET' if t['train_ari']['met'] else 'MISSED'}")
+    gap = report["posterior_log_joint"] - report["truth_log_joint"]
+    print(f"cover ARI over the true covers' objects only (clutter left out): train {report['train_ari_covers']:.3f} "
+          f"(test {report['test_ari_covers']:.3f})")
+    print(f"log joint: posterior mean {report['posterior_log_joint']:.1f}, the true structure at its best "
+          f"{report['truth_log_joint']:.1f} -> "
+          + (f"the model prefers the sampled explanations by {gap:.0f} nats (a lower ARI is the model's answer, "
+             "not the sampler's)" if gap > 0 else f"the truth scores {-gap:.0f} nats higher: the chains have not "
+             "found it"))
     print(f"removed {args.recover_label}s recovered {report['recovered']['mean']:.2f} of "
           f"{report['recovered']['n_removed']}, target >= {args.target_recovered}: "
           f"{'MET' if t['recovered']['met'] else 'MISSED'}")

@@ -14,6 +14,7 @@ from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import SceneData
 from spatialzoo.experiments import scene_compare as C
 from spatialzoo.inference import arviz_bridge
+from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 from spatialzoo.zoo import Report, RunSettings, ZooModel
 from spatialzoo.zoo import scene as Z
@@ -50,6 +51,42 @@ def test_ari_is_one_for_the_true_partition_and_below_one_otherwise():
     # averaged over draws: one perfect draw and one merged draw
     both = np.array([true, merged])[None]
     assert C.mean_ari(both, data, {"scenes": [tr]}) == pytest.approx((1.0 + score) / 2)
+
+
+def test_covers_only_ari_leaves_the_clutter_out():
+    """Clutter explained as a member of a true cover lowers the ARI but not the covers-only ARI; a cover split
+    lowers both."""
+    truth = sd.load_truth(default_path("scene_train.json"))
+    full = sd.load(None)
+    s = next(i for i, sc in enumerate(truth["scenes"]) if any(o["cover"] is None for o in sc["objects"])
+             and len({o["cover"] for o in sc["objects"]} - {None}) >= 2)
+    tr, data = truth["scenes"][s], SceneData(full.labels, full.scenes[s:s + 1])
+    true = [o["cover"] if o["cover"] is not None else -1 for o in tr["objects"]]
+    first = next(c for c in true if c >= 0)
+    absorbed = [first if c < 0 else c for c in true]  # every clutter object joins a true cover
+    split = [c if c != first or i % 2 else 99 for i, c in enumerate(true)]  # a true cover cut in two
+    ari = {name: (C.mean_ari(np.array(d)[None, None], data, {"scenes": [tr]}),
+                  C.mean_ari(np.array(d)[None, None], data, {"scenes": [tr]}, covers_only=True))
+           for name, d in (("absorbed", absorbed), ("split", split))}
+    assert ari["absorbed"][0] < 1.0 and ari["absorbed"][1] == pytest.approx(1.0)
+    assert ari["split"][0] < 1.0 and ari["split"][1] < 1.0
+
+
+def test_true_structure_is_the_truth_and_the_pose_moves_keep_it():
+    """The true structure of the shipped tables has the true covers and types; scoring it samples its poses only
+    (the structure, and so the ARI, stay those of the truth) and raises its log joint."""
+    full = sd.load(None)
+    truth = sd.load_truth(default_path("scene_train.json"))
+    data, tr = SceneData(full.labels, full.scenes[:3]), {"scenes": truth["scenes"][:3]}
+    problem = I.make_problem(data, M.SceneConfig())
+    state = I.state_from_structure(problem, C.true_structure(data, tr))
+    cover_of = I.summarize(state, problem)["cover_of"]
+    assert C.mean_ari(cover_of[None, None], data, tr) == pytest.approx(1.0)
+    assert len(state.types) == len({o["type"] for sc in tr["scenes"] for o in sc["objects"] if o["cover"] is not None})
+    assert [len(sc.instances) for sc in state.scenes] == list(C.true_covers(tr))
+    named = {(o["type"], o["part"]) for sc in tr["scenes"] for o in sc["objects"] if o["cover"] is not None}
+    assert sum(len(ts.parts) for ts in state.types.values()) == len(named)  # one part per true part name
+    assert C.truth_log_joint(data, tr, M.SceneConfig(), sweeps=10) > state.log_joint
 
 
 def test_plates_recovered_counts_hits_per_chain():

@@ -44,19 +44,61 @@ def true_covers(truth: dict) -> np.ndarray:
     return np.array([len({o["cover"] for o in sc["objects"] if o["cover"] is not None}) for sc in truth["scenes"]])
 
 
-def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict) -> float:
+def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict, covers_only: bool = False) -> float:
     """Mean over draws and scenes of the adjusted Rand index between ``cover_of`` (chain, draw, object) and the
-    true covers; noise objects (-1) and true clutter are singletons."""
+    true covers; noise objects (-1) and true clutter are singletons. With ``covers_only`` only the objects of
+    true covers count: how well the covers are found, whatever explains the clutter."""
     flat = np.asarray(cover_of).reshape(-1, np.shape(cover_of)[-1])
     scores, off = [], 0
     for scene, tr in zip(data.scenes, truth["scenes"]):
         n = scene.n_objects
-        true = [o["cover"] if o["cover"] is not None else 1000 + i for i, o in enumerate(tr["objects"])]
+        idx = [i for i, o in enumerate(tr["objects"]) if o["cover"] is not None or not covers_only]
+        true = [tr["objects"][i]["cover"] if tr["objects"][i]["cover"] is not None else 1000 + i for i in idx]
         for draw in flat[:, off:off + n]:
-            pred = [c if c >= 0 else 1000 + i for i, c in enumerate(draw)]
-            scores.append(adjusted_rand_score(true, pred) if n > 1 else 1.0)
+            pred = [draw[i] if draw[i] >= 0 else 1000 + i for i in idx]
+            scores.append(adjusted_rand_score(true, pred) if len(idx) > 1 else 1.0)
         off += n
     return float(np.mean(scores))
+
+
+def true_structure(data: sd.SceneData, truth: dict) -> list:
+    """The truth as a structure for ``inference.scene.state_from_structure``: per scene one instance per true
+    cover, of its true type, with one part per true part name (shared by the type's covers); each pose at its
+    objects' centroid with angle 0 (``truth_log_joint`` samples the poses); clutter as noise."""
+    part_ids: dict = {}
+    structure = []
+    for scene, tr in zip(data.scenes, truth["scenes"]):
+        covers: dict = {}
+        for i, o in enumerate(tr["objects"]):
+            if o["cover"] is not None:
+                covers.setdefault(o["cover"], []).append((i, o))
+        instances = []
+        for _, members in sorted(covers.items()):
+            centre = scene.xy[[i for i, _ in members]].mean(axis=0)
+            kind = members[0][1]["type"]
+            parts = {part_ids.setdefault((kind, o["part"]), len(part_ids)): i for i, o in members}
+            instances.append({"pose": (float(centre[0]), float(centre[1]), 0.0), "type": kind, "parts": parts})
+        structure.append(instances)
+    return structure
+
+
+TRUTH_MOVES = ("shift", "pose", "part_params", "type_frame")  # the exact sampler's moves that keep the structure
+
+
+def truth_log_joint(data: sd.SceneData, truth: dict, config, sweeps: int = 150, seed: int = 0) -> float:
+    """The model's score of the truth: the best log joint over ``sweeps`` sweeps of the exact sampler's pose moves
+    alone (``TRUTH_MOVES``) from ``true_structure``. A posterior whose log joint lies far above it prefers other
+    explanations to the truth, which no sampler of this model can change."""
+    from spatialzoo.inference import scene as I
+
+    problem = I.make_problem(data, config)
+    state = I.state_from_structure(problem, true_structure(data, truth))
+    rng = np.random.default_rng(seed)
+    best = state.log_joint
+    for _ in range(sweeps):
+        state = I.sweep(rng, problem, state, moves=TRUTH_MOVES)
+        best = max(best, state.log_joint)
+    return float(best)
 
 
 def plates_recovered(entries, truth) -> float:
