@@ -39,7 +39,8 @@ import numpy as np
 import spatialzoo
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
-from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered, truth_log_joint
+from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered, plot_truth_score, truth_log_joint
+from spatialzoo.figures import save
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings
 from spatialzoo.zoo import scene as Z
@@ -188,6 +189,7 @@ def main():
     report["train_ari_covers"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth, covers_only=True)
     report["posterior_log_joint"] = float(idata.posterior["log_joint"].values.mean())
     report["truth_log_joint"] = truth_log_joint(train, train_truth, Z.M.SceneConfig(), args.truth_sweeps, args.seed)
+    save(plot_truth_score(idata.posterior["log_joint"].values, report["truth_log_joint"]), args.out / "truth_score.png")
     Z.report({"exact": idata}, None, None, args.out)
     for name in ("test", "incomplete"):
         t1 = time.perf_counter()

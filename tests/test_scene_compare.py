@@ -86,7 +86,13 @@ def test_true_structure_is_the_truth_and_the_pose_moves_keep_it():
     assert [len(sc.instances) for sc in state.scenes] == list(C.true_covers(tr))
     named = {(o["type"], o["part"]) for sc in tr["scenes"] for o in sc["objects"] if o["cover"] is not None}
     assert sum(len(ts.parts) for ts in state.types.values()) == len(named)  # one part per true part name
-    assert C.truth_log_joint(data, tr, M.SceneConfig(), sweeps=10) > state.log_joint
+    import matplotlib.pyplot as plt
+
+    score = C.truth_log_joint(data, tr, M.SceneConfig(), sweeps=10)
+    assert score > state.log_joint
+    ax = C.plot_truth_score(np.array([[score - 5.0, score + 1.0, score + 3.0]]), score)
+    assert [line.get_xdata()[0] for line in ax.get_lines()] == [score] and len(ax.patches) == 20
+    plt.close(ax.figure)
 
 
 def test_plates_recovered_counts_hits_per_chain():

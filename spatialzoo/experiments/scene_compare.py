@@ -21,6 +21,7 @@ from sklearn.metrics import adjusted_rand_score
 
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
+from spatialzoo.figures import axes_or_new
 from spatialzoo.runner import RHAT_FAIR, SUMMARY_ROWS, convergence, format_cell, markdown_table
 
 if TYPE_CHECKING:  # arviz imports matplotlib's pyplot: only where it is used
@@ -99,6 +100,20 @@ def truth_log_joint(data: sd.SceneData, truth: dict, config, sweeps: int = 150, 
         state = I.sweep(rng, problem, state, moves=TRUTH_MOVES)
         best = max(best, state.log_joint)
     return float(best)
+
+
+def plot_truth_score(log_joint: np.ndarray, truth_score: float, ax=None):
+    """Histogram of the posterior's log joint per chain ((chain, draw) array) with the model's score of the truth
+    (``truth_log_joint``) as a vertical line; returns ``ax``."""
+    ax = axes_or_new(ax, figsize=(6, 3))
+    for c, chain in enumerate(np.atleast_2d(log_joint)):
+        ax.hist(chain, bins=20, alpha=0.5, label=f"chain {c}")
+    ax.axvline(truth_score, color="k", linestyle="--", label="true structure (poses sampled)")
+    ax.set_xlabel("log joint")
+    ax.set_ylabel("draws")
+    ax.set_title("posterior log joint against the model's score of the truth")
+    ax.legend(fontsize=8)
+    return ax
 
 
 def plates_recovered(entries, truth) -> float:
