@@ -10,10 +10,10 @@ Fits the training set, parses the test set and completes the incomplete set with
 * cover ARI on the training tables (``scene_compare.mean_ari``: sklearn's adjusted Rand index of ``cover_of``
   against the true covers, noise and clutter as singletons, per draw and scene, averaged) and on the test tables;
   and the same over the true covers' objects only (clutter left out);
-* the model's score of the truth (``scene_compare.truth_log_joint``: the true structure, its poses sampled with
-  the structure fixed, at its best) against the posterior's mean log joint: where the posterior lies far above
-  it, the model itself prefers other explanations (e.g. clutter as cover parts) and a low ARI is not the
-  sampler's failure;
+* the model's score of the truth (``scene_compare.truth_log_joint``: the true structure, its poses and parts
+  sampled with its covers and types fixed, at its best) against the posterior's mean log joint: where the
+  posterior lies far above it, the model itself prefers other explanations (e.g. clutter as cover parts) and a
+  low ARI is not the sampler's failure;
 * completion: the fraction of removed objects of ``--recover-label`` (default: plate) recovered, i.e. a predicted
   missing object with p_missing >= 0.5 and that label with probability >= 0.5 within 10 cm of the true place,
   per chain, averaged over chains (``scene_compare.plates_recovered`` too, where every scene lost one object).
@@ -164,8 +164,9 @@ def main():
     ap.add_argument("--recover-label", default="plate")
     ap.add_argument("--target-ari", type=float, default=0.9)
     ap.add_argument("--target-recovered", type=float, default=0.8)
-    ap.add_argument("--truth-sweeps", type=int, default=150,
-                    help="sweeps of the pose moves that score the true structure (scene_compare.truth_log_joint)")
+    ap.add_argument("--truth-sweeps", type=int, default=500,
+                    help="sweeps that score the true structure, its covers and types fixed "
+                         "(scene_compare.truth_log_joint)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--out", type=Path, default=Path("quality_scene"))
     args = ap.parse_args()

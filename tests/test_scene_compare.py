@@ -73,8 +73,8 @@ def test_covers_only_ari_leaves_the_clutter_out():
 
 
 def test_true_structure_is_the_truth_and_the_pose_moves_keep_it():
-    """The true structure of the shipped tables has the true covers and types; scoring it samples its poses only
-    (the structure, and so the ARI, stay those of the truth) and raises its log joint."""
+    """The true structure of the shipped tables has the true covers, types and part names; scoring it samples its
+    poses and parts with its covers and types fixed, and raises its log joint."""
     full = sd.load(None)
     truth = sd.load_truth(default_path("scene_train.json"))
     data, tr = SceneData(full.labels, full.scenes[:3]), {"scenes": truth["scenes"][:3]}

@@ -65,7 +65,7 @@ def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict, covers_only:
 def true_structure(data: sd.SceneData, truth: dict) -> list:
     """The truth as a structure for ``inference.scene.state_from_structure``: per scene one instance per true
     cover, of its true type, with one part per true part name (shared by the type's covers); each pose at its
-    objects' centroid with angle 0 (``truth_log_joint`` samples the poses); clutter as noise."""
+    objects' centroid with angle 0 (``truth_log_joint`` samples the poses and the parts); clutter as noise."""
     part_ids: dict = {}
     structure = []
     for scene, tr in zip(data.scenes, truth["scenes"]):
@@ -83,13 +83,17 @@ def true_structure(data: sd.SceneData, truth: dict) -> list:
     return structure
 
 
-TRUTH_MOVES = ("shift", "pose", "part_params", "type_frame")  # the exact sampler's moves that keep the structure
+# the exact sampler's moves that keep every object's cover and every cover's type: poses, and parts within a type
+# (a true part name may be two parts of the model, e.g. a fork left of the plate or right of the knife)
+TRUTH_MOVES = ("shift", "pose", "part_params", "type_frame", "part_merge", "part_split")
 
 
-def truth_log_joint(data: sd.SceneData, truth: dict, config, sweeps: int = 150, seed: int = 0) -> float:
-    """The model's score of the truth: the best log joint over ``sweeps`` sweeps of the exact sampler's pose moves
-    alone (``TRUTH_MOVES``) from ``true_structure``. A posterior whose log joint lies far above it prefers other
-    explanations to the truth, which no sampler of this model can change."""
+def truth_log_joint(data: sd.SceneData, truth: dict, config, sweeps: int = 500, seed: int = 0) -> float:
+    """The model's score of the truth: the best log joint over ``sweeps`` sweeps of the exact sampler's moves that
+    keep the true covers and types (``TRUTH_MOVES``: poses, and the parts within each type) from
+    ``true_structure``. A posterior whose log joint lies far above it prefers other explanations to the truth
+    (other covers, or clutter in covers), which no sampler of this model can change; one below it has not
+    found the truth."""
     from spatialzoo.inference import scene as I
 
     problem = I.make_problem(data, config)
@@ -108,7 +112,7 @@ def plot_truth_score(log_joint: np.ndarray, truth_score: float, ax=None):
     ax = axes_or_new(ax, figsize=(6, 3))
     for c, chain in enumerate(np.atleast_2d(log_joint)):
         ax.hist(chain, bins=20, alpha=0.5, label=f"chain {c}")
-    ax.axvline(truth_score, color="k", linestyle="--", label="true structure (poses sampled)")
+    ax.axvline(truth_score, color="k", linestyle="--", label="true covers and types (poses, parts sampled)")
     ax.set_xlabel("log joint")
     ax.set_ylabel("draws")
     ax.set_title("posterior log joint against the model's score of the truth")
