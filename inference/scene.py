@@ -666,8 +666,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     every instance of the movable scenes through explicit part parameters (``scene_part_params``). Then, only
     when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one part
     merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one
-    collective group shed-or-absorb (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one
-    move, as do "part_merge" and "part_split", "detach" and "attach") and a frame move of every type
+    collective group shed-or-absorb (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least
+    one; "merge" and "split" name one move, as do "part_merge" and "part_split", "detach" and "attach") and a
+    frame move of every type
     (``scene_merge``) and a scale move of every single-object type (``scene_singletons``).
     ``counts`` accumulates [proposed, accepted] per move."""
     from spatialzoo.inference import (  # built on this module

@@ -4,6 +4,7 @@ real (tiny) exact runs, the merge/split paragraph, and the side-by-side figures.
 import json
 
 import arviz as az
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
@@ -72,9 +73,9 @@ def test_covers_only_ari_leaves_the_clutter_out():
     assert ari["split"][0] < 1.0 and ari["split"][1] < 1.0
 
 
-def test_true_structure_is_the_truth_and_the_pose_moves_keep_it():
-    """The true structure of the shipped tables has the true covers, types and part names; scoring it samples its
-    poses and parts with its covers and types fixed, and raises its log joint."""
+def test_true_structure_is_the_truth_and_its_score_keeps_the_covers_and_types():
+    """The true structure of the shipped tables has the true covers, types and part names; the moves that score it
+    keep its covers and types; scoring it raises its log joint."""
     full = sd.load(None)
     truth = sd.load_truth(default_path("scene_train.json"))
     data, tr = SceneData(full.labels, full.scenes[:3]), {"scenes": truth["scenes"][:3]}
@@ -86,8 +87,12 @@ def test_true_structure_is_the_truth_and_the_pose_moves_keep_it():
     assert [len(sc.instances) for sc in state.scenes] == list(C.true_covers(tr))
     named = {(o["type"], o["part"]) for sc in tr["scenes"] for o in sc["objects"] if o["cover"] is not None}
     assert sum(len(ts.parts) for ts in state.types.values()) == len(named)  # one part per true part name
-    import matplotlib.pyplot as plt
-
+    rng, moved = np.random.default_rng(3), state
+    for _ in range(10):
+        moved = I.sweep(rng, problem, moved, moves=C.TRUTH_MOVES)
+    assert C.mean_ari(I.summarize(moved, problem)["cover_of"][None, None], data, tr) == pytest.approx(1.0)
+    assert [[inst.type for inst in sc.instances] for sc in moved.scenes] == \
+        [[inst.type for inst in sc.instances] for sc in state.scenes]
     score = C.truth_log_joint(data, tr, M.SceneConfig(), sweeps=10)
     assert score > state.log_joint
     ax = C.plot_truth_score(np.array([[score - 5.0, score + 1.0, score + 3.0]]), score)
