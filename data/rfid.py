@@ -386,16 +386,16 @@ def _read_csv(path, columns, what, ids=()):
 
 
 def load_tag_map(path: str | Path) -> pd.DataFrame:
-    """A tag map file (columns id (or tag), x, y, optionally spread: ``rfid bootstrap``'s tags.csv, or a log's
-    P_tags.csv) as a table tag, x, y (and spread), ids as text; ValueError naming the file and the field for a
-    missing file or column, duplicate ids or non-finite coordinates."""
+    """A tag map file (columns id (or tag), x, y, optionally spread and gain: ``rfid bootstrap``'s tags.csv, or a
+    log's P_tags.csv) as a table tag, x, y (and spread, gain), ids as text; ValueError naming the file and the
+    field for a missing file or column, duplicate ids or non-finite values."""
     path = str(path)
     try:
         head = pd.read_csv(path, nrows=0).columns
     except FileNotFoundError:
         raise ValueError(f"tags: no such file {path!r}") from None
     key = "id" if "id" in head else "tag"
-    cols = (key, "x", "y") + (("spread",) if "spread" in head else ())
+    cols = (key, "x", "y") + tuple(c for c in ("spread", "gain") if c in head)
     df = _read_csv(path, cols, "tags", ids=(key,)).rename(columns={key: "tag"})
     dup = df.tag.duplicated(keep=False)
     if dup.any():

@@ -94,6 +94,9 @@ class TagMapping(pf.StateSpaceModel):
 
     def __init__(self, sensor, antenna_poses, det: Detections, n_tags, replicas=1, negative=False, max_range=4.0,
                  outlier=0.0):
+        if sensor.tag_gain_sd > 0:
+            raise ValueError("init 'first': the sequential filter has no tag gains; map with init 'readings' or a "
+                             "sensor model with tag_gain_sd 0")
         self.sensor, self.ant, self.det, self.outlier = sensor, antenna_poses, det, outlier
         self.n_tags, self.replicas, self.negative = n_tags, replicas, negative
         self.box_low, self.box_high = prior_boxes(antenna_poses, det, n_tags, max_range, "first")
@@ -145,7 +148,10 @@ class ReadingsTagMapping(pf.StateSpaceModel):
     ``defensive`` over the box. Particles drawn from q get the exact weight prod_k p(z_k | l) / q(l) inside the
     box and zero outside it (detections by the robust likelihood with ``outlier``; with ``negative`` also every
     non-detection's 1 - p(d | Delta), which q leaves out). q covers every spot the likelihood supports, so no
-    ordering of the readings can strand the cloud.
+    ordering of the readings can strand the cloud. The weights include the prior density 1 / area of the box, so
+    the filter's log-evidence is log p(z_g | model) of each tag's detections. A sensor model with tag gains
+    (``tag_gain_sd`` > 0) scores a tag's detections jointly with its gain integrated out
+    (``SensorModel.tag_log_likelihood``), in q and in the weights alike.
     """
 
     static = True
@@ -165,7 +171,10 @@ class ReadingsTagMapping(pf.StateSpaceModel):
                                                   max_range, refine))
 
     def _detection_ll(self, a, log_rssi, pts, chunk=64):
-        """sum_k log p(z_k | l) of the detections (antenna poses a (K, 3), log-RSSI (K,)) at points (M, 2)."""
+        """sum_k log p(z_k | l) of the detections (antenna poses a (K, 3), log-RSSI (K,)) at points (M, 2); with
+        tag gains, log int p(o) prod_k p(z_k | l, o) do (``gain_fit``)."""
+        if self.sensor.tag_gain_sd > 0:
+            return gain_fit(self.sensor, a, log_rssi, pts, self.outlier)[0]
         out = np.zeros(len(pts))
         for k in range(0, len(a), chunk):
             rel = relative_position(a[k:k + chunk, None, :], pts[None])
@@ -238,7 +247,9 @@ class ReadingsTagMapping(pf.StateSpaceModel):
                 for j in range(0, len(miss), 64):
                     rel = relative_position(miss[j:j + 64, None, :], pts[None])
                     ll += self.sensor.log_likelihood(rel, 0.0, False, negative=True).sum(0)
-            ll = np.where(_outside(pts, self.box_low[k], self.box_high[k]), -np.inf, ll - self._log_q(k, pts))
+            log_area = np.log(np.prod(self.box_high[k] - self.box_low[k]))
+            ll = np.where(_outside(pts, self.box_low[k], self.box_high[k]), -np.inf,
+                          ll - self._log_q(k, pts) - log_area)
             out[:, k] = ll.reshape(self.replicas, -1)
         return out.reshape(x.shape[:2])
 
@@ -252,6 +263,33 @@ class TagMap(NamedTuple):
     interrupted: bool = False  # a KeyboardInterrupt stopped the filters early (``particle_filter.run``)
     n_steps_done: int | None = None  # filter steps finished, of ``n_steps`` (None: not recorded)
     n_steps: int | None = None
+    log_evidence: np.ndarray | None = None  # (R, G) the filters' estimates of log p(z_g | sensor model)
+    gain: np.ndarray | None = None  # (G,) each tag's posterior mean gain at ``mean`` (sensor with tag gains)
+
+
+def gain_fit(sensor: sensor_models.SensorModel, antenna_poses: np.ndarray, log_rssi: np.ndarray, pts: np.ndarray,
+             outlier: float = 0.0, cells: int = 1 << 19) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``SensorModel.tag_log_likelihood`` of one tag's K detections (detecting antenna poses (K, 3), log-RSSI
+    (K,)) at points (M, 2), with the sensor's ``tag_gain_sd``, in chunks of about ``cells`` (K, M) entries:
+    (log-likelihood, gain mean, gain sd), each (M,)."""
+    step = max(1, cells // max(len(antenna_poses), 1))
+    parts = [sensor.tag_log_likelihood(relative_position(antenna_poses[:, None, :], pts[None, j:j + step]),
+                                       log_rssi, outlier, sensor.tag_gain_sd) for j in range(0, len(pts), step)]
+    return tuple(np.concatenate(x) for x in zip(*parts))
+
+
+def tag_gains(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids, tag_xy: np.ndarray,
+              outlier: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per tag at ``tag_xy`` (G, 2), the posterior mean and sd of its gain given its detections in ``log``
+    (``gain_fit`` with the sensor's ``tag_gain_sd``; zeros without tag gains)."""
+    d = detections(log, tag_ids)
+    ant = log.antenna_poses()[d.cycle, d.antenna]
+    mean, sd = np.zeros(len(tag_ids)), np.zeros(len(tag_ids))
+    for g in range(len(tag_ids)):
+        rows = d.tag == g
+        _, m, s = gain_fit(sensor, ant[rows], d.log_rssi[rows], np.asarray(tag_xy, float)[g:g + 1], outlier)
+        mean[g], sd[g] = m[0], s[0]
+    return mean, sd
 
 
 # ``MappingSettings``' checks: the rules of ``fit rfid``'s config keys (``models.rfid.CONFIG_RULES``, one copy)
@@ -307,7 +345,9 @@ def map_tags(log: RFIDLog, sensor: sensor_models.SensorModel, settings: MappingS
     parts = out.particles.reshape(replicas, len(ids), settings.n_particles, 2)
     lw = out.log_weights.reshape(replicas, len(ids), settings.n_particles)
     mean, _ = pf.weighted_mean_cov(parts[0], lw[0])
-    return TagMap(ids, mean, parts, lw, undetected, out.interrupted, out.n_steps_done, model.n_steps)
+    gain = tag_gains(log, sensor, ids, mean, settings.outlier)[0] if sensor.tag_gain_sd > 0 else None
+    return TagMap(ids, mean, parts, lw, undetected, out.interrupted, out.n_steps_done, model.n_steps,
+                  out.log_evidence.reshape(replicas, len(ids)), gain)
 
 
 @runs_in_x64
@@ -417,48 +457,86 @@ class BootstrapRecord(NamedTuple):
     median_error_m: float
     kl_detection: float
     kl_rssi: float
+    log_evidence: float  # sum over tags of log p(z_g | the iteration's model), the filters' estimates
+    tag_gain_sd: float  # tau of the iteration's model (0: no tag gains)
+    selected: bool = False  # the iteration whose model and map ``bootstrap`` returns
 
 
 @runs_in_x64
 def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
               settings: MappingSettings = MappingSettings(), reference: sensor_models.SensorModel | None = None,
-              grid: sensor_models.Grid = sensor_models.DEFAULT_GRID, seed: int = 0, progress: bool = False):
+              grid: sensor_models.Grid = sensor_models.DEFAULT_GRID, seed: int = 0, progress: bool = False,
+              tag_gain_sd: float = 0.0):
     """Sec. 3.2.2: start from the plain cone model, then alternate (a) mapping the tags with the current model
-    (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the final
-    model, the final tag map and one ``BootstrapRecord`` per iteration (iteration 0 = the cone model), with the
-    tag error and the symmetric KL divergence to ``reference`` (default: the semi-autonomously learned model).
-    Needs no true tags: for a log without them (``RFIDLog.has_true_tags`` False) and no ``reference`` the errors
-    and divergences are NaN. A KeyboardInterrupt in an iteration's filters ends the bootstrap there, with a
-    warning: the returned map is that iteration's partly filtered one (``TagMap.interrupted``), the model the one
-    it mapped with, and its record the last."""
+    (its ``kind`` component) and (b) learning a new model from the estimated tag locations. Returns the model
+    and tag map of the iteration with the highest log-evidence sum_g log p(z_g | model) (the tag filters'
+    estimates, tag locations integrated out over their prior boxes), and one ``BootstrapRecord`` per iteration
+    (iteration 0 = the cone model; ``selected`` marks the returned one), with the tag error and the symmetric KL
+    divergence to ``reference`` (default: the semi-autonomously learned model). Needs no true tags: for a log
+    without them (``RFIDLog.has_true_tags`` False) and no ``reference`` the errors and divergences are NaN.
+
+    Why select: the alternation is hard EM (point estimates of the tags), which need not increase the evidence,
+    and its map can drift. On the alternative corridors of ``scripts/quality_rfid.py`` (seeds 0, 1, 2; 25
+    iterations with tag gains, 500 particles) the evidence peaks at iterations 3, 16 and 6, where the tags are
+    0.19, 0.23 and 0.14 m off, against 0.15, 0.26 and 0.17 m after iteration 25; on the office log it rises
+    almost to the end (iteration 24: 0.29 m; 0.28 m at 25). The evidence is that of the data the model was
+    learned from, so it guards against the drift; it does not pick the most accurate iteration.
+
+    ``tag_gain_sd`` tau > 0 (not in the thesis; kinds combined and rssi, init "readings"): the learned models
+    carry tag gains (``SensorModel.tag_log_likelihood``): step (b) takes each tag's posterior mean gain at its
+    estimate off its readings before counting, and re-estimates tau by EM, tau^2 = mean_g(E[o_g]^2 + Var[o_g]);
+    tau is the starting value. The cone model maps without gains (its RSSI part is a crude decay whose level a
+    gain would absorb). A KeyboardInterrupt in an iteration's filters ends the bootstrap there, with a warning:
+    the returned map is that iteration's partly filtered one (``TagMap.interrupted``), the model the one it
+    mapped with, and its record the last (selected)."""
+    import dataclasses
     import warnings
 
     from tqdm.auto import tqdm
 
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
+        raise ValueError(f"tag_gain_sd: must be a finite number >= 0, got {tag_gain_sd!r}")
+    if tag_gain_sd > 0 and settings.init == "first":
+        raise ValueError("tag_gain_sd: the sequential filter (init 'first') has no tag gains; use init 'readings' "
+                         "or tag_gain_sd 0")
+    if tag_gain_sd > 0 and kind == "detection":
+        raise ValueError("tag_gain_sd: kind 'detection' has no RSSI for a tag gain to shift; use 0")
     if reference is None and log.has_true_tags:
         reference = semi_autonomous_model([log], grid)
     sensor = sensor_models.cone_model(grid, log.log_rssi(), kind=kind)
-    records = []
+    tau = float(tag_gain_sd)
+    records, best = [], None
     for it in tqdm(range(iterations + 1), disable=not progress, desc=f"bootstrap {kind}", leave=False):
         tm = map_tags(log, sensor.with_kind(kind), settings, seed=seed + it)
         err = tag_errors(tm, log) if log.has_true_tags else np.array([np.nan])
         kl = (sensor_models.symmetric_kl(sensor, reference) if reference is not None
               else {"detection": np.nan, "rssi": np.nan})
+        evidence = float(tm.log_evidence[0].sum())
         records.append(BootstrapRecord(it, kind, float(err.mean()), float(np.median(err)), kl["detection"],
-                                       kl["rssi"]))
+                                       kl["rssi"], evidence, sensor.tag_gain_sd))
         if tm.interrupted:
             warnings.warn(f"rfid bootstrap ({kind}): interrupted in iteration {it} after {tm.n_steps_done} of "
                           f"{tm.n_steps} filter steps; stopping with that iteration's model and partly filtered map",
                           RuntimeWarning, stacklevel=2)
+            best = (evidence, it, sensor, tm)
             break
+        if best is None or evidence > best[0]:
+            best = (evidence, it, sensor, tm)
         if it == iterations:
             break
         d = detections(log, tm.tag_ids)
-        counts = sensor_models.count_events(grid, log.antenna_poses(), tm.mean, d.cycle, d.antenna, d.tag,
-                                            d.log_rssi)
-        sensor = sensor_models.learn(grid, counts, kind=kind)
+        log_rssi = d.log_rssi
+        if tau > 0:  # (b) with tag gains: the readings without their tag's gain, and the EM update of tau
+            gain, gain_sd = tag_gains(log, dataclasses.replace(sensor.with_kind(kind), tag_gain_sd=tau), tm.tag_ids,
+                                      tm.mean, settings.outlier)
+            log_rssi = log_rssi - gain[d.tag]
+            tau = float(np.sqrt(np.mean(gain**2 + gain_sd**2)))
+        counts = sensor_models.count_events(grid, log.antenna_poses(), tm.mean, d.cycle, d.antenna, d.tag, log_rssi)
+        sensor = sensor_models.learn(grid, counts, kind=kind, tag_gain_sd=tau)
+    _, chosen, sensor, tm = best
+    records[chosen] = records[chosen]._replace(selected=True)
     return sensor, tm, records
 
 
@@ -470,12 +548,17 @@ DEFAULT_POSE_NOISE = (0.2, 0.2, 0.1)  # sd of the pose roughening per cycle: x, 
 class GridObservation:
     """The grid sensor model as the observation of MCL: per particle, the summed log-likelihood of the cycle's
     detections at Delta(antenna pose, l_g), robust with ``outlier`` = eps (``SensorModel.robust_log_likelihood``:
-    (1 - eps) p(z | Delta) + eps p_out(z); eps = 0 is the plain Eq. 3.3)."""
+    (1 - eps) p(z | Delta) + eps p_out(z); eps = 0 is the plain Eq. 3.3). ``tag_gain`` (G,), for a sensor model
+    with tag gains: each tag's gain (its tag map's, ``TagMap.gain``), which shifts its readings' log-RSSI mean."""
 
-    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray, outlier: float = DEFAULT_OUTLIER):
+    def __init__(self, sensor: sensor_models.SensorModel, tag_xy: np.ndarray, outlier: float = DEFAULT_OUTLIER,
+                 tag_gain: np.ndarray | None = None):
         if not (isinstance(outlier, (int, float)) and 0.0 <= outlier < 1.0):
             raise ValueError(f"outlier must be a number in [0, 1), got {outlier!r}")
         self.sensor, self.tag_xy, self.outlier = sensor, np.asarray(tag_xy, float), float(outlier)
+        self.tag_gain = np.zeros(len(self.tag_xy)) if tag_gain is None else np.asarray(tag_gain, float)
+        if self.tag_gain.shape != (len(self.tag_xy),):
+            raise ValueError(f"tag_gain: needs one gain per tag ({len(self.tag_xy)}), got shape {self.tag_gain.shape}")
 
     def __call__(self, antenna_pose: np.ndarray, tags: np.ndarray, log_rssi: np.ndarray) -> np.ndarray:
         """Summed log-likelihood (N,) of K detections (``tags``, ``log_rssi``: (K,)) at the detecting antennas'
@@ -486,7 +569,7 @@ class GridObservation:
         dx, dy = xy[:, 0, None] - a[:, 0], xy[:, 1, None] - a[:, 1]
         c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
         rel = np.stack([c * dx + s * dy, c * dy - s * dx], axis=-1)  # Delta of Eq. (3.2), as relative_position
-        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier, self.tag_gain[tags, None])
         return ll[0] if len(ll) == 1 else ll.sum(0)
 
     def from_cart(self, cart: np.ndarray, cos_sin: tuple, offsets: np.ndarray, tags: np.ndarray,
@@ -501,7 +584,7 @@ class GridObservation:
         v = c * dy - s * dx - offsets[:, 1, None]
         cd, sd = np.cos(offsets[:, 2, None]), np.sin(offsets[:, 2, None])
         rel = np.stack([cd * u + sd * v, cd * v - sd * u], axis=-1)
-        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier)  # (K, N)
+        ll = self.sensor.robust_log_likelihood(rel, log_rssi[:, None], self.outlier, self.tag_gain[tags, None])
         return ll[0] if len(ll) == 1 else ll.sum(0)
 
 

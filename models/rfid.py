@@ -144,10 +144,13 @@ class SensorModel:
     kind: str = "combined"
     n_pos: np.ndarray | None = None  # the counts it was learned from (None for hand-made models)
     n_neg: np.ndarray | None = None
+    tag_gain_sd: float = 0.0  # tau of the tags' gains (``tag_log_likelihood``); 0: none, Eq. (3.3) as it stands
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        if not (isinstance(self.tag_gain_sd, (int, float)) and 0.0 <= self.tag_gain_sd < np.inf):
+            raise ValueError(f"tag_gain_sd must be a finite number >= 0, got {self.tag_gain_sd!r}")
         for name in ("p_detect", "rssi_mean", "rssi_sd"):
             if np.shape(getattr(self, name)) != self.grid.shape:
                 raise ValueError(f"{name} must have the grid's shape {self.grid.shape}")
@@ -206,25 +209,75 @@ class SensorModel:
             out = out - 0.5 * z * z - np.log(sd0) - 0.5 * _LOG_2PI
         return out
 
-    def robust_log_likelihood(self, rel, log_rssi, outlier: float) -> np.ndarray:
+    def robust_log_likelihood(self, rel, log_rssi, outlier: float, gain=0.0) -> np.ndarray:
         """log[(1 - eps) p(z | Delta) + eps p_out(z)] of detections, eps = ``outlier`` in [0, 1): Eq. (3.3) mixed
         with a location-free outlier component (``outlier_log_likelihood``). Not in the thesis: a robust
         likelihood (cf. the random-measurement term of Thrun et al., Probabilistic Robotics, Sec. 6.3) that
         bounds what one detection at a relative position the grid deems (nearly) impossible can cost a pose,
-        e.g. a tag read through a shelf or a tag whose mapped location is off by metres."""
+        e.g. a tag read through a shelf or a tag whose mapped location is off by metres. ``gain``: the tags'
+        gains (``tag_log_likelihood``), which shift the log-RSSI mean of Eq. (3.3), not the outlier part."""
         if not 0.0 <= outlier < 1.0:
             raise ValueError(f"outlier must lie in [0, 1), got {outlier!r}")
         if outlier == 0.0:
-            return self.log_likelihood(rel, log_rssi, True)
+            return self.log_likelihood(rel, log_rssi - gain, True)
         out = self.outlier_log_likelihood(log_rssi)
         if self.kind == "combined" and np.min(out) > -600.0:  # the mixture in one log (no underflow of p_out)
             p, mu, log_sd = self._interpolate(np.asarray(rel, float))
             inv_sd = np.exp(-log_sd)
-            z = (log_rssi - mu) * inv_sd
+            z = (log_rssi - gain - mu) * inv_sd
             dens = p * inv_sd * np.exp(-0.5 * z * z)
             return np.log((1.0 - outlier) * np.exp(-0.5 * _LOG_2PI) * dens + outlier * np.exp(out))
-        ll = self.log_likelihood(rel, log_rssi, True)
+        ll = self.log_likelihood(rel, log_rssi - gain, True)
         return np.logaddexp(np.log1p(-outlier) + ll, np.log(outlier) + out)
+
+    def tag_log_likelihood(self, rel, log_rssi, outlier: float = 0.0, gain_sd: float = 0.0,
+                           em_steps: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One tag's detections with its gain integrated out: (log-likelihood (M,), posterior mean (M,) and sd
+        (M,) of the gain) of K detections (log-RSSI ``log_rssi`` (K,)) at M candidate locations (``rel`` (K, M,
+        2): Delta of each detection at each location).
+
+        Not in the thesis: tags differ in gain (orientation, height, what they are stuck on), so a tag's readings
+        share an offset o ~ N(0, tau^2), tau = ``gain_sd``, of their log-RSSI mean: z_k ~ N(mu_k + o, sigma_k^2)
+        with mu_k, sigma_k of Eq. (3.3) at Delta_k (``robust_log_likelihood`` with ``gain`` o; the detection term
+        and the location-free outlier part do not depend on o). With w_k = sigma_k^-2, r_k = z_k - mu_k, A = 1 /
+        tau^2 + sum_k w_k and S = sum_k w_k r_k, at ``outlier`` 0 exactly
+
+            log int N(o; 0, tau^2) prod_k p(z_k | Delta_k, o) do = sum_k log p(z_k | Delta_k) + S^2 / (2 A)
+                                                                  - log(tau^2 A) / 2,
+
+        and o | z ~ N(S / A, 1 / A). With ``outlier`` eps > 0 the integral has no closed form: ``em_steps`` EM
+        steps from o = 0 (responsibilities rho_k of the inlier part; A_rho = 1 / tau^2 + sum_k rho_k w_k, o <-
+        sum_k rho_k w_k r_k / A_rho) find its mode o^, and the value is the Laplace approximation sum_k log p(z_k
+        | Delta_k, o^) - o^2 / (2 tau^2) - log(tau^2 A_rho) / 2 (the exact value again at eps = 0). ``gain_sd`` 0,
+        or kind "detection" (no RSSI): the summed ``robust_log_likelihood`` and a gain of 0."""
+        rel = np.asarray(rel, float)
+        log_rssi = np.asarray(log_rssi, float)[:, None]
+        if gain_sd == 0.0 or self.kind == "detection":
+            ll = self.robust_log_likelihood(rel, log_rssi, outlier).sum(0)
+            return ll, np.zeros(ll.shape), np.zeros(ll.shape)
+        if not 0.0 <= outlier < 1.0:
+            raise ValueError(f"outlier must lie in [0, 1), got {outlier!r}")
+        p, mu, log_sd = self._interpolate(rel)
+        w, r = np.exp(-2.0 * log_sd), log_rssi - mu
+        base = -log_sd - 0.5 * _LOG_2PI + (np.log(p) if self.kind == "combined" else 0.0)
+        prior_prec = 1.0 / gain_sd**2
+        if outlier == 0.0:
+            prec = prior_prec + w.sum(0)
+            s = (w * r).sum(0)
+            ll = (base - 0.5 * w * r * r).sum(0) + 0.5 * s * s / prec - 0.5 * np.log(gain_sd**2 * prec)
+            return ll, s / prec, 1.0 / np.sqrt(prec)
+        log_out = np.log(outlier) + self.outlier_log_likelihood(log_rssi)
+        base = base + np.log1p(-outlier)
+        o = np.zeros(rel.shape[1])
+        for step in range(em_steps + 1):
+            inlier = base - 0.5 * w * (r - o) ** 2
+            total = np.logaddexp(inlier, log_out)
+            rho_w = np.exp(inlier - total) * w
+            prec = prior_prec + rho_w.sum(0)
+            if step < em_steps:
+                o = (rho_w * r).sum(0) / prec
+        ll = total.sum(0) - 0.5 * o * o * prior_prec - 0.5 * np.log(gain_sd**2 * prec)
+        return ll, o, 1.0 / np.sqrt(prec)
 
     def log_likelihood(self, rel, log_rssi, detected, negative: bool = True):
         """log p(z | Delta) per observation: detections (``detected`` True) by Eq. (3.3) or its components;
@@ -282,12 +335,14 @@ def count_events(grid: Grid, antenna_poses: np.ndarray, tag_xy: np.ndarray, det_
 
 
 def learn(grid: Grid, counts: Counts, beta_prior=(0.5, 10.0), rssi_prior_weight: float = 2.0,
-          min_sd: float | None = None, kind: str = "combined", min_sd_fraction: float = 0.05) -> SensorModel:
+          min_sd: float | None = None, kind: str = "combined", min_sd_fraction: float = 0.05,
+          tag_gain_sd: float = 0.0) -> SensorModel:
     """The model of Eq. (3.3) from counts: p = (n+ + a) / (n+ + n- + a + b) (Beta posterior mean) and per-cell
     log-RSSI mean and variance shrunk towards the global ones with ``rssi_prior_weight`` pseudo-observations.
     The spread is floored at ``min_sd`` (log-power units) or, by default, at ``min_sd_fraction`` times the
     global sd of the log-RSSI, a floor on no particular scale (readings in linear power and in dBm alike;
-    ``data.rfid.RFIDLog.log_rssi``); ValueError when all detections have the same RSSI."""
+    ``data.rfid.RFIDLog.log_rssi``); ValueError when all detections have the same RSSI. ``tag_gain_sd``: the
+    model's tau (``SensorModel.tag_log_likelihood``), for counts of readings whose tags' gains were removed."""
     a, b = beta_prior
     if a <= 0 or b <= 0:
         raise ValueError(f"beta_prior must be two positive numbers, got {beta_prior!r}")
@@ -306,7 +361,8 @@ def learn(grid: Grid, counts: Counts, beta_prior=(0.5, 10.0), rssi_prior_weight:
     ss = np.maximum(counts.s2 - n * mean_n**2, 0.0)
     mu = (counts.s1 + k0 * m0) / (n + k0)
     var = (ss + k0 * v0 + n * k0 / (n + k0) * (mean_n - m0) ** 2) / (n + k0)
-    return SensorModel(grid, p, mu, np.sqrt(np.maximum(var, min_sd**2)), kind, counts.n_pos, counts.n_neg)
+    return SensorModel(grid, p, mu, np.sqrt(np.maximum(var, min_sd**2)), kind, counts.n_pos, counts.n_neg,
+                       float(tag_gain_sd))
 
 
 SENSOR_FORMAT = "spatialzoo.rfid.sensor/1"
@@ -322,12 +378,15 @@ def save_sensor(path, sensor: SensorModel, rssi_unit: str = "linear", motion: "M
          "grid": {"u_min": -2.0, "u_max": 5.0, "v_min": -3.5, "v_max": 3.5, "cell": 0.25},
          "p_detect": [[...]], "rssi_mean": [[...]], "rssi_sd": [[...]],     # (nu, nv), [iu][iv]
          "n_pos": [[...]], "n_neg": [[...]],                                 # optional: the counts
+         "tag_gain_sd": 0.8,                                                 # optional (default 0)
          "motion": {"dt": 0.1, "transition": (7, 7), "velocity_mean": (7, 3), "velocity_sd": (7, 3)}}  # optional
 
     Cell [iu][iv] covers u in u_min + cell [iu, iu + 1) (forwards of the antenna, m) and v in v_min + cell
     [iv, iv + 1) (to its left); p_detect is p(d = 1 | Delta), rssi_mean and rssi_sd the mean and sd of the
     natural log of the received power (Eq. 3.3) for readings in ``rssi_unit`` (``data.rfid.RFIDLog.log_rssi``),
-    which a log localized with the model must share."""
+    which a log localized with the model must share. tag_gain_sd is the sd of the tags' gains (log-power
+    units, ``SensorModel.tag_log_likelihood``): rssi_mean and rssi_sd are then those of readings with their
+    tag's gain removed, which a tag map gives per tag (``rfid bootstrap``'s tags.csv, column gain)."""
     import json
 
     g = sensor.grid
@@ -337,6 +396,8 @@ def save_sensor(path, sensor: SensorModel, rssi_unit: str = "linear", motion: "M
            "rssi_sd": sensor.rssi_sd.tolist()}
     if sensor.n_pos is not None:
         out["n_pos"], out["n_neg"] = sensor.n_pos.tolist(), sensor.n_neg.tolist()
+    if sensor.tag_gain_sd > 0:
+        out["tag_gain_sd"] = sensor.tag_gain_sd
     if motion is not None:
         out["motion"] = {"dt": motion.dt, "transition": motion.transition.tolist(),
                          "velocity_mean": motion.velocity_mean.tolist(), "velocity_sd": motion.velocity_sd.tolist()}
@@ -377,8 +438,9 @@ def load_sensor(path) -> tuple[SensorModel, str, "MotionModel | None"]:
 
     shape = grid.shape
     counts = [array(k, shape, 0.0) if k in raw else None for k in ("n_pos", "n_neg")]
+    gain_sd = float(array("tag_gain_sd", (), 0.0)) if "tag_gain_sd" in raw else 0.0
     sensor = SensorModel(grid, array("p_detect", shape, 0.0, 1.0, True, True), array("rssi_mean", shape),
-                         array("rssi_sd", shape, 0.0, low_open=True), raw["kind"], *counts)
+                         array("rssi_sd", shape, 0.0, low_open=True), raw["kind"], *counts, gain_sd)
     motion = None
     if "motion" in raw:
         m = raw["motion"]

@@ -114,7 +114,8 @@ def booted(tmp_path_factory):
 def test_bootstrap_without_true_tags_writes_the_map_and_the_sensor_model(booted):
     _, out = booted
     tags = pd.read_csv(out / "tags.csv", dtype={"id": str})
-    assert list(tags.columns) == ["id", "x", "y", "spread"] and len(tags) == 28 and (tags.spread > 0).all()
+    gains = ["gain"] if models.load_sensor(out / "sensor.json")[0].tag_gain_sd > 0 else []
+    assert list(tags.columns) == ["id", "x", "y", "spread"] + gains and len(tags) == 28 and (tags.spread > 0).all()
     truth = data.load_log(None).world.tags.set_index("tag").loc[tags.id]
     err = np.hypot(tags.x - truth.x.to_numpy(), tags.y - truth.y.to_numpy())
     assert np.median(err) < 0.5

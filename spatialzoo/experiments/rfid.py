@@ -49,6 +49,11 @@ LOCALIZATION_MODELS = ("combined", "detection", "rssi", "gp_point", "gp_pose")
 
 MAP_OUTLIER = 0.3  # outlier weight of the robust likelihood when mapping tags (supermarket: issue 5; office)
 READ_RANGE = models.READ_RANGE  # m, the default tag region (the maximum reading range), as in ``fit rfid``
+# ``rfid bootstrap``'s starting sd of the tags' gains (log-power units; 0.5 = 2.2 dB; re-estimated by EM). On the
+# alternative corridor (``scripts/quality_rfid.py``: per-tag gains of 2 dB, tag heights 0.4-1.6 m; 10 iterations)
+# the bootstrapped tags end 0.16 / 0.23 / 0.14 m off (seeds 0 / 1 / 2) against 0.32 / 0.28 m (seeds 0 / 1)
+# without; on the office log (simulated gains of 0.3) 0.29 m against 0.31 m after 25 iterations.
+TAG_GAIN_SD = 0.5
 
 
 def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False,
@@ -87,10 +92,12 @@ def run_bootstrap(log, iterations=25, n_particles=300, seed=0, kinds=models.KIND
 
 
 def bootstrap_runs(log, iterations=25, n_particles=300, seed=0, kinds=models.KINDS, progress=False, table=None,
-                   map_outlier=MAP_OUTLIER, max_range=READ_RANGE, init="first", grid=models.DEFAULT_GRID):
-    """``run_bootstrap``'s (table, reference) and, per kind bootstrapped here, its final (sensor model, tag map)
-    (Sec. 3.2.2), the models on ``grid``. The reference (semi-autonomous model, Sec. 3.2.1) needs the true tags:
-    {} without them."""
+                   map_outlier=MAP_OUTLIER, max_range=READ_RANGE, init="first", grid=models.DEFAULT_GRID,
+                   tag_gain_sd=0.0):
+    """``run_bootstrap``'s (table, reference) and, per kind bootstrapped here, its selected (sensor model, tag
+    map) (Sec. 3.2.2, ``inference.rfid.bootstrap``), the models on ``grid``. ``tag_gain_sd``: the starting tau of
+    the tag gains (kind "detection", which has no RSSI, always bootstraps without). The reference
+    (semi-autonomous model, Sec. 3.2.1) needs the true tags: {} without them."""
     import pandas as pd
 
     settings = inference.MappingSettings(n_particles=n_particles, max_range=max_range, outlier=map_outlier,
@@ -99,8 +106,9 @@ def bootstrap_runs(log, iterations=25, n_particles=300, seed=0, kinds=models.KIN
     rows, reference, finals = [], {}, {}
     for kind in kinds:
         if table is None:
-            sensor, tm, records = inference.bootstrap(log, kind, iterations, settings, reference_model, grid,
-                                                      seed=seed, progress=progress)
+            sensor, tm, records = inference.bootstrap(
+                log, kind, iterations, settings, reference_model, grid, seed=seed, progress=progress,
+                tag_gain_sd=0.0 if kind == "detection" else tag_gain_sd)
             rows += [r._asdict() for r in records]
             finals[kind] = (sensor.with_kind(kind), tm)
             if tm.interrupted:
@@ -190,12 +198,17 @@ def pose_noise_sd(sd: float) -> tuple[float, float, float]:
 
 
 def write_tag_map(path, tag_map) -> Path:
-    """A tag map file: columns id (text), x, y (posterior mean, m) and spread (sqrt of the mean posterior
-    variance per axis, m), one row per mapped tag; ``data.rfid.load_tag_map`` reads it."""
+    """A tag map file: columns id (text), x, y (posterior mean, m), spread (sqrt of the mean posterior variance
+    per axis, m) and, for a map made with tag gains, gain (the tag's posterior mean gain, log-power units, as
+    ``models.rfid.SensorModel.tag_log_likelihood``), one row per mapped tag; ``data.rfid.load_tag_map`` reads
+    it."""
     import pandas as pd
 
-    pd.DataFrame({"id": tag_map.tag_ids, "x": tag_map.mean[:, 0], "y": tag_map.mean[:, 1],
-                  "spread": inference.tag_spreads(tag_map)}).to_csv(path, index=False, float_format="%.4f")
+    table = pd.DataFrame({"id": tag_map.tag_ids, "x": tag_map.mean[:, 0], "y": tag_map.mean[:, 1],
+                          "spread": inference.tag_spreads(tag_map)})
+    if tag_map.gain is not None:
+        table["gain"] = tag_map.gain
+    table.to_csv(path, index=False, float_format="%.4f")
     return Path(path)
 
 
@@ -205,17 +218,27 @@ def read_bootstrap_inputs(data_path=None, rssi_unit="linear"):
 
 
 def bootstrap(out, log, *, kinds=models.KINDS, iterations=25, n_particles=300, seed=0, map_outlier=MAP_OUTLIER,
-              max_range=READ_RANGE, init="readings", grid=models.DEFAULT_GRID, progress=True):
+              max_range=READ_RANGE, init="readings", grid=models.DEFAULT_GRID, tag_gain_sd=None, progress=True):
     """``spatialzoo rfid bootstrap``: ``bootstrap_runs`` on ``log`` (true tags optional); writes in ``out``
     bootstrap.csv (per kind and iteration: errors and divergences, NaN without true tags), bootstrap.png (Fig.
     3.6; without true tags the estimated tag map), and the result of the first of ``kinds``: tags.csv
     (``write_tag_map``) and sensor.json (``models.rfid.save_sensor``: the learned sensor model, with the motion
     model of Sec. 3.4 learned from the log's labelled poses, all ``rfid localize --tags --sensor`` needs); with
     several kinds also tags_KIND.csv and sensor_KIND.json for each. ``grid``: that of the sensor models (it
-    should cover the readers' reading range). Returns (table, reference)."""
+    should cover the readers' reading range). ``tag_gain_sd``: the starting tau of the tag gains
+    (``inference.rfid.bootstrap``); None: ``TAG_GAIN_SD`` with init "readings", 0 with "first". Returns (table,
+    reference)."""
     out = Path(out)
+    if tag_gain_sd is None:
+        tag_gain_sd = TAG_GAIN_SD if init == "readings" else 0.0
+    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
+        raise ValueError(f"--tag-gain-sd: must be a finite number >= 0, got {tag_gain_sd!r}")
+    if tag_gain_sd > 0 and init == "first":
+        raise ValueError("--tag-gain-sd: init 'first' (the sequential filter) has no tag gains; give 0 or use init "
+                         "'readings'")
     table, reference, finals = bootstrap_runs(log, iterations, n_particles, seed, kinds, progress=progress,
-                                              map_outlier=map_outlier, max_range=max_range, init=init, grid=grid)
+                                              map_outlier=map_outlier, max_range=max_range, init=init, grid=grid,
+                                              tag_gain_sd=tag_gain_sd)
     motion = models.learn_motion_model([log.poses[["x", "y", "theta", "motion_state"]].to_numpy(float)])
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "bootstrap.csv", index=False)
@@ -225,7 +248,9 @@ def bootstrap(out, log, *, kinds=models.KINDS, iterations=25, n_particles=300, s
         write_tag_map(out / f"tags{suffix}.csv", tm)
         models.save_sensor(out / f"sensor{suffix}.json", sensor, log.rssi_unit, motion,
                            note=f"rfid bootstrap, {kind}, {iterations} iterations, {n_particles} particles, seed "
-                                f"{seed}, map_outlier {map_outlier}, max_range {max_range}, init {init}")
+                                f"{seed}, map_outlier {map_outlier}, max_range {max_range}, init {init}, "
+                                f"tag_gain_sd {tag_gain_sd} (start; selected iteration "
+                                f"{int(table[(table.kind == kind) & table.selected].iteration.iloc[0])})")
     if log.has_true_tags:
         save(plot_bootstrap(table, reference), out / "bootstrap.png")
     else:
@@ -309,8 +334,13 @@ def localize_with_map(out, model, data_path, tags_path, sensor_path, *, train_pa
     data.check_tags_known(log.readings, tags.tag, f"the tag map {str(tags_path)!r} (readings of "
                                                    f"{prefix + '_readings.csv'!r})")
     tag_ids, tag_xy = tags.tag.tolist(), tags[["x", "y"]].to_numpy(float)
+    if model in models.KINDS and sensor.tag_gain_sd > 0 and "gain" not in tags:
+        raise ValueError(f"tags {str(tags_path)!r}: gain: missing; the sensor model {str(sensor_path)!r} has tag "
+                         "gains (tag_gain_sd > 0), so its tag map must give each tag's gain (rfid bootstrap's "
+                         "tags.csv does)")
     if model in models.KINDS:
-        obs = inference.GridObservation(sensor.with_kind(model), tag_xy, outlier)
+        gain = tags.gain.to_numpy(float) if "gain" in tags else None
+        obs = inference.GridObservation(sensor.with_kind(model), tag_xy, outlier, gain)
     else:
         if train_path is None:
             raise ValueError(f"--train: model {model!r} learns its GP maps from a log with known poses of the "

@@ -125,9 +125,10 @@ def _cmd_bootstrap(args, models_) -> int:
     table, reference = experiments.bootstrap(args.out, log, kinds=kinds, iterations=args.iterations,
                                              n_particles=args.particles, seed=args.seed,
                                              map_outlier=args.map_outlier, max_range=args.max_range,
-                                             init=args.init, grid=grid)
-    last = table[table.iteration == table.iteration.max()]
+                                             init=args.init, grid=grid, tag_gain_sd=args.tag_gain_sd)
+    last = table[table.selected]
     if log.has_true_tags:
+        print("selected iterations (highest log-evidence):")
         print(last.to_string(index=False))
         print("semi-autonomous reference error [m]:", {k: round(v, 3) for k, v in reference.items()})
     else:
@@ -219,6 +220,11 @@ def add_commands(subparsers) -> None:
                       help="extent (m) of the sensor model's grid around the antenna, u forwards, v to the left "
                            f"(0.25 m cells); default {g.u_min:g} {g.u_max:g} {g.v_min:g} {g.v_max:g} (Fig. 3.1); "
                            "it should cover the reading range")
+    boot.add_argument("--tag-gain-sd", type=float, default=None,
+                      help="starting sd of the tags' gains (natural-log power units; 0.23 per dB), re-estimated "
+                           "each iteration; 0 = the thesis' model without tag gains; default "
+                           f"{experiments.TAG_GAIN_SD:g} with --init readings, 0 with --init first (its sequential "
+                           "filter has no tag gains)")
     boot.add_argument("--out", type=Path, required=True)
     boot.set_defaults(func=_cmd_bootstrap)
     loc = sub.add_parser("localize", help="MCL of a log (--data) with a tag map and sensor model (--tags, "
