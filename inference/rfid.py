@@ -37,17 +37,32 @@ def detections(log: RFIDLog, tag_ids) -> Detections:
 
 @runs_in_x64
 def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor_models.DEFAULT_GRID,
-                          tag_xy: list[np.ndarray] | None = None, **learn_kwargs) -> sensor_models.SensorModel:
+                          tag_xy: list[np.ndarray] | None = None, tag_gain_sd: float = 0.0,
+                          **learn_kwargs) -> sensor_models.SensorModel:
     """Sec. 3.2.1: learn the model of Eq. (3.3) from logs with known poses and the given tag locations (default:
-    the true tags of each log's world)."""
-    counts = None
-    for k, log in enumerate(logs):
-        ids = log.world.tags.tag.tolist()
-        xy = log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else np.asarray(tag_xy[k], float)
-        d = detections(log, ids)
-        c = sensor_models.count_events(grid, log.antenna_poses(), xy, d.cycle, d.antenna, d.tag, d.log_rssi)
-        counts = c if counts is None else counts + c
-    return sensor_models.learn(grid, counts, **learn_kwargs)
+    the true tags of each log's world). ``tag_gain_sd`` tau > 0: a model with tag gains
+    (``SensorModel.tag_log_likelihood``), learned from the readings with each tag's posterior mean gain (under
+    the model learned before, at the known location) taken off, twice over from the plain model."""
+    import dataclasses
+
+    def learn(gains=None):
+        counts = None
+        for k, log in enumerate(logs):
+            ids = log.world.tags.tag.tolist()
+            xy = log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else np.asarray(tag_xy[k], float)
+            d = detections(log, ids)
+            z = d.log_rssi if gains is None else d.log_rssi - gains[k][d.tag]
+            c = sensor_models.count_events(grid, log.antenna_poses(), xy, d.cycle, d.antenna, d.tag, z)
+            counts = c if counts is None else counts + c
+        return sensor_models.learn(grid, counts, **learn_kwargs, tag_gain_sd=tag_gain_sd if gains else 0.0)
+
+    sensor = learn()
+    for _ in range(2 if tag_gain_sd > 0 else 0):
+        with_gains = dataclasses.replace(sensor, tag_gain_sd=tag_gain_sd)
+        sensor = learn([tag_gains(log, with_gains, log.world.tags.tag.tolist(),
+                                  log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else tag_xy[k])[0]
+                        for k, log in enumerate(logs)])
+    return sensor
 
 
 # ------------------------------------------------------------------------------------------------ tag mapping
@@ -433,6 +448,8 @@ def nuts_tag_locations(log: RFIDLog, sensor: sensor_models.SensorModel, tag_ids,
     frac = np.clip((init - lo) / (hi - lo), 0.02, 0.98)
     z = np.log(frac) - np.log1p(-frac)  # the unconstrained (logit) coordinates of the uniform priors
     init_params = {"tag_x": jnp.asarray(z[..., 0]), "tag_y": jnp.asarray(z[..., 1])}
+    if sensor.tag_gain_sd > 0:
+        init_params["tag_gain"] = jnp.zeros(z.shape[:-1])
     return runner.run_kernel(kernel, chains=chains, draws=draws, warmup=warmup, seed=seed,
                              model_kwargs={"sensor": sensor, **kwargs}, init_params=init_params,
                              progress=progress, chain_method=chain_method, desc=f"NUTS tag locations ({chains} chains)")

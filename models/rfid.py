@@ -54,6 +54,9 @@ class RFIDConfig:
     map_outlier: float = 0.0  # eps of the robust likelihood (as ``rfid bootstrap --map-outlier``; 0 = Eq. 3.3)
     rssi_unit: str = "linear"  # of the log's readings.rssi: linear (power) | dbm
     init: str = "readings"  # readings (from all of a tag's detections) | first (the thesis' box, sequential)
+    # tau of the tags' gains (``SensorModel.tag_log_likelihood``; 0: the thesis' Eq. 3.3). Unless given, 0 with
+    # init first or the cone sensor, which have no tag gains (``load_config``)
+    tag_gain_sd: float = 0.5
     # max_range and init fix the one prior box of both samplers (pf and numpyro): ``inference.rfid.prior_boxes``
 
 
@@ -67,12 +70,17 @@ CONFIG_RULES = {
     "map_outlier": config_rules.number(0, 1, high_open=True),
     "rssi_unit": config_rules.one_of(RSSI_UNITS),
     "init": config_rules.one_of(INITS),
+    "tag_gain_sd": config_rules.number(0, 10, what="a number of natural-log power units"),
 }
 
 
 def load_config(raw=None) -> RFIDConfig:
-    """``RFIDConfig`` from a JSON object (None: the defaults); ValueError on unknown keys or bad values."""
-    return config_rules.load_dataclass(RFIDConfig, raw, CONFIG_RULES)
+    """``RFIDConfig`` from a JSON object (None: the defaults); ValueError on unknown keys or bad values. Without
+    a ``tag_gain_sd`` key, init first and the cone sensor get 0 (they have no tag gains)."""
+    cfg = config_rules.load_dataclass(RFIDConfig, raw, CONFIG_RULES)
+    if "tag_gain_sd" not in (raw or {}) and (cfg.init == "first" or cfg.sensor == "cone"):
+        cfg = replace(cfg, tag_gain_sd=0.0)
+    return cfg
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -494,11 +502,15 @@ def tag_locations_model(antenna: jnp.ndarray, tag_index: jnp.ndarray, log_rssi: 
     (``box_low``, ``box_high``: (G, 2), ``inference.rfid.prior_boxes``, the tag filters' prior); every reading r
     (antenna pose ``antenna[r]``, tag ``tag_index[r]``, ``detected[r]``, ``log_rssi[r]``, ignored when not
     detected) has the likelihood of the bilinearly interpolated sensor model. Rows with ``detected`` False are
-    the optional negative information.
+    the optional negative information. A sensor model with tag gains (``tag_gain_sd`` tau > 0) adds each tag's
+    gain, tag_gain ~ N(0, tau^2), to the log-RSSI mean of its readings (``SensorModel.tag_log_likelihood``,
+    which the tag filters integrate out).
     """
     with numpyro.plate("tag", box_low.shape[0]):
         tag_x = numpyro.sample("tag_x", dist.Uniform(box_low[:, 0], box_high[:, 0]))
         tag_y = numpyro.sample("tag_y", dist.Uniform(box_low[:, 1], box_high[:, 1]))
+        gain = (numpyro.sample("tag_gain", dist.Normal(0.0, sensor.tag_gain_sd)) if sensor.tag_gain_sd > 0
+                else jnp.zeros(box_low.shape[0]))
     xy = jnp.stack([tag_x[tag_index], tag_y[tag_index]], axis=-1)
     dx, dy = xy[:, 0] - antenna[:, 0], xy[:, 1] - antenna[:, 1]
     c, s = jnp.cos(antenna[:, 2]), jnp.sin(antenna[:, 2])
@@ -513,7 +525,7 @@ def tag_locations_model(antenna: jnp.ndarray, tag_index: jnp.ndarray, log_rssi: 
         if sensor.kind in ("combined", "rssi"):
             sd = jnp.exp(log_sd)
             with numpyro.handlers.mask(mask=detected):
-                numpyro.sample("log_rssi", dist.Normal(mu, sd), obs=log_rssi)
+                numpyro.sample("log_rssi", dist.Normal(mu + gain[tag_index], sd), obs=log_rssi)
 
 
 # ------------------------------------------------------------------------------------------------ motion model

@@ -3,7 +3,8 @@
 Generates the L corridor of ``scripts/alt_rfid_generator.py`` (its own antenna pattern, multipath, per-tag
 gains, dBm readings, text ids), writes it in the documented file formats and measures
 
-1. tag mapping with known poses and true tags (``fit rfid --sampler pf``, default config but rssi_unit dbm):
+1. tag mapping with known poses and true tags (``fit rfid --sampler pf``, default config (tag gains) but rssi_unit
+   dbm; also without tag gains):
    target mean error <= 0.15 m, no tag over 1 m;
 2. ``rfid bootstrap`` without the tags file: target mean error of its tags.csv <= 0.25 m;
 3. ``rfid localize`` of a second log of the world with the bootstrapped tags.csv and sensor.json: target mean
@@ -72,6 +73,14 @@ def main(argv=None):
     rows.append({"measure": "mapped tags (true tags, fit rfid pf): mean / max error [m]",
                  "value": f"{err.mean():.3f} / {err.max():.3f}", "target": "<= 0.15 / <= 1.0",
                  "met": bool(err.mean() <= 0.15 and err.max() <= 1.0), "seconds": time.perf_counter() - start})
+    start = time.perf_counter()
+    plain = zoo.fit("pf", log, zoo.load_config({"rssi_unit": "dbm", "n_particles": args.particles, "tag_gain_sd": 0}),
+                    RunSettings(chains=1, draws=500, seed=args.seed, progress=True))
+    ids, xy = zoo.experiments.posterior_means(plain)
+    gerr = np.hypot(*(xy - truth.loc[ids, ["x", "y"]].to_numpy(float)).T)
+    rows.append({"measure": "for comparison, without tag gains (config tag_gain_sd 0, the thesis): mean / max [m]",
+                 "value": f"{gerr.mean():.3f} / {gerr.max():.3f}", "target": "-", "met": None,
+                 "seconds": time.perf_counter() - start})
     start = time.perf_counter()
     thesis = zoo.fit("pf", log, zoo.load_config({"rssi_unit": "dbm", "n_particles": args.particles, "init": "first"}),
                      RunSettings(chains=1, draws=500, seed=args.seed, progress=True))

@@ -182,3 +182,32 @@ def test_cli_bootstrap_writes_gains_and_localize_needs_them(tmp_path, capsys):
     for flags in (["--tag-gain-sd", "-1"], ["--init", "first", "--tag-gain-sd", "0.5"]):
         rc = cli.main(["rfid", "bootstrap", "--iterations", "1", *flags, "--out", str(tmp_path / "bad")])
         assert rc != 0 and "--tag-gain-sd" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_a_model_with_tag_gains_maps_the_office_tags_better(office):
+    """Semi-autonomous learning with tag gains (the office simulator gives its tags gains of sd 0.3): mapping
+    with known poses, init readings, 300 particles (measured 0.069 m without, 0.033 m with tau 0.3 at 500)."""
+    settings = inf.MappingSettings(n_particles=300, max_range=experiments.READ_RANGE, init="readings")
+    plain = inf.tag_errors(inf.map_tags(office, inf.semi_autonomous_model([office]), settings), office)
+    gains = inf.semi_autonomous_model([office], tag_gain_sd=0.3)
+    assert gains.tag_gain_sd == 0.3
+    with_gains = inf.tag_errors(inf.map_tags(office, gains, settings), office)
+    assert with_gains.mean() < 0.75 * plain.mean()
+
+
+def test_fit_rfid_takes_tag_gains_from_its_config_and_refuses_them_where_they_do_not_apply(office):
+    """pf and the numpyro twin with tag gains (the twin samples them: tag_gain); init first and the cone model
+    have none."""
+    from spatialzoo.zoo import RunSettings
+    from spatialzoo.zoo import rfid as zoo
+
+    run = RunSettings(chains=1, draws=20, warmup=20, seed=0, progress=False)
+    idata = zoo.fit("pf", office, zoo.load_config({"tag_gain_sd": 0.3, "n_particles": 100}), run)
+    assert idata.posterior.tag_x.shape[-1] == len(inf.mapped_tag_ids(office))
+    twin = zoo.fit("numpyro", office, zoo.load_config({"tag_gain_sd": 0.3}), run)
+    assert twin.posterior.tag_gain.shape == twin.posterior.tag_x.shape
+    for cfg, sampler in (({"tag_gain_sd": 0.3, "init": "first"}, "pf"), ({"tag_gain_sd": 0.3, "sensor": "cone"}, "pf")):
+        with pytest.raises(ValueError, match="tag_gain_sd"):
+            zoo.fit(sampler, office, zoo.load_config(cfg), run)
+    with pytest.raises(ValueError, match="tag_gain_sd"):
+        zoo.load_config({"tag_gain_sd": -0.1})

@@ -43,7 +43,8 @@ def test_fit_numpyro_maps_tags_close_to_truth(office):
     cfg = zoo_rfid.load_config({"n_particles": 300})
     settings = RunSettings(chains=1, draws=60, warmup=60, seed=0, progress=False)
     nuts = zoo_rfid.fit("numpyro", office, cfg, settings)
-    assert set(nuts.posterior.data_vars) == {"tag_x", "tag_y"} and "diverging" in nuts.sample_stats
+    gains = {"tag_gain"} if cfg.tag_gain_sd > 0 else set()  # the twin samples the tags' gains (default 0.5)
+    assert set(nuts.posterior.data_vars) == {"tag_x", "tag_y"} | gains and "diverging" in nuts.sample_stats
     table = zoo_rfid.tag_error_table({"numpyro": nuts}, office)
     assert table.median_error_m[0] < 0.2
 

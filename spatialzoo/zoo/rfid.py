@@ -9,7 +9,9 @@ Both samplers put the same uniform prior on each tag, the box of ``inference.rfi
 ``max_range`` and ``init`` (so ``compare rfid`` compares two samplers of one posterior; the numpyro twin takes
 ``init`` for its box only). Config keys (``models.rfid.RFIDConfig``): ``max_range`` (default ``READ_RANGE`` =
 7 m, as ``rfid bootstrap``), ``map_outlier`` (the robust likelihood, pf only; ``rfid bootstrap --map-outlier``),
-``rssi_unit`` (linear or dbm). Posterior variables: tag_x, tag_y (dim tag). Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
+``rssi_unit`` (linear or dbm), ``tag_gain_sd`` (tags' gains, ``models.rfid.SensorModel.tag_log_likelihood``:
+default 0.5, and 0, the thesis' model, with init first or the cone sensor; pf integrates them out, the numpyro
+twin samples them). Posterior variables: tag_x, tag_y (dim tag), and the twin's tag_gain. Extra verbs: ``spatialzoo rfid bootstrap|localize|evaluate``
 (the experiments live in ``spatialzoo.experiments.rfid``; this module holds config, dispatch and the fit).
 """
 
@@ -44,8 +46,11 @@ def in_unit(log: data.RFIDLog, cfg: RFIDConfig) -> data.RFIDLog:
 def sensor_for(log: data.RFIDLog, cfg: RFIDConfig) -> models.SensorModel:
     """The sensor model ``cfg.sensor`` of ``log`` (its RSSI read in ``cfg.rssi_unit``: ``in_unit``)."""
     if cfg.sensor == "cone":
+        if cfg.tag_gain_sd > 0:
+            raise ValueError("config.tag_gain_sd: the cone model has no tag gains (its RSSI part is a crude decay "
+                             "whose level a gain would absorb); set 0 or use sensor semi_autonomous")
         return models.cone_model(models.Grid(), log.log_rssi(), kind=cfg.kind)
-    return inference.semi_autonomous_model([log]).with_kind(cfg.kind)
+    return inference.semi_autonomous_model([log], tag_gain_sd=cfg.tag_gain_sd).with_kind(cfg.kind)
 
 
 def mapping_settings(cfg: RFIDConfig) -> inference.MappingSettings:
@@ -60,6 +65,9 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
     if sampler == "numpyro" and cfg.map_outlier > 0:
         raise ValueError("config.map_outlier: the numpyro twin targets the plain Eq. (3.3); set 0 or use "
                          "--sampler pf")
+    if cfg.tag_gain_sd > 0 and cfg.init == "first":
+        raise ValueError("config.tag_gain_sd: the sequential filter (init first) has no tag gains; set 0 or use "
+                         "init readings")
     log = in_unit(log, cfg)
     sensor = sensor_for(log, cfg)
     ids = inference.mapped_tag_ids(log)
@@ -72,7 +80,7 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
         result = inference.nuts_tag_locations(
             log, sensor, ids, low, high, negative=cfg.negative, chains=settings.chains,
             draws=settings.draws, warmup=settings.warmup, seed=settings.seed, progress=settings.progress)
-    dims = {"tag_x": ["tag"], "tag_y": ["tag"], "final_ess": ["tag"], "reading_tag": ["reading"],
+    dims = {"tag_x": ["tag"], "tag_y": ["tag"], "tag_gain": ["tag"], "final_ess": ["tag"], "reading_tag": ["reading"],
             "reading_antenna": ["reading"], "reading_rssi": ["reading"]}
     return result.to_inference_data(
         observed_data={"reading_tag": det.tag, "reading_antenna": det.antenna,
