@@ -495,9 +495,9 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
     Why select: the alternation is hard EM (point estimates of the tags), which need not increase the evidence,
     and its map can drift. On the alternative corridors of ``scripts/quality_rfid.py`` (seeds 0, 1, 2; 25
     iterations with tag gains, 500 particles) the evidence peaks at iterations 3, 16 and 6, where the tags are
-    0.19, 0.23 and 0.14 m off, against 0.15, 0.26 and 0.17 m after iteration 25; on the office log it rises
-    almost to the end (iteration 24: 0.29 m; 0.28 m at 25). The evidence is that of the data the model was
-    learned from, so it guards against the drift; it does not pick the most accurate iteration.
+    0.19, 0.23 and 0.14 m off, against 0.15, 0.26 and 0.17 m after iteration 25; on the office log (500
+    particles) it rises almost to the end (iteration 24: 0.29 m; 0.28 m at 25). The evidence is that of the data
+    the model was learned from, so it guards against the drift; it does not pick the most accurate iteration.
 
     ``tag_gain_sd`` tau > 0 (not in the thesis; kinds combined and rssi, init "readings"): the learned models
     carry tag gains (``SensorModel.tag_log_likelihood``): step (b) takes each tag's posterior mean gain at its

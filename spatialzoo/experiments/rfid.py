@@ -52,7 +52,9 @@ READ_RANGE = models.READ_RANGE  # m, the default tag region (the maximum reading
 # ``rfid bootstrap``'s starting sd of the tags' gains (log-power units; 0.5 = 2.2 dB; re-estimated by EM). On the
 # alternative corridor (``scripts/quality_rfid.py``: per-tag gains of 2 dB, tag heights 0.4-1.6 m; 10 iterations)
 # the bootstrapped tags end 0.16 / 0.23 / 0.14 m off (seeds 0 / 1 / 2) against 0.32 / 0.28 m (seeds 0 / 1)
-# without; on the office log (simulated gains of 0.3) 0.29 m against 0.31 m after 25 iterations.
+# without. On the office log (simulated gains of sd 0.3, 28 tags, 4,100 detections; 25 iterations, init
+# readings) it costs: 0.36 / 0.37 m against 0.32 / 0.34 m without (300 particles, seeds 0 / 100), though 0.29
+# against 0.33 m with 500 particles (seed 0); give --tag-gain-sd 0 where tags are known to be alike.
 TAG_GAIN_SD = 0.5
 
 
