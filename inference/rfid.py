@@ -2,7 +2,7 @@
 sensor model (Sec. 3.2), as state-space models for the generic filter in ``particle_filter``.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -43,26 +43,34 @@ def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor
     the true tags of each log's world). ``tag_gain_sd`` tau > 0: a model with tag gains
     (``SensorModel.tag_log_likelihood``), learned from the readings with each tag's posterior mean gain (under
     the model learned before, at the known location) taken off, twice over from the plain model."""
-    import dataclasses
+    ids = [log.world.tags.tag.tolist() for log in logs]
+    xys = [log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else np.asarray(tag_xy[k], float)
+           for k, log in enumerate(logs)]
+    dets = [detections(log, i) for log, i in zip(logs, ids)]
 
-    def learn(gains=None):
+    def learn(gains, tau):
         counts = None
-        for k, log in enumerate(logs):
-            ids = log.world.tags.tag.tolist()
-            xy = log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else np.asarray(tag_xy[k], float)
-            d = detections(log, ids)
-            z = d.log_rssi if gains is None else d.log_rssi - gains[k][d.tag]
-            c = sensor_models.count_events(grid, log.antenna_poses(), xy, d.cycle, d.antenna, d.tag, z)
+        for log, xy, d, gain in zip(logs, xys, dets, gains):
+            c = sensor_models.count_events(grid, log.antenna_poses(), xy, d.cycle, d.antenna, d.tag,
+                                           d.log_rssi - gain[d.tag])
             counts = c if counts is None else counts + c
-        return sensor_models.learn(grid, counts, **learn_kwargs, tag_gain_sd=tag_gain_sd if gains else 0.0)
+        return sensor_models.learn(grid, counts, **learn_kwargs, tag_gain_sd=tau)
 
-    sensor = learn()
+    sensor = learn([np.zeros(len(xy)) for xy in xys], 0.0)
     for _ in range(2 if tag_gain_sd > 0 else 0):
-        with_gains = dataclasses.replace(sensor, tag_gain_sd=tag_gain_sd)
-        sensor = learn([tag_gains(log, with_gains, log.world.tags.tag.tolist(),
-                                  log.world.tags[["x", "y"]].to_numpy(float) if tag_xy is None else tag_xy[k])[0]
-                        for k, log in enumerate(logs)])
+        with_gains = replace(sensor, tag_gain_sd=tag_gain_sd)
+        sensor = learn([tag_gains(log, with_gains, i, xy)[0] for log, i, xy in zip(logs, ids, xys)], tag_gain_sd)
     return sensor
+
+
+def check_tag_gain_sd(tag_gain_sd, init: str, name: str = "tag_gain_sd") -> None:
+    """ValueError, naming ``name``, unless ``tag_gain_sd`` is a finite number >= 0 that the tag filters of
+    ``init`` can map with (the sequential filter, init "first", has no tag gains)."""
+    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
+        raise ValueError(f"{name}: must be a finite number >= 0, got {tag_gain_sd!r}")
+    if tag_gain_sd > 0 and init == "first":
+        raise ValueError(f"{name}: the sequential filter (init 'first') has no tag gains; give 0 or use init "
+                         "'readings'")
 
 
 # ------------------------------------------------------------------------------------------------ tag mapping
@@ -506,18 +514,13 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
     gain would absorb). A KeyboardInterrupt in an iteration's filters ends the bootstrap there, with a warning:
     the returned map is that iteration's partly filtered one (``TagMap.interrupted``), the model the one it
     mapped with, and its record the last (selected)."""
-    import dataclasses
     import warnings
 
     from tqdm.auto import tqdm
 
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations!r}")
-    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
-        raise ValueError(f"tag_gain_sd: must be a finite number >= 0, got {tag_gain_sd!r}")
-    if tag_gain_sd > 0 and settings.init == "first":
-        raise ValueError("tag_gain_sd: the sequential filter (init 'first') has no tag gains; use init 'readings' "
-                         "or tag_gain_sd 0")
+    check_tag_gain_sd(tag_gain_sd, settings.init)
     if tag_gain_sd > 0 and kind == "detection":
         raise ValueError("tag_gain_sd: kind 'detection' has no RSSI for a tag gain to shift; use 0")
     if reference is None and log.has_true_tags:
@@ -546,7 +549,7 @@ def bootstrap(log: RFIDLog, kind: str = "combined", iterations: int = 25,
         d = detections(log, tm.tag_ids)
         log_rssi = d.log_rssi
         if tau > 0:  # (b) with tag gains: the readings without their tag's gain, and the EM update of tau
-            gain, gain_sd = tag_gains(log, dataclasses.replace(sensor.with_kind(kind), tag_gain_sd=tau), tm.tag_ids,
+            gain, gain_sd = tag_gains(log, replace(sensor.with_kind(kind), tag_gain_sd=tau), tm.tag_ids,
                                       tm.mean, settings.outlier)
             log_rssi = log_rssi - gain[d.tag]
             tau = float(np.sqrt(np.mean(gain**2 + gain_sd**2)))

@@ -211,3 +211,29 @@ def test_fit_rfid_takes_tag_gains_from_its_config_and_refuses_them_where_they_do
             zoo.fit(sampler, office, zoo.load_config(cfg), run)
     with pytest.raises(ValueError, match="tag_gain_sd"):
         zoo.load_config({"tag_gain_sd": -0.1})
+
+
+def test_the_tag_filter_and_the_numpyro_twin_agree_with_tag_gains():
+    """One tag whose readings carry a gain of 0.8 (log units), a model with tag gains (tau 0.5), outlier 0: the
+    tag filter (gains integrated out, init readings) and NUTS (gains sampled) give the same location posterior,
+    and NUTS' mean gain is the filter's posterior mean gain at its mapped location."""
+    import arviz as az
+    from test_rfid_models import log_from_model
+
+    sensor = replace(smooth_model(), tag_gain_sd=0.5)
+    log = log_from_model(smooth_model(), 4, seed=11)
+    log = replace(log, readings=log.readings.assign(rssi=log.readings.rssi * np.exp(0.8)))
+    settings = inf.MappingSettings(n_particles=3000, max_range=experiments.READ_RANGE, init="readings")
+    tm = inf.map_tags(log, sensor, settings, seed=0, replicas=4)
+    xy = pf.resample_draws(np.random.default_rng(0), tm.particles[:, 0], tm.log_weights[:, 0], 1000)
+    filt = az.summary(az.from_dict(posterior={"tag_x": xy[..., 0], "tag_y": xy[..., 1]}), round_to="none")
+    low, high = inf.prior_boxes(log.antenna_poses(), inf.detections(log, ["A"]), 1, settings.max_range, "readings")
+    draws = inf.nuts_tag_locations(log, sensor, ["A"], low, high, chains=4, draws=400, warmup=300, seed=0,
+                                   chain_method="vectorized").posterior
+    nuts = az.summary(az.from_dict(posterior={k: v[..., 0] for k, v in draws.items()}), round_to="none")
+    assert (nuts["r_hat"] < 1.02).all() and (filt["r_hat"] < 1.02).all()
+    for var in ("tag_x", "tag_y"):
+        se = np.hypot(filt.loc[var, "mcse_mean"], nuts.loc[var, "mcse_mean"])
+        assert abs(filt.loc[var, "mean"] - nuts.loc[var, "mean"]) < 4 * se + 0.01
+        assert filt.loc[var, "sd"] == pytest.approx(nuts.loc[var, "sd"], rel=0.2)
+    assert nuts.loc["tag_gain", "mean"] == pytest.approx(tm.gain[0], abs=4 * nuts.loc["tag_gain", "mcse_mean"] + 0.02)

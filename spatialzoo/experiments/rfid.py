@@ -233,11 +233,7 @@ def bootstrap(out, log, *, kinds=models.KINDS, iterations=25, n_particles=300, s
     out = Path(out)
     if tag_gain_sd is None:
         tag_gain_sd = TAG_GAIN_SD if init == "readings" else 0.0
-    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
-        raise ValueError(f"--tag-gain-sd: must be a finite number >= 0, got {tag_gain_sd!r}")
-    if tag_gain_sd > 0 and init == "first":
-        raise ValueError("--tag-gain-sd: init 'first' (the sequential filter) has no tag gains; give 0 or use init "
-                         "'readings'")
+    inference.check_tag_gain_sd(tag_gain_sd, init, "--tag-gain-sd")
     table, reference, finals = bootstrap_runs(log, iterations, n_particles, seed, kinds, progress=progress,
                                               map_outlier=map_outlier, max_range=max_range, init=init, grid=grid,
                                               tag_gain_sd=tag_gain_sd)

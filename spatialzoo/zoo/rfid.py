@@ -65,9 +65,7 @@ def fit(sampler: str, log: data.RFIDLog, cfg: RFIDConfig, settings: RunSettings)
     if sampler == "numpyro" and cfg.map_outlier > 0:
         raise ValueError("config.map_outlier: the numpyro twin targets the plain Eq. (3.3); set 0 or use "
                          "--sampler pf")
-    if cfg.tag_gain_sd > 0 and cfg.init == "first":
-        raise ValueError("config.tag_gain_sd: the sequential filter (init first) has no tag gains; set 0 or use "
-                         "init readings")
+    inference.check_tag_gain_sd(cfg.tag_gain_sd, cfg.init, "config.tag_gain_sd")
     log = in_unit(log, cfg)
     sensor = sensor_for(log, cfg)
     ids = inference.mapped_tag_ids(log)
