@@ -89,9 +89,18 @@ def _groups(problem, state, a, k):
 
 
 def _log_part_choice(problem, state, a, groups) -> float:
-    """log(h / P_a): the parts of type a whose J and D's are ``groups``."""
+    """log(h / P_a): the parts of type a whose J and D's are ``groups``. A part whose holders (J) differ from
+    those of ``groups`` cannot give them, so only the parts held by exactly those instances are compared in
+    full (their D's)."""
     parts = state.types[a].parts
-    h = sum(_groups(problem, state, a, k) == groups for k in parts)
+    holders: dict = {k: [] for k in parts}  # part -> the (scene, position) of the instances of a holding it
+    for s, sc in enumerate(state.scenes):
+        for j, inst in enumerate(sc.instances):
+            if inst.type == a:
+                for k, _ in inst.parts:
+                    holders[k].append((s, j))
+    j_of_groups = [(s, j) for s, j, _ in groups]
+    h = sum(holders[k] == j_of_groups and _groups(problem, state, a, k) == groups for k in parts)
     return math.log(h / len(parts)) if h else -math.inf
 
 

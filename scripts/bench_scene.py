@@ -76,9 +76,10 @@ def load_data(path, scenes: int) -> sd.SceneData:
     return sd.SceneData(data.labels, data.scenes[:scenes])
 
 
-def _chain_worker(c, seed_seq, data_json, fraction, queue, go, stop):
+def _chain_worker(c, seed_seq, data_json, fraction, queue, go, stop, parent):
     """One chain in its own process (``--parallel``): once ``go`` is set, sends (chain, record, sweep seconds)
-    after every sweep, and its final structure when ``stop`` is set."""
+    after every sweep, and its final structure when ``stop`` is set. It ends when the bench process ``parent``
+    is gone (a killed bench does not run its daemon clean-up, and orphaned chains would load later timings)."""
     spatialzoo.enable_x64()  # a spawned process does not run the parent's __main__ block
     problem = I.make_problem(sd.validate(data_json), M.SceneConfig())
     rng = np.random.default_rng(seed_seq)
@@ -86,6 +87,8 @@ def _chain_worker(c, seed_seq, data_json, fraction, queue, go, stop):
     queue.put(("ready", c, None, None))
     go.wait()
     while not stop.is_set():
+        if os.getppid() != parent:
+            return
         t = time.perf_counter()
         state = I.sweep(rng, problem, state)
         dt = time.perf_counter() - t
@@ -213,7 +216,7 @@ def run_parallel(args, data, seqs, trace, times, on_check, clock):
     ctx = mp.get_context("spawn")
     queue, go, stop = ctx.Queue(), ctx.Event(), ctx.Event()
     procs = [ctx.Process(target=_chain_worker, daemon=True,
-                         args=(c, seqs[c], data.to_json(), args.major_fraction, queue, go, stop))
+                         args=(c, seqs[c], data.to_json(), args.major_fraction, queue, go, stop, os.getpid()))
              for c in range(args.chains)]
     for p in procs:
         p.start()

@@ -159,3 +159,22 @@ def test_group_moves_keep_the_exact_odds_of_one_cover_and_two():
     hits, log_odds, counts = one_or_two_covers((0.1, 0.05), ("group_shed", "group_absorb", "shift", "pose"), seed=14)
     assert counts["group_shed"][1] > 200 and counts["group_absorb"][1] > 200
     assert_time_odds(hits, log_odds)
+
+
+def test_part_choice_counts_every_part_that_gives_the_groups():
+    """log(h / P_a) from the holders' prefilter equals h counted over every part of a in full (``_groups`` of
+    each), for every part's groups of every type of a trained state and of the composite tables."""
+    data, _, composite = _tables()
+    problem_c = I.make_problem(data, M.SceneConfig())
+    cases = [trained_state(10, 30), (problem_c, I.state_from_structure(problem_c, composite))]
+    checked = 0
+    for problem, state in cases:
+        for a, ts in state.types.items():
+            for k in ts.parts:
+                groups = G._groups(problem, state, a, k)
+                if not groups:
+                    continue
+                h = sum(G._groups(problem, state, a, k2) == groups for k2 in ts.parts)
+                assert G._log_part_choice(problem, state, a, groups) == pytest.approx(math.log(h / len(ts.parts)))
+                checked += 1
+    assert checked >= 10
