@@ -241,12 +241,37 @@ class Edit:
             if n_inst == 0:
                 types.pop(t, None)
                 continue
-            term = M.ibp_structure_term(n_inst, [q.n for q in parts.values()], cfg.alpha_p, cfg.c_p)
-            term += sum(q.log_ml for q in parts.values())
-            types[t] = TypeState(n_inst, parts, next_part, term, {})
+            types[t] = TypeState(n_inst, parts, next_part, type_log_term(cfg, n_inst, parts), {})
         crp = M.crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
         total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
         return State(tuple(scenes), types, self.next_type, crp, total)
+
+
+def type_log_term(config: M.SceneConfig, n_instances: int, parts: dict) -> float:
+    """A type's factor of the joint: its IBP structure term (5.13, 5.14) plus its parts' log marginals."""
+    term = M.ibp_structure_term(n_instances, [q.n for q in parts.values()], config.alpha_p, config.c_p)
+    return term + sum(q.log_ml for q in parts.values())
+
+
+def part_with_stats(problem: Problem, n: int, sx, sxx, counts) -> Part:
+    """A part of these statistics with its log marginal (5.15, 5.16)."""
+    return Part(n, sx, sxx, counts, _part_log_ml(n, sx, sxx, counts, problem.config))
+
+
+class Deferred:
+    """A proposed state known by its log joint alone, built (``state()``, once) only when ``accept`` takes it:
+    for the type-level moves, whose log joint follows from the part statistics in closed form while building
+    the state re-types every instance of a type."""
+
+    __slots__ = ("_build", "_state", "log_joint")
+
+    def __init__(self, log_joint: float, build: Callable[[], State]):
+        self.log_joint, self._build, self._state = log_joint, build, None
+
+    def state(self) -> State:
+        if self._state is None:
+            self._state = self._build()
+        return self._state
 
 
 def empty_state(problem: Problem) -> State:
@@ -639,12 +664,13 @@ def propose_assoc_new(rng, problem, state, s, j):
 
 
 def accept(rng, state: State, proposal) -> tuple[State, bool]:
-    """The shared Metropolis-Hastings step: accept (new, log q ratio) with prob min(1, p(new)/p(old) q-ratio)."""
+    """The shared Metropolis-Hastings step: accept (new, log q ratio) with prob min(1, p(new)/p(old) q-ratio);
+    a ``Deferred`` new state is built only when accepted."""
     if proposal is None:
         return state, False
     new, log_q = proposal
     if mh_accept(rng, new.log_joint - state.log_joint + log_q):
-        return new, True
+        return (new.state() if isinstance(new, Deferred) else new), True
     return state, False
 
 

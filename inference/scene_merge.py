@@ -10,7 +10,9 @@ Frame transforms
 A type's parts live in its cover frame, u = R(theta)^T (x - c) (5.15). A transform g = (phi, t) maps type B's
 frame into type A's, u_A = R(phi) u_B + t; the object locations stay, so every instance of B gets the pose
 theta' = theta - phi, c' = c - R(theta') t (``_forward``), a bijection of the poses with unit Jacobian. The
-part statistics follow (sx' = R sx + n t, ...); ``_Edit`` recomputes them from the objects.
+part statistics follow in closed form (sx' = R sx + n t, ...; ``_moved``), so a proposal's log joint needs only
+the CRP, IBP and part marginals (``_log_joint_with``); the proposed state (``scene.Deferred``) is built, every
+instance re-typed, only when the move is accepted.
 
 Type frame (``propose_type_frame``, the first idea of Sec. 6.1.3): one type's frame moves by a Gaussian
 g = (phi, t), phi ~ N(0, frame_sd_theta^2), t ~ N(0, frame_sd_xy^2 I). The inverse (-phi, -R(-phi) t) has the
@@ -44,11 +46,14 @@ sigma have the same probability in both directions, the pose map has unit Jacobi
     log r_merge = log p(M) - log p(S) + log q_a(groups | M, sigma) + log q_s(g | M, groups)
                   - log q_m(m | S) - log q_g(g | S, m),
 
-and log r_split = -log r_merge for the same pair of states. Both directions evaluate every density from the
-states at hand: S is built before q_m and q_g are scored, M before q_a and q_s. The moves need every scene to
-be movable (a parse holds the training scenes fixed; there they are not proposed).
+and log r_split = -log r_merge for the same pair of states. Both directions evaluate every density on the
+statistics of both states: a merge scores q_a and q_s on M's relative positions (B's mapped by g) and its parts,
+a split q_m and q_g on S's parts (group 1's statistics taken out of M's parts and mapped by g^-1), without
+building the other state. The moves need every scene to be movable (a parse holds the training scenes fixed;
+there they are not proposed).
 """
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -88,10 +93,16 @@ def _refs(state: I.State, types=None):
 # --- type frame ---------------------------------------------------------------------------------------------
 
 def propose_type_frame(rng, problem: I.Problem, state: I.State, t):
-    """Move the frame of type t by a symmetric Gaussian g (all its instances' poses move together)."""
+    """Move the frame of type t by a symmetric Gaussian g (all its instances' poses move together). The new log
+    joint comes from the moved part statistics (``_moved``); the state (``I.Deferred``) is built if accepted."""
     cfg = problem.config
     g = (float(rng.normal(0, cfg.frame_sd_theta)), rng.normal(0, cfg.frame_sd_xy, 2))
-    return _Renamer(problem, state, t).retype(_refs(state, {t}), lambda p: _forward(p, g), lambda k: k), 0.0
+    ts, refs = state.types[t], _refs(state, {t})
+    parts = {k: I.part_with_stats(problem, q.n, *_moved(q.n, q.sx, q.sxx, g), q.counts) for k, q in ts.parts.items()}
+    log_joint = _log_joint_with(problem, state, {t: (ts.n_instances, parts)},
+                                {r: _forward(_pose(state, r), g) for r in refs})
+    build = lambda: _Renamer(problem, state, t).retype(refs, lambda p: _forward(p, g), lambda k: k)
+    return I.Deferred(log_joint, build), 0.0
 
 
 # --- the pieces of the merge / split proposal -----------------------------------------------------------------
@@ -100,20 +111,26 @@ def _objects(problem, state, ref):
     """(part ids, relative positions (n, 2), labels) of the objects of the instance at ``ref``."""
     s, j = ref
     inst = state.scenes[s].instances[j]
+    return _objects_at(problem, s, inst.parts, inst.pose)
+
+
+def _objects_at(problem, s, parts, pose):
+    """``_objects`` of an instance of scene s with these (part, object) pairs at ``pose``."""
     scene = problem.data.scenes[s]
-    idx = np.array([i for _, i in inst.parts], dtype=np.int64)
-    u = M.to_cover_frame(scene.xy[idx], inst.pose).reshape(-1, 2)
-    return [k for k, _ in inst.parts], u, scene.labels[idx]
+    idx = np.array([i for _, i in parts], dtype=np.int64)
+    u = M.to_cover_frame(scene.xy[idx], pose).reshape(-1, 2)
+    return [k for k, _ in parts], u, scene.labels[idx]
 
 
-def _allocation(problem, state, t, i, j, order, rng=None, target=None):
-    """Sequential allocation of type t's instances to group 0 (seeded by i) and 1 (seeded by j), in ``order``,
+def _allocation(problem, objects, part_ids, i, j, order, rng=None, target=None):
+    """Sequential allocation of a type's instances to group 0 (seeded by i) and 1 (seeded by j), in ``order``,
     each with probability proportional to (group size) x (activation predictive of its parts) x (5.15-5.16
     predictives of its objects under the group's parts so far; compiled: ``_scene_kernels.allocation``):
-    samples (rng) or scores ``target`` (ref -> group). Returns (ref -> group, log q_a)."""
-    col = {k: c for c, k in enumerate(sorted(state.types[t].parts))}
+    samples (rng) or scores ``target`` (ref -> group). ``objects(ref)`` gives an instance's ``_objects`` and
+    ``part_ids`` the type's parts. Returns (ref -> group, log q_a)."""
+    col = {k: c for c, k in enumerate(sorted(part_ids))}
     refs = [i, j, *order]
-    objs = [_objects(problem, state, ref) for ref in refs]
+    objs = [objects(ref) for ref in refs]
     start = np.cumsum([0] + [len(ks) for ks, _, _ in objs])
     cols = np.array([col[k] for ks, _, _ in objs for k in ks], dtype=np.int64)
     u = np.concatenate([o[1] for o in objs]) if start[-1] else np.zeros((0, 2))
@@ -129,35 +146,38 @@ def _allocation(problem, state, t, i, j, order, rng=None, target=None):
 
 def _part_first_object(state, t):
     """Part id -> its first object (scene, object index), a canonical order of a type's parts."""
+    return _first_objects((s, state.scenes[s].instances[j]) for s, j in _refs(state, {t}))
+
+
+def _first_objects(instances_by_scene, rename=None):
+    """``_part_first_object`` over (scene, instance) pairs, their part ids mapped by ``rename`` when given."""
     first = {}
-    for s, sc in enumerate(state.scenes):
-        for inst in sc.instances:
-            if inst.type == t:
-                for k, i in inst.parts:
-                    first[k] = min(first.get(k, (s, i)), (s, i))
+    for s, inst in instances_by_scene:
+        for k, i in inst.parts:
+            k = k if rename is None else rename[k]
+            first[k] = min(first.get(k, (s, i)), (s, i))
     return first
 
 
-def _part_summary(problem, ts: I.TypeState):
+def _part_summary(problem, parts: dict):
     """Part id -> (mean relative position, label predictive (5.16), count), and the type's centroid."""
     cfg = problem.config
     out = {k: (q.sx / q.n, (q.counts + cfg.label_beta) / (q.n + problem.n_labels * cfg.label_beta), q.n)
-           for k, q in ts.parts.items()}
-    total = sum(q.n for q in ts.parts.values())
-    centroid = sum(q.sx for q in ts.parts.values()) / total if total else np.zeros(2)
+           for k, q in parts.items()}
+    total = sum(q.n for q in parts.values())
+    centroid = sum(q.sx for q in parts.values()) / total if total else np.zeros(2)
     return out, centroid
 
 
-def _matching(problem, state, ta, tb, rng=None, target=None):
-    """B's parts (first object order) each choose a free part of A or none: samples (rng) or scores ``target``
-    (B part -> A part or None). Returns (B part -> A part or None, log q_m)."""
-    a_sum, a_cen = _part_summary(problem, state.types[ta])
-    b_sum, b_cen = _part_summary(problem, state.types[tb])
-    first = _part_first_object(state, tb)
+def _matching(problem, parts_a: dict, parts_b: dict, first_b: dict, rng=None, target=None):
+    """B's parts (in the order of their first objects ``first_b``) each choose a free part of A or none: samples
+    (rng) or scores ``target`` (B part -> A part or None). Returns (B part -> A part or None, log q_m)."""
+    a_sum, a_cen = _part_summary(problem, parts_a)
+    b_sum, b_cen = _part_summary(problem, parts_b)
     free = sorted(a_sum)
     radius_a = {a: float(np.linalg.norm(a_sum[a][0] - a_cen)) for a in free}
     matching, log_q = {}, 0.0
-    for b in sorted(b_sum, key=first.get):
+    for b in sorted(b_sum, key=first_b.get):
         mu_b, lab_b, _ = b_sum[b]
         r_b = float(np.linalg.norm(mu_b - b_cen))
         options = [None] + free
@@ -183,14 +203,14 @@ class _FrameFit(NamedTuple):
     sd: float
 
 
-def _frame_fit(problem, state, ta, tb, matching) -> _FrameFit:
-    """Weighted Procrustes fit of B's matched part means onto A's, with scales from the parts' spreads."""
+def _frame_fit(problem, types_a: dict, types_b: dict, matching) -> _FrameFit:
+    """Weighted Procrustes fit of B's matched part means onto A's (parts ``types_a``, ``types_b``), with scales
+    from the parts' spreads."""
     cfg = problem.config
     pairs = [(a, b) for b, a in matching.items() if a is not None]
-    types_a, types_b = state.types[ta].parts, state.types[tb].parts
     if not pairs:
-        _, a_cen = _part_summary(problem, state.types[ta])
-        _, b_cen = _part_summary(problem, state.types[tb])
+        _, a_cen = _part_summary(problem, types_a)
+        _, b_cen = _part_summary(problem, types_b)
         return _FrameFit(None, 0.0, a_cen, b_cen, cfg.split_frame_sd)
     pa = np.array([types_a[a].sx / types_a[a].n for a, _ in pairs])
     pb = np.array([types_b[b].sx / types_b[b].n for _, b in pairs])
@@ -225,18 +245,78 @@ def _frame_log_q(fit: _FrameFit, g) -> float:
     return log_phi - 0.5 * float(d @ d) / fit.sd**2 - math.log(2 * math.pi * fit.sd**2)
 
 
-def _group_centre(problem, state, refs) -> np.ndarray:
-    """Mean relative position of the objects of ``refs`` (zero when they have none)."""
-    u = [_objects(problem, state, r)[1] for r in refs]
+
+def _group_centre(objects, refs) -> np.ndarray:
+    """Mean relative position of the objects of ``refs`` (``objects`` as for ``_allocation``; zero without any)."""
+    u = [objects(r)[1] for r in refs]
     u = np.concatenate(u) if u else np.zeros((0, 2))
     return u.mean(axis=0) if len(u) else np.zeros(2)
 
 
-def _split_frame_log_q(problem, merged, group1, g) -> float:
-    """log q_s(g | M, groups): phi uniform, t ~ N(c_1, split_frame_sd^2 I)."""
+def _split_frame_log_q(problem, centre, g) -> float:
+    """log q_s(g | M, groups): phi uniform, t ~ N(c_1, split_frame_sd^2 I), c_1 = ``centre`` of group 1."""
     sd = problem.config.split_frame_sd
-    d = g[1] - _group_centre(problem, merged, group1)
+    d = g[1] - centre
     return -math.log(2 * math.pi) - 0.5 * float(d @ d) / sd**2 - math.log(2 * math.pi * sd**2)
+
+
+# --- the log joint of a re-typed state in closed form ---------------------------------------------------------
+
+def _moved(n, sx, sxx, g):
+    """(sx', sxx') of n relative positions mapped to u' = R(phi) u + t (g = (phi, t)): sx' = R sx + n t and
+    sxx' = R sxx R^T + R sx t^T + t sx^T R^T + n t t^T (issue 10, item 1)."""
+    phi, t = g
+    r = M.rotation(phi)
+    rs = r @ sx
+    return rs + n * t, r @ sxx @ r.T + np.outer(rs, t) + np.outer(t, rs) + n * np.outer(t, t)
+
+
+def _inverse(g):
+    """The frame map undoing g: u = R(-phi) (u' - t)."""
+    phi, t = g
+    return -phi, -(M.rotation(-phi) @ t)
+
+
+def _stats_by_part(problem, objs) -> dict:
+    """Part id -> (n, sx, sxx, counts) of the relative positions in ``objs`` (``_objects`` triples)."""
+    ks = np.array([k for o in objs for k in o[0]], dtype=np.int64)
+    if not len(ks):
+        return {}
+    u = np.concatenate([o[1] for o in objs])
+    labels = np.concatenate([o[2] for o in objs]).astype(np.int64)
+    out = {}
+    for k in np.unique(ks).tolist():
+        rows = ks == k
+        uk = u[rows]
+        out[k] = (int(rows.sum()), uk.sum(axis=0), uk.T @ uk,
+                  np.bincount(labels[rows], minlength=problem.n_labels).astype(float))
+    return out
+
+
+def _log_joint_with(problem, state, changed: dict, poses) -> float:
+    """log p of ``state`` with the types in ``changed`` (id -> (instances, parts); 0 instances: the type is gone)
+    replaced and some instances at new ``poses`` ((scene, position) -> pose). Only the types' terms (5.13-5.16)
+    and the CRP term (5.12) change: the scene factors (5.10) keep their numbers of instances and noise objects,
+    and are zero (-inf) where a moved pose leaves its table. ``state``'s log joint must be finite (every state a
+    chain visits is)."""
+    if not all(M.pose_on_table(p, problem.data.scenes[s]) for (s, _), p in poses.items()):
+        return -math.inf
+    cfg = problem.config
+    sizes = {t: ts.n_instances for t, ts in state.types.items()}
+    delta = 0.0
+    for t, (n, parts) in changed.items():
+        if t in state.types:
+            delta -= state.types[t].log_term
+        if n:
+            delta += I.type_log_term(cfg, n, parts)
+            sizes[t] = n
+        else:
+            sizes.pop(t, None)
+    return state.log_joint + delta + M.crp_term(list(sizes.values()), cfg.alpha_t) - state.crp
+
+
+def _pose(state, ref):
+    return state.scenes[ref[0]].instances[ref[1]].pose
 
 
 # --- the moves ------------------------------------------------------------------------------------------------
@@ -267,57 +347,108 @@ def _type_of(state, ref):
 
 
 class Move(NamedTuple):
-    """A merge or split: the new state, log q of the forward choices, log q of the reverse move's choices, the
-    frame g and what the reverse move must choose (the groups for a split, the matching for a merge)."""
+    """A merge or split: the proposed state (an ``I.Deferred`` for the type moves, a state for the part moves),
+    log q of the forward choices, log q of the reverse move's choices, the frame g and what the reverse move
+    must choose (the groups for a split, the matching for a merge)."""
 
-    state: I.State
+    proposed: object
     log_fwd: float
     log_rev: float
     g: tuple
     reverse: dict
 
+    @property
+    def state(self) -> I.State:
+        """The proposed state, built if deferred."""
+        return self.proposed.state() if isinstance(self.proposed, I.Deferred) else self.proposed
+
 
 def merge(rng, problem, split_state, choice: MergeSplit, matching=None, g=None) -> Move:
-    """Merge type t_j into t_i, sampling the matching and the frame unless given."""
+    """Merge type t_j into t_i, sampling the matching and the frame unless given. The merged state's log joint
+    comes from the moved part statistics (``_moved``, ``_log_joint_with``); the state is built (every instance
+    of t_j re-typed) only when the move is accepted."""
     ta, tb = _type_of(split_state, choice.i), _type_of(split_state, choice.j)
+    a_type, b_type = split_state.types[ta], split_state.types[tb]
+    first_b = _part_first_object(split_state, tb)
     if matching is None:
-        matching, log_m = _matching(problem, split_state, ta, tb, rng=rng)
+        matching, log_m = _matching(problem, a_type.parts, b_type.parts, first_b, rng=rng)
     else:
-        _, log_m = _matching(problem, split_state, ta, tb, target=matching)
-    fit = _frame_fit(problem, split_state, ta, tb, matching)
+        _, log_m = _matching(problem, a_type.parts, b_type.parts, first_b, target=matching)
+    fit = _frame_fit(problem, a_type.parts, b_type.parts, matching)
     g = _frame_draw(rng, fit) if g is None else g
     log_g = _frame_log_q(fit, g)
     group1 = _refs(split_state, {tb})
-    edit = _Renamer(problem, split_state, ta)
-    rename = {b: (a if a is not None else edit.new_part()) for b, a in sorted(matching.items())}
-    merged = edit.retype(group1, lambda p: _forward(p, g), rename.get)
-    target = {r: int(r in group1) for r in choice.order}
-    _, log_a = _allocation(problem, merged, ta, choice.i, choice.j, choice.order, target=target)
+    next_part = a_type.next_part
+    rename = {}
+    for b, a in sorted(matching.items()):
+        rename[b] = a if a is not None else next_part
+        next_part += a is None
+    parts = dict(a_type.parts)
+    for b, k in rename.items():
+        q, old = b_type.parts[b], parts.get(k)
+        sx, sxx = _moved(q.n, q.sx, q.sxx, g)
+        if old is not None:
+            sx, sxx = old.sx + sx, old.sxx + sxx
+        parts[k] = I.part_with_stats(problem, q.n + (old.n if old else 0), sx, sxx,
+                                     q.counts + (old.counts if old else 0.0))
+    poses = {r: _forward(_pose(split_state, r), g) for r in group1}
+    log_joint = _log_joint_with(problem, split_state, {ta: (a_type.n_instances + b_type.n_instances, parts),
+                                                       tb: (0, {})}, poses)
+
+    def objects(ref):
+        if ref not in poses:
+            return _objects(problem, split_state, ref)
+        inst = split_state.scenes[ref[0]].instances[ref[1]]
+        return _objects_at(problem, ref[0], [(rename[k], i) for k, i in inst.parts], poses[ref])
+
+    def build():
+        edit = _Renamer(problem, split_state, ta)
+        edit.ty[2] = next_part
+        return edit.retype(group1, lambda p: _forward(p, g), rename.get)
+
+    target = {r: int(r in poses) for r in choice.order}
+    _, log_a = _allocation(problem, objects, parts, choice.i, choice.j, choice.order, target=target)
     groups = target | {choice.i: 0, choice.j: 1}
-    return Move(merged, log_m + log_g, log_a + _split_frame_log_q(problem, merged, group1, g), g, groups)
+    log_s = _split_frame_log_q(problem, _group_centre(objects, group1), g)
+    return Move(I.Deferred(log_joint, build), log_m + log_g, log_a + log_s, g, groups)
 
 
 def split(rng, problem, merged_state, choice: MergeSplit, groups=None, g=None) -> Move:
-    """Split type t_i = t_j, sampling the allocation and the frame unless given."""
+    """Split type t_i = t_j, sampling the allocation and the frame unless given. As for ``merge``, the split
+    state's log joint comes from the part statistics (group 1's subtracted from the merged parts and moved into
+    the new type's frame); the state is built only when the move is accepted."""
     t = _type_of(merged_state, choice.i)
-    if groups is None:
-        groups, log_a = _allocation(problem, merged_state, t, choice.i, choice.j, choice.order, rng=rng)
-    else:
-        groups, log_a = _allocation(problem, merged_state, t, choice.i, choice.j, choice.order, target=groups)
+    merged_type = merged_state.types[t]
+    objects = functools.partial(_objects, problem, merged_state)
+    groups, log_a = _allocation(problem, objects, merged_type.parts, choice.i, choice.j, choice.order,
+                                rng=rng if groups is None else None, target=groups)
     group1 = [r for r in _refs(merged_state, {t}) if groups[r] == 1]
+    centre = _group_centre(objects, group1)
     if g is None:
-        c1 = _group_centre(problem, merged_state, group1)
-        g = (float(rng.uniform(-math.pi, math.pi)), c1 + rng.normal(0, problem.config.split_frame_sd, 2))
-    log_s = _split_frame_log_q(problem, merged_state, group1, g)
+        g = (float(rng.uniform(-math.pi, math.pi)), centre + rng.normal(0, problem.config.split_frame_sd, 2))
+    log_s = _split_frame_log_q(problem, centre, g)
     tb = merged_state.next_type
-    edit = _Renamer(problem, merged_state, tb, new_type=True)
-    rename = {k: edit.new_part() for k in sorted({k for s, p in group1
-                                                   for k, _ in merged_state.scenes[s].instances[p].parts})}
-    state = edit.retype(group1, lambda p: _backward(p, g), rename.get)
-    matching = {b: (k if k in state.types[t].parts else None) for k, b in rename.items()}
-    _, log_m = _matching(problem, state, t, tb, target=matching)
-    log_g = _frame_log_q(_frame_fit(problem, state, t, tb, matching), g)
-    return Move(state, log_a + log_s, log_m + log_g, g, matching)
+    insts1 = [(s, merged_state.scenes[s].instances[p]) for s, p in group1]
+    rename = {k: c for c, k in enumerate(sorted({k for _, inst in insts1 for k, _ in inst.parts}))}
+    kept, new_parts, inverse = dict(merged_type.parts), {}, _inverse(g)
+    for k, (n, sx, sxx, counts) in _stats_by_part(problem, [objects(r) for r in group1]).items():
+        q = kept.pop(k)
+        if q.n > n:
+            kept[k] = I.part_with_stats(problem, q.n - n, q.sx - sx, q.sxx - sxx, q.counts - counts)
+        new_parts[rename[k]] = I.part_with_stats(problem, n, *_moved(n, sx, sxx, inverse), counts)
+    poses = {r: _backward(inst.pose, g) for r, (_, inst) in zip(group1, insts1)}
+    log_joint = _log_joint_with(problem, merged_state, {t: (merged_type.n_instances - len(group1), kept),
+                                                        tb: (len(group1), new_parts)}, poses)
+    matching = {b: (k if k in kept else None) for k, b in rename.items()}
+    _, log_m = _matching(problem, kept, new_parts, _first_objects(insts1, rename), target=matching)
+    log_g = _frame_log_q(_frame_fit(problem, kept, new_parts, matching), g)
+
+    def build():
+        edit = _Renamer(problem, merged_state, tb, new_type=True)
+        edit.ty[2] = len(rename)
+        return edit.retype(group1, lambda p: _backward(p, g), rename.get)
+
+    return Move(I.Deferred(log_joint, build), log_a + log_s, log_m + log_g, g, matching)
 
 
 class _Renamer:
@@ -345,7 +476,7 @@ class _Renamer:
 
 def propose_merge_split(rng, problem: I.Problem, state: I.State):
     """One merge or split proposal: ("merge" or "split", (new state, log proposal ratio)), or (None, None) when
-    fewer than two instances exist or some scene is held fixed."""
+    fewer than two instances exist or some scene is held fixed. The new state is deferred (``I.Deferred``)."""
     if len(problem.movable) != len(problem.data.scenes):
         return None, None
     choice = _choose(rng, state)
@@ -353,7 +484,7 @@ def propose_merge_split(rng, problem: I.Problem, state: I.State):
         return None, None
     kind, move = ("merge", merge) if _type_of(state, choice.i) != _type_of(state, choice.j) else ("split", split)
     m = move(rng, problem, state, choice)
-    return kind, (m.state, m.log_rev - m.log_fwd)
+    return kind, (m.proposed, m.log_rev - m.log_fwd)
 
 
 # --- merge / split of two parts of one type ---------------------------------------------------------------------

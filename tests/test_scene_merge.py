@@ -1,5 +1,6 @@
 """Per-move checks of the type-level moves (inference/scene_merge.py): merge / split and the type-frame shift."""
 
+import functools
 import itertools
 import math
 
@@ -50,6 +51,10 @@ def test_merge_and_split_are_each_others_exact_reverse(trained):
             fwd = G.split(rng, problem, state, choice)
             back = G.merge(None, problem, fwd.state, choice, matching=fwd.reverse, g=fwd.g)
             kinds.add("split")
+        # the closed-form log joint is the built state's (from a state of finite joint, as a chain's are)
+        assert fwd.proposed.log_joint == pytest.approx(fwd.state.log_joint, abs=1e-8)
+        if np.isfinite(fwd.state.log_joint):
+            assert back.proposed.log_joint == pytest.approx(state.log_joint, abs=1e-8)
         assert _canonical(back.state) == _canonical(state)
         assert back.state.log_joint == pytest.approx(state.log_joint, abs=1e-8)
         assert back.log_fwd == pytest.approx(fwd.log_rev, abs=1e-9)
@@ -67,19 +72,22 @@ def test_allocation_and_matching_are_distributions(trained):
     big = max(state.types, key=lambda t: state.types[t].n_instances)
     refs = G._refs(state, {big})
     i, j, others = refs[0], refs[1], refs[2:7]
-    total = sum(math.exp(G._allocation(problem, state, big, i, j, others, target=dict(zip(others, groups)))[1])
+    objects = functools.partial(G._objects, problem, state)
+    parts = state.types[big].parts
+    total = sum(math.exp(G._allocation(problem, objects, parts, i, j, others, target=dict(zip(others, groups)))[1])
                 for groups in itertools.product((0, 1), repeat=len(others)))
     assert len(others) >= 3 and total == pytest.approx(1.0, abs=1e-9)
     ta, tb = sorted(state.types, key=lambda t: -len(state.types[t].parts))[:2]
     a_parts, b_parts = sorted(state.types[ta].parts), sorted(state.types[tb].parts)
+    args = (problem, state.types[ta].parts, state.types[tb].parts, G._part_first_object(state, tb))
     total = 0.0
     for assign in itertools.product([None] + a_parts, repeat=len(b_parts)):
         used = [a for a in assign if a is not None]
         if len(used) == len(set(used)):
-            total += math.exp(G._matching(problem, state, ta, tb, target=dict(zip(b_parts, assign)))[1])
+            total += math.exp(G._matching(*args, target=dict(zip(b_parts, assign)))[1])
     assert len(b_parts) >= 2 and total == pytest.approx(1.0, abs=1e-9)
-    matching, log_q = G._matching(problem, state, ta, tb, rng=rng)
-    assert G._matching(problem, state, ta, tb, target=matching)[1] == pytest.approx(log_q, abs=1e-12)
+    matching, log_q = G._matching(*args, rng=rng)
+    assert G._matching(*args, target=matching)[1] == pytest.approx(log_q, abs=1e-12)
 
 
 @pytest.mark.parametrize("n_pairs", [0, 1, 3])
@@ -107,8 +115,9 @@ def test_type_frame_keeps_every_relative_position(trained):
     problem, state = trained
     rng = np.random.default_rng(4)
     t = max(state.types, key=lambda t: state.types[t].n_instances)
-    new, log_q = G.propose_type_frame(rng, problem, state, t)
-    assert log_q == 0.0
+    proposed, log_q = G.propose_type_frame(rng, problem, state, t)
+    new = proposed.state()
+    assert log_q == 0.0 and proposed.log_joint == pytest.approx(new.log_joint, abs=1e-8)
     moved = [(a.pose, b.pose) for sa, sb in zip(state.scenes, new.scenes)
              for a, b in zip(sa.instances, sb.instances) if a.type == t]
     assert moved and all(not np.allclose(a, b) for a, b in moved)
