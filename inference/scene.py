@@ -99,6 +99,7 @@ def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Proble
 
 # --- building states ------------------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=16)
 def nw_args(config: M.SceneConfig) -> tuple:
     """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py)."""
     v0 = float(config.nw_nu0)
@@ -119,8 +120,26 @@ def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
     off = problem.off_table[s]
     if off and not off.isdisjoint(noise):
         return -math.inf
-    return (M.scene_log_factor(len(noise), len(instances), scene.area, problem.n_labels, problem.config)
-            - math.lgamma(scene.n_objects + 1))
+    return _scene_counts_factor(len(noise), len(instances), scene.area, problem.n_labels, problem.config,
+                                scene.n_objects)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _scene_counts_factor(n_eps, n_m, area, n_labels, config, n_objects) -> float:
+    """The scene factor (5.10) of a scene with these counts, less log n_objects! (its poses on the table)."""
+    return M.scene_log_factor(n_eps, n_m, area, n_labels, config) - math.lgamma(n_objects + 1)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _ibp_term(n_instances: int, part_counts: tuple, alpha_p: float, c_p: float) -> float:
+    """``models.scene.ibp_structure_term``, remembered: most moves leave a type's counts as they were."""
+    return M.ibp_structure_term(n_instances, part_counts, alpha_p, c_p)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _crp_term(type_sizes: tuple, alpha_t: float) -> float:
+    """``models.scene.crp_term``, remembered."""
+    return M.crp_term(type_sizes, alpha_t)
 
 
 class Edit:
@@ -242,14 +261,14 @@ class Edit:
                 types.pop(t, None)
                 continue
             types[t] = TypeState(n_inst, parts, next_part, type_log_term(cfg, n_inst, parts), {})
-        crp = M.crp_term([ts.n_instances for ts in types.values()], cfg.alpha_t) if self.types else old.crp
+        crp = _crp_term(tuple([ts.n_instances for ts in types.values()]), cfg.alpha_t) if self.types else old.crp
         total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
         return State(tuple(scenes), types, self.next_type, crp, total)
 
 
 def type_log_term(config: M.SceneConfig, n_instances: int, parts: dict) -> float:
     """A type's factor of the joint: its IBP structure term (5.13, 5.14) plus its parts' log marginals."""
-    term = M.ibp_structure_term(n_instances, [q.n for q in parts.values()], config.alpha_p, config.c_p)
+    term = _ibp_term(n_instances, tuple([q.n for q in parts.values()]), config.alpha_p, config.c_p)
     return term + sum(q.log_ml for q in parts.values())
 
 
