@@ -99,11 +99,18 @@ def make_problem(data: SceneData, config: M.SceneConfig, movable=None) -> Proble
 
 # --- building states ------------------------------------------------------------------------------------------
 
-@functools.lru_cache(maxsize=16)
 def nw_args(config: M.SceneConfig) -> tuple:
-    """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py)."""
-    v0 = float(config.nw_nu0)
-    return float(config.nw_kappa0), v0, float(config.nw_t0), float(config.label_beta), M.nw_gamma_table(v0)
+    """The kernels' prior argument: (kappa0, nu0, t0, beta, the NW gamma table of models/scene.py), made once per
+    config object (remembered by identity: hashing the config would cost more than building the tuple)."""
+    held = _NW_ARGS.get(id(config))
+    if held is None or held[0] is not config:
+        v0 = float(config.nw_nu0)
+        held = _NW_ARGS[id(config)] = (config, (float(config.nw_kappa0), v0, float(config.nw_t0),
+                                                float(config.label_beta), M.nw_gamma_table(v0)))
+    return held[1]
+
+
+_NW_ARGS: dict = {}  # id(config) -> (config, nw_args); the config is kept so that its id is not reused
 
 
 def _part_log_ml(n, sx, sxx, counts, config) -> float:
@@ -120,13 +127,16 @@ def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
     off = problem.off_table[s]
     if off and not off.isdisjoint(noise):
         return -math.inf
-    return _scene_counts_factor(len(noise), len(instances), scene.area, problem.n_labels, problem.config,
-                                scene.n_objects)
+    cfg = problem.config
+    return _scene_counts_factor(len(noise), len(instances), scene.area, problem.n_labels, scene.n_objects,
+                                cfg.alpha_eps, cfg.alpha_c)
 
 
 @functools.lru_cache(maxsize=1 << 16)
-def _scene_counts_factor(n_eps, n_m, area, n_labels, config, n_objects) -> float:
-    """The scene factor (5.10) of a scene with these counts, less log n_objects! (its poses on the table)."""
+def _scene_counts_factor(n_eps, n_m, area, n_labels, n_objects, alpha_eps, alpha_c) -> float:
+    """The scene factor (5.10) of a scene with these counts, less log n_objects! (its poses on the table); keyed
+    by the two config fields it reads (``models.scene.scene_log_factor``), not by the config."""
+    config = M.SceneConfig(alpha_eps=alpha_eps, alpha_c=alpha_c)
     return M.scene_log_factor(n_eps, n_m, area, n_labels, config) - math.lgamma(n_objects + 1)
 
 

@@ -117,9 +117,8 @@ def _objects(problem, state, ref):
 def _objects_at(problem, s, parts, pose):
     """``_objects`` of an instance of scene s with these (part, object) pairs at ``pose``."""
     scene = problem.data.scenes[s]
-    idx = np.array([i for _, i in parts], dtype=np.int64)
-    u = M.to_cover_frame(scene.xy[idx], pose).reshape(-1, 2)
-    return [k for k, _ in parts], u, scene.labels[idx]
+    idx = [i for _, i in parts]
+    return [k for k, _ in parts], K.cover_frame(scene.xy[idx], *pose), scene.labels[idx]  # ``M.to_cover_frame``
 
 
 def _allocation(problem, objects, part_ids, i, j, order, rng=None, target=None):
@@ -395,6 +394,7 @@ def merge(rng, problem, split_state, choice: MergeSplit, matching=None, g=None) 
     log_joint = _log_joint_with(problem, split_state, {ta: (a_type.n_instances + b_type.n_instances, parts),
                                                        tb: (0, {})}, poses)
 
+    @functools.cache
     def objects(ref):
         if ref not in poses:
             return _objects(problem, split_state, ref)
@@ -419,7 +419,7 @@ def split(rng, problem, merged_state, choice: MergeSplit, groups=None, g=None) -
     the new type's frame); the state is built only when the move is accepted."""
     t = _type_of(merged_state, choice.i)
     merged_type = merged_state.types[t]
-    objects = functools.partial(_objects, problem, merged_state)
+    objects = functools.cache(functools.partial(_objects, problem, merged_state))
     groups, log_a = _allocation(problem, objects, merged_type.parts, choice.i, choice.j, choice.order,
                                 rng=rng if groups is None else None, target=groups)
     group1 = [r for r in _refs(merged_state, {t}) if groups[r] == 1]
