@@ -407,3 +407,33 @@ def test_scale_move_keeps_the_predictive_law_of_a_single_object_types_spread():
     for got, w in zip(means.T, want):
         se = got.std(ddof=1) / math.sqrt(len(got))
         assert abs(got.mean() - w) < 4 * se, (got.mean(), w, se)
+
+
+def test_moved_statistics_are_those_of_the_moved_points():
+    """sx' = R sx + n t and sxx' = R sxx R^T + R sx t^T + t sx^T R^T + n t t^T are the statistics of the points
+    R u + t, and the inverse map gives the points back."""
+    rng = np.random.default_rng(5)
+    u = rng.normal(0, 0.1, (7, 2))
+    g = (0.7, np.array([0.03, -0.12]))
+    moved = u @ M.rotation(g[0]).T + g[1]
+    sx, sxx = G._moved(len(u), u.sum(0), u.T @ u, g)
+    np.testing.assert_allclose(sx, moved.sum(0), atol=1e-14)
+    np.testing.assert_allclose(sxx, moved.T @ moved, atol=1e-14)
+    back = G._moved(len(u), sx, sxx, G._inverse(g))
+    np.testing.assert_allclose(back[0], u.sum(0), atol=1e-14)
+    np.testing.assert_allclose(back[1], u.T @ u, atol=1e-14)
+
+
+def test_a_deferred_state_is_built_only_when_accepted_and_once(trained):
+    _, state = trained
+    built = []
+
+    def build():
+        built.append(1)
+        return state
+
+    rng = np.random.default_rng(6)
+    assert I.accept(rng, state, (I.Deferred(-math.inf, build), 0.0)) == (state, False) and not built
+    proposed = I.Deferred(state.log_joint + 50.0, build)
+    assert I.accept(rng, state, (proposed, 0.0)) == (state, True) and built == [1]
+    assert proposed.state() is state and built == [1]
