@@ -346,8 +346,7 @@ def _type_of(state, ref):
 
 
 class Move(NamedTuple):
-    """A merge or split: the proposed state (an ``I.Deferred`` for the type moves, a state for the part moves),
-    log q of the forward choices, log q of the reverse move's choices, the frame g and what the reverse move
+    """A merge or split (of types or of parts): the proposed state (an ``I.Deferred``), log q of the forward choices, log q of the reverse move's choices, the frame g and what the reverse move
     must choose (the groups for a split, the matching for a merge)."""
 
     proposed: object
@@ -493,11 +492,10 @@ def _members(problem, state, t):
     """Every association of type t as (scene, position, part, object, u, label), in canonical order."""
     out = []
     for s, sc in enumerate(state.scenes):
-        scene = problem.data.scenes[s]
         for j, inst in enumerate(sc.instances):
-            if inst.type == t:
-                for k, i in inst.parts:
-                    out.append((s, j, k, i, M.to_cover_frame(scene.xy[i], inst.pose), int(scene.labels[i])))
+            if inst.type == t and inst.parts:
+                ks, u, labels = _objects_at(problem, s, inst.parts, inst.pose)
+                out.extend((s, j, k, i, row, int(label)) for k, (_, i), row, label in zip(ks, inst.parts, u, labels))
     return out
 
 
@@ -551,20 +549,41 @@ def part_merge(problem, state, t, a, b, order) -> Move:
     target = {_key(m): int(m[2] == kb) for m in order}
     groups, log_q = _part_allocation(problem, a, b, order, target=target)
     moved = sorted(m[:2] for m in members if m[2] == kb)
-    new = _Renamer(problem, state, t).retype(moved, lambda p: p, lambda k: ka if k == kb else k)
-    sel_merge, sel_split = _part_selection(len(state.types[t].parts), len(moved), len(order) + 2 - len(moved))
-    return Move(new, sel_merge, sel_split + log_q, None, groups)
+    ts = state.types[t]
+    parts = dict(ts.parts)
+    qa, qb = parts[ka], parts.pop(kb)
+    parts[ka] = I.part_with_stats(problem, qa.n + qb.n, qa.sx + qb.sx, qa.sxx + qb.sxx, qa.counts + qb.counts)
+    log_joint = _log_joint_with(problem, state, {t: (ts.n_instances, parts)}, {})
+
+    def build():
+        return _Renamer(problem, state, t).retype(moved, lambda p: p, lambda k: ka if k == kb else k)
+
+    sel_merge, sel_split = _part_selection(len(ts.parts), len(moved), len(order) + 2 - len(moved))
+    return Move(I.Deferred(log_joint, build), sel_merge, sel_split + log_q, None, groups)
 
 
 def part_split(rng, problem, state, t, a, b, order, groups=None) -> Move:
     """Split the part shared by members a and b, allocating ``order`` (sampled unless ``groups`` is given)."""
     groups, log_q = _part_allocation(problem, a, b, order, rng=rng if groups is None else None, target=groups)
-    edit = _Renamer(problem, state, t)
-    k_new = edit.new_part()
-    moved = sorted(m[:2] for m in order + [b] if groups[_key(m)] == 1)
-    new = edit.retype(moved, lambda p: p, lambda k: k_new if k == a[2] else k)
-    sel_merge, sel_split = _part_selection(len(state.types[t].parts) + 1, len(order) + 2 - len(moved), len(moved))
-    return Move(new, sel_split + log_q, sel_merge, None, {})
+    group1 = [m for m in order + [b] if groups[_key(m)] == 1]
+    moved = sorted(m[:2] for m in group1)
+    ts = state.types[t]
+    u = np.array([m[4] for m in group1])
+    counts = np.bincount([m[5] for m in group1], minlength=problem.n_labels).astype(float)
+    n, sx, sxx = len(group1), u.sum(axis=0), u.T @ u
+    q = ts.parts[a[2]]
+    parts = dict(ts.parts)
+    parts[a[2]] = I.part_with_stats(problem, q.n - n, q.sx - sx, q.sxx - sxx, q.counts - counts)
+    parts[ts.next_part] = I.part_with_stats(problem, n, sx, sxx, counts)
+    log_joint = _log_joint_with(problem, state, {t: (ts.n_instances, parts)}, {})
+
+    def build():
+        edit = _Renamer(problem, state, t)
+        k_new = edit.new_part()
+        return edit.retype(moved, lambda p: p, lambda k: k_new if k == a[2] else k)
+
+    sel_merge, sel_split = _part_selection(len(ts.parts) + 1, len(order) + 2 - len(moved), len(moved))
+    return Move(I.Deferred(log_joint, build), sel_split + log_q, sel_merge, None, {})
 
 
 def propose_part_merge_split(rng, problem: I.Problem, state: I.State):
@@ -605,4 +624,4 @@ def propose_part_merge_split(rng, problem: I.Problem, state: I.State):
     others = [m for m in members if m[2] in (a[2], b[2]) and m is not a and m is not b]
     order = [others[p] for p in rng.permutation(len(others))]
     m = move(problem, state, t, a, b, order)
-    return kind, (None if m is None else (m.state, m.log_rev - m.log_fwd))
+    return kind, (None if m is None else (m.proposed, m.log_rev - m.log_fwd))

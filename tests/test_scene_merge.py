@@ -222,6 +222,8 @@ def test_part_merge_and_split_are_each_others_exact_reverse():
                 back = G.part_merge(problem, fwd.state, 0, new[G._key(a)], new[G._key(b)],
                                     [new[G._key(m)] for m in order])
             kinds.add(a[2] != b[2])
+            assert fwd.proposed.log_joint == pytest.approx(fwd.state.log_joint, abs=1e-9)
+            assert back.proposed.log_joint == pytest.approx(state.log_joint, abs=1e-9)
             assert _blocks(back.state) == _blocks(state)
             assert back.state.log_joint == pytest.approx(state.log_joint, abs=1e-9)
             assert (back.log_fwd, back.log_rev) == pytest.approx((fwd.log_rev, fwd.log_fwd), abs=1e-12)
