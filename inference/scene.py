@@ -259,14 +259,16 @@ class Edit:
             scenes[s] = SceneState(tuple(insts), frozenset(noise), factor)
         types = dict(old.types)
         cfg = self.p.config
+        nw = nw_args(cfg)
         for t, (n_inst, parts, next_part) in self.types.items():
             for tt, k in self.touched_parts:
                 if tt == t:
                     part = parts[k]
                     if part.n == 0:
                         del parts[k]
-                    else:
-                        parts[k] = part._replace(log_ml=_part_log_ml(part.n, part.sx, part.sxx, part.counts, cfg))
+                    else:  # ``_part_log_ml`` on statistics that are float arrays already (``_part_update``)
+                        log_ml = K.part_log_ml(float(part.n), part.sx, part.sxx, part.counts, nw)
+                        parts[k] = Part(part.n, part.sx, part.sxx, part.counts, log_ml)
             if n_inst == 0:
                 types.pop(t, None)
                 continue
