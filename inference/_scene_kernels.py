@@ -314,20 +314,25 @@ def laplace_fit(x, mu, prec, iterations):
         dot += w[i] * (dm0 * dx0 + dm1 * dx1)
     th = math.atan2(cross, dot)
     p = np.array([xb0 - (math.cos(th) * mb0 - math.sin(th) * mb1), xb1 - (math.sin(th) * mb0 + math.cos(th) * mb1), th])
-    hess = np.zeros((3, 3))
+    hess, grad = np.zeros((3, 3)), np.zeros(3)
+    jac, pj = np.empty((2, 3)), np.empty((2, 3))
     for it in range(iterations + 1):
         c, s = math.cos(p[2]), math.sin(p[2])
         hess[:, :] = 0.0
-        grad = np.zeros(3)
+        grad[:] = 0.0
         for i in range(m):
             d0, d1 = x[i, 0] - p[0], x[i, 1] - p[1]
             r0 = c * d0 + s * d1 - mu[i, 0]
             r1 = -s * d0 + c * d1 - mu[i, 1]
-            jac = np.array([[-c, -s, -s * d0 + c * d1], [s, -c, -c * d0 - s * d1]])
-            pr = prec[i]
-            pj = pr @ jac
-            hess += jac.T @ pj
-            grad += pj[0] * r0 + pj[1] * r1
+            jac[0, 0], jac[0, 1], jac[0, 2] = -c, -s, -s * d0 + c * d1
+            jac[1, 0], jac[1, 1], jac[1, 2] = s, -c, -c * d0 - s * d1
+            for b in range(3):  # pj = P_i J (scalar loops: BLAS calls on 2 x 3 blocks cost more than the sums)
+                pj[0, b] = prec[i, 0, 0] * jac[0, b] + prec[i, 0, 1] * jac[1, b]
+                pj[1, b] = prec[i, 1, 0] * jac[0, b] + prec[i, 1, 1] * jac[1, b]
+            for a in range(3):
+                for b in range(3):
+                    hess[a, b] += jac[0, a] * pj[0, b] + jac[1, a] * pj[1, b]
+                grad[a] += pj[0, a] * r0 + pj[1, a] * r1
         if it == iterations:
             break
         p = p - np.linalg.solve(hess, grad)
