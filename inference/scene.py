@@ -291,8 +291,8 @@ def part_with_stats(problem: Problem, n: int, sx, sxx, counts) -> Part:
 
 class Deferred:
     """A proposed state known by its log joint alone, built (``state()``, once) only when ``accept`` takes it:
-    for the type-level moves, whose log joint follows from the part statistics in closed form while building
-    the state re-types every instance of a type."""
+    for the type and part merge / split moves and the type frame (``scene_merge``), whose log joint follows from
+    the part statistics in closed form while building the state re-types every instance they move."""
 
     __slots__ = ("_build", "_state", "log_joint")
 
