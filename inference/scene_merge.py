@@ -202,23 +202,23 @@ class _FrameFit(NamedTuple):
     sd: float
 
 
-def _frame_fit(problem, types_a: dict, types_b: dict, matching) -> _FrameFit:
-    """Weighted Procrustes fit of B's matched part means onto A's (parts ``types_a``, ``types_b``), with scales
+def _frame_fit(problem, parts_a: dict, parts_b: dict, matching) -> _FrameFit:
+    """Weighted Procrustes fit of B's matched part means onto A's (parts ``parts_a``, ``parts_b``), with scales
     from the parts' spreads."""
     cfg = problem.config
     pairs = [(a, b) for b, a in matching.items() if a is not None]
     if not pairs:
-        _, a_cen = _part_summary(problem, types_a)
-        _, b_cen = _part_summary(problem, types_b)
+        _, a_cen = _part_summary(problem, parts_a)
+        _, b_cen = _part_summary(problem, parts_b)
         return _FrameFit(None, 0.0, a_cen, b_cen, cfg.split_frame_sd)
-    pa = np.array([types_a[a].sx / types_a[a].n for a, _ in pairs])
-    pb = np.array([types_b[b].sx / types_b[b].n for _, b in pairs])
-    na = np.array([types_a[a].n for a, _ in pairs], dtype=float)
-    nb = np.array([types_b[b].n for _, b in pairs], dtype=float)
+    pa = np.array([parts_a[a].sx / parts_a[a].n for a, _ in pairs])
+    pb = np.array([parts_b[b].sx / parts_b[b].n for _, b in pairs])
+    na = np.array([parts_a[a].n for a, _ in pairs], dtype=float)
+    nb = np.array([parts_b[b].n for _, b in pairs], dtype=float)
     w = na * nb / (na + nb)
     a_bar, b_bar = w @ pa / w.sum(), w @ pb / w.sum()
     spread = [(np.trace(q.sxx) - q.sx @ q.sx / q.n + 2 * cfg.nw_t0) / (2 * (q.n + 1))
-              for q in [types_a[a] for a, _ in pairs] + [types_b[b] for _, b in pairs]]
+              for q in [parts_a[a] for a, _ in pairs] + [parts_b[b] for _, b in pairs]]
     sd = float(np.clip(math.sqrt(np.mean(spread) * (1 / na.sum() + 1 / nb.sum())), 0.002, cfg.split_frame_sd))
     db, da = pb - b_bar, pa - a_bar
     rms = math.sqrt(float(w @ np.sum(db**2, axis=1)) / w.sum())
@@ -242,7 +242,6 @@ def _frame_log_q(fit: _FrameFit, g) -> float:
                else float(I.log_vonmises(phi, fit.phi_hat, fit.kappa)))
     d = t - (fit.a - M.rotation(phi) @ fit.b)
     return log_phi - 0.5 * float(d @ d) / fit.sd**2 - math.log(2 * math.pi * fit.sd**2)
-
 
 
 def _group_centre(objects, refs) -> np.ndarray:
@@ -276,20 +275,19 @@ def _inverse(g):
     return -phi, -(M.rotation(-phi) @ t)
 
 
+def _stats(problem, u, labels) -> tuple:
+    """(n, sx, sxx, counts) of relative positions u (n, 2) with these labels."""
+    return len(u), u.sum(axis=0), u.T @ u, np.bincount(labels, minlength=problem.n_labels).astype(float)
+
+
 def _stats_by_part(problem, objs) -> dict:
-    """Part id -> (n, sx, sxx, counts) of the relative positions in ``objs`` (``_objects`` triples)."""
+    """Part id -> ``_stats`` of the relative positions in ``objs`` (``_objects`` triples)."""
     ks = np.array([k for o in objs for k in o[0]], dtype=np.int64)
     if not len(ks):
         return {}
     u = np.concatenate([o[1] for o in objs])
     labels = np.concatenate([o[2] for o in objs]).astype(np.int64)
-    out = {}
-    for k in np.unique(ks).tolist():
-        rows = ks == k
-        uk = u[rows]
-        out[k] = (int(rows.sum()), uk.sum(axis=0), uk.T @ uk,
-                  np.bincount(labels[rows], minlength=problem.n_labels).astype(float))
-    return out
+    return {k: _stats(problem, u[ks == k], labels[ks == k]) for k in np.unique(ks).tolist()}
 
 
 def _log_joint_with(problem, state, changed: dict, poses) -> float:
@@ -346,10 +344,11 @@ def _type_of(state, ref):
 
 
 class Move(NamedTuple):
-    """A merge or split (of types or of parts): the proposed state (an ``I.Deferred``), log q of the forward choices, log q of the reverse move's choices, the frame g and what the reverse move
-    must choose (the groups for a split, the matching for a merge)."""
+    """A merge or split (of types or of parts): the proposed state (deferred), log q of the forward choices, log q
+    of the reverse move's choices, the frame g and what the reverse move must choose (the groups for a split, the
+    matching for a merge)."""
 
-    proposed: object
+    proposed: I.Deferred
     log_fwd: float
     log_rev: float
     g: tuple
@@ -357,8 +356,8 @@ class Move(NamedTuple):
 
     @property
     def state(self) -> I.State:
-        """The proposed state, built if deferred."""
-        return self.proposed.state() if isinstance(self.proposed, I.Deferred) else self.proposed
+        """The proposed state, built (once) on first use."""
+        return self.proposed.state()
 
 
 def merge(rng, problem, split_state, choice: MergeSplit, matching=None, g=None) -> Move:
@@ -568,9 +567,7 @@ def part_split(rng, problem, state, t, a, b, order, groups=None) -> Move:
     group1 = [m for m in order + [b] if groups[_key(m)] == 1]
     moved = sorted(m[:2] for m in group1)
     ts = state.types[t]
-    u = np.array([m[4] for m in group1])
-    counts = np.bincount([m[5] for m in group1], minlength=problem.n_labels).astype(float)
-    n, sx, sxx = len(group1), u.sum(axis=0), u.T @ u
+    n, sx, sxx, counts = _stats(problem, np.array([m[4] for m in group1]), np.array([m[5] for m in group1]))
     q = ts.parts[a[2]]
     parts = dict(ts.parts)
     parts[a[2]] = I.part_with_stats(problem, q.n - n, q.sx - sx, q.sxx - sxx, q.counts - counts)
