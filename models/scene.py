@@ -52,6 +52,7 @@ from scipy.special import gammaln
 from spatialzoo.config import load_dataclass, number
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.models import conjugate, processes
+from spatialzoo.numeric import normal_factor
 
 
 @dataclass(frozen=True)
@@ -226,6 +227,13 @@ def log_joint(structure, data: SceneData, config: SceneConfig) -> float:
 
 # --- forward simulation -----------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=8)
+def _part_covariance_prior(nu0: float, t0: float):
+    """Sigma ~ IW(T0 = t0 I, nu0) (5.15), frozen once: scipy builds a frozen distribution's docstrings anew each
+    time, which cost more than the draws of a small simulation."""
+    return stats.invwishart(df=nu0, scale=t0 * np.eye(2))
+
+
 def sample_prior(rng: np.random.Generator, tables, labels, config: SceneConfig):
     """Simulate scenes from the model (5.1-5.7) on tables [(width, depth), ...]: (SceneData, structure).
 
@@ -236,7 +244,7 @@ def sample_prior(rng: np.random.Generator, tables, labels, config: SceneConfig):
     type_sizes: list[int] = []
     type_parts: list[list[dict]] = []  # per type, per part: {"m", "mu", "cov", "gamma"}
     scenes, structure = [], []
-    iw = stats.invwishart(df=config.nw_nu0, scale=config.nw_t0 * np.eye(2))
+    iw = _part_covariance_prior(config.nw_nu0, config.nw_t0)
     for s, (width, depth) in enumerate(tables):
         area = width * depth
         objects, insts = [], []
@@ -250,8 +258,8 @@ def sample_prior(rng: np.random.Generator, tables, labels, config: SceneConfig):
             active = [k for k, p in enumerate(type_parts[t]) if rng.random() < p["m"] / (n_t + config.c_p)]
             for _ in range(rng.poisson(config.c_p * config.alpha_p / (n_t + config.c_p))):
                 cov = np.atleast_2d(iw.rvs(random_state=rng))
-                mu = rng.multivariate_normal(np.zeros(2), cov / config.nw_kappa0)
-                type_parts[t].append({"m": 0, "mu": mu, "cov": cov,
+                mu = rng.standard_normal(2) @ normal_factor(cov / config.nw_kappa0).T
+                type_parts[t].append({"m": 0, "mu": mu, "factor": normal_factor(cov),
                                       "gamma": rng.dirichlet(np.full(n_labels, config.label_beta))})
                 active.append(len(type_parts[t]) - 1)
             type_sizes[t] += 1
@@ -260,7 +268,7 @@ def sample_prior(rng: np.random.Generator, tables, labels, config: SceneConfig):
             for k in active:
                 part = type_parts[t][k]
                 part["m"] += 1
-                u = rng.multivariate_normal(part["mu"], part["cov"])
+                u = part["mu"] + rng.standard_normal(2) @ part["factor"].T
                 lab = int(rng.choice(n_labels, p=part["gamma"] / part["gamma"].sum()))
                 assoc[k] = len(objects)
                 objects.append((to_scene_frame(u[None], pose)[0], lab))
@@ -286,7 +294,7 @@ def sample_objects(rng: np.random.Generator, structure, data: SceneData, config:
     Object counts and indices are kept; used by the joint-distribution (Geweke) test."""
     _check_structure(structure, data)
     n_labels = len(data.labels)
-    iw = stats.invwishart(df=config.nw_nu0, scale=config.nw_t0 * np.eye(2))
+    iw = _part_covariance_prior(config.nw_nu0, config.nw_t0)
     members: dict = {}
     for s, sc in enumerate(structure):
         for inst in sc:
@@ -297,10 +305,11 @@ def sample_objects(rng: np.random.Generator, structure, data: SceneData, config:
     labs = [rng.integers(n_labels, size=sc.n_objects) for sc in data.scenes]
     for key in sorted(members, key=repr):
         cov = np.atleast_2d(iw.rvs(random_state=rng))
-        mu = rng.multivariate_normal(np.zeros(2), cov / config.nw_kappa0)
+        mu = rng.standard_normal(2) @ normal_factor(cov / config.nw_kappa0).T
         gamma = rng.dirichlet(np.full(n_labels, config.label_beta))
+        factor = normal_factor(cov)
         for s, i, pose in members[key]:
-            xy[s][i] = to_scene_frame(rng.multivariate_normal(mu, cov)[None], pose)[0]
+            xy[s][i] = to_scene_frame((mu + rng.standard_normal(2) @ factor.T)[None], pose)[0]
             labs[s][i] = rng.choice(n_labels, p=gamma / gamma.sum())
     scenes = tuple(Scene(sc.id, sc.width, sc.depth, x.reshape(-1, 2), np.asarray(lab, dtype=np.int64))
                    for sc, x, lab in zip(data.scenes, xy, labs))
