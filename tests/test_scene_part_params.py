@@ -14,11 +14,13 @@ from spatialzoo.inference import scene as I
 from spatialzoo.inference import scene_part_params as PP
 from spatialzoo.models import conjugate as C
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import normal_factor
 
 CFG = M.SceneConfig(nw_t0=0.04, nw_kappa0=1.0)  # parts ~20 cm wide: poses wander over the tables within ~100 draws
 TABLES = ((1.0, 0.8), (1.2, 0.6))
 # per scene, per instance: (type, parts); the single-part instance is proposed in the centre-given-angle mode
 LAYOUT = (((0, (0, 1, 2)), (0, (0, 1))), ((0, (1, 2)), (1, (0,))))
+IW = stats.invwishart(df=CFG.nw_nu0, scale=CFG.nw_t0 * np.eye(2))
 
 
 def test_part_params_follow_the_normal_wishart_posterior():
@@ -39,8 +41,8 @@ def test_part_params_follow_the_normal_wishart_posterior():
 
 
 def _draw_objects(rng, poses):
-    """y ~ p(y | poses): every part's (mu, Sigma) from the prior, each object u ~ N(mu, Sigma), x = c + R u."""
-    iw = stats.invwishart(df=CFG.nw_nu0, scale=CFG.nw_t0 * np.eye(2))
+    """y ~ p(y | poses): every part's (mu, Sigma) from the prior, each object u ~ N(mu, Sigma), x = c + R u
+    (numpy's normal draws, each covariance factored once: ``normal_factor``)."""
     params = {}
     scenes = []
     for s, ((w, d), insts) in enumerate(zip(TABLES, LAYOUT)):
@@ -48,9 +50,10 @@ def _draw_objects(rng, poses):
         for (t, parts), (cx, cy, th) in zip(insts, poses[s]):
             for k in parts:
                 if (t, k) not in params:
-                    cov = iw.rvs(random_state=rng)
-                    params[t, k] = rng.multivariate_normal(np.zeros(2), cov / CFG.nw_kappa0), cov
-                u = rng.multivariate_normal(*params[t, k])
+                    cov = IW.rvs(random_state=rng)
+                    params[t, k] = rng.standard_normal(2) @ normal_factor(cov / CFG.nw_kappa0).T, normal_factor(cov)
+                mu, factor = params[t, k]
+                u = mu + rng.standard_normal(2) @ factor.T
                 c, sn = math.cos(th), math.sin(th)
                 xy.append([cx + c * u[0] - sn * u[1], cy + sn * u[0] + c * u[1]])
         xy = np.array(xy)
