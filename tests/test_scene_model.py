@@ -9,6 +9,7 @@ from scipy.special import gammaln
 from spatialzoo.data import scene as sd
 from spatialzoo.models import processes
 from spatialzoo.models import scene as M
+from spatialzoo.numeric import normal_factor
 
 
 def test_ibp_term_is_ibp_log_prob_plus_the_new_part_factorials():
@@ -66,6 +67,21 @@ def test_sample_prior_counts_follow_their_poisson_rates():
             assert np.isfinite(M.log_joint(st, data, cfg))
     assert abs(np.mean(covers) - 2.4) < 4 * math.sqrt(2.4 / 300)
     assert abs(np.mean(noise) - 1.5) < 4 * math.sqrt(1.5 / 300)
+
+
+def test_normal_factor_gives_numpys_multivariate_normal_draws_bit_for_bit():
+    """The simulators' shortcut (``numeric.normal_factor``): the same draws as ``rng.multivariate_normal`` for
+    covariances from wide to nearly singular, 2-D and 3-D (the factor with V^T in place of U differs)."""
+    picker = np.random.default_rng(0)
+    fast, slow = np.random.default_rng(1), np.random.default_rng(1)
+    for d in (2, 3):
+        for scale in (1e-6, 1e-2, 1.0, 1e3):
+            a = picker.normal(size=(d, d))
+            cov = scale * (a @ a.T + 1e-9 * np.eye(d))
+            mean = picker.normal(size=d)
+            factor = normal_factor(cov)
+            for _ in range(20):
+                assert np.array_equal(mean + fast.standard_normal(d) @ factor.T, slow.multivariate_normal(mean, cov))
 
 
 def test_config_defaults_and_overrides():
