@@ -66,8 +66,7 @@ def semi_autonomous_model(logs: list[RFIDLog], grid: sensor_models.Grid = sensor
 def check_tag_gain_sd(tag_gain_sd, init: str, name: str = "tag_gain_sd") -> None:
     """ValueError, naming ``name``, unless ``tag_gain_sd`` is a finite number >= 0 that the tag filters of
     ``init`` can map with (the sequential filter, init "first", has no tag gains)."""
-    if not (isinstance(tag_gain_sd, (int, float)) and 0.0 <= tag_gain_sd < np.inf):
-        raise ValueError(f"{name}: must be a finite number >= 0, got {tag_gain_sd!r}")
+    check_values({name: tag_gain_sd}, {name: sensor_models.TAG_GAIN_SD})
     if tag_gain_sd > 0 and init == "first":
         raise ValueError(f"{name}: the sequential filter (init 'first') has no tag gains; give 0 or use init "
                          "'readings'")

@@ -141,6 +141,9 @@ def bilinear(grid: Grid, values, rel, xp=np):
     return (1 - wu) * (1 - wv) * v00 + wu * (1 - wv) * v10 + (1 - wu) * wv * v01 + wu * wv * v11
 
 
+TAG_GAIN_SD = config_rules.number(0.0)  # tau of the tag gains: a finite number >= 0 (the one rule every caller checks)
+
+
 @dataclass(frozen=True)
 class SensorModel:
     """The grid sensor model of Eq. (3.3); ``kind`` selects the combined model or one of its two components."""
@@ -157,8 +160,7 @@ class SensorModel:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
-        if not (isinstance(self.tag_gain_sd, (int, float)) and 0.0 <= self.tag_gain_sd < np.inf):
-            raise ValueError(f"tag_gain_sd must be a finite number >= 0, got {self.tag_gain_sd!r}")
+        config_rules.check_values({"tag_gain_sd": self.tag_gain_sd}, {"tag_gain_sd": TAG_GAIN_SD})
         for name in ("p_detect", "rssi_mean", "rssi_sd"):
             if np.shape(getattr(self, name)) != self.grid.shape:
                 raise ValueError(f"{name} must have the grid's shape {self.grid.shape}")
