@@ -242,7 +242,7 @@ def sample_prior(rng: np.random.Generator, tables, labels, config: SceneConfig):
     scene are listed in uniformly random order. The structure uses the format of ``log_joint``."""
     n_labels = len(labels)
     type_sizes: list[int] = []
-    type_parts: list[list[dict]] = []  # per type, per part: {"m", "mu", "cov", "gamma"}
+    type_parts: list[list[dict]] = []  # per type, per part: {"m", "mu", "factor" (of Sigma), "gamma"}
     scenes, structure = [], []
     iw = _part_covariance_prior(config.nw_nu0, config.nw_t0)
     for s, (width, depth) in enumerate(tables):
