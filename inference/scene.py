@@ -134,10 +134,9 @@ def _scene_factor(problem: Problem, s: int, instances, noise) -> float:
 
 @functools.lru_cache(maxsize=1 << 16)
 def _scene_counts_factor(n_eps, n_m, area, n_labels, n_objects, alpha_eps, alpha_c) -> float:
-    """The scene factor (5.10) of a scene with these counts, less log n_objects! (its poses on the table); keyed
-    by the two config fields it reads (``models.scene.scene_log_factor``), not by the config."""
-    config = M.SceneConfig(alpha_eps=alpha_eps, alpha_c=alpha_c)
-    return M.scene_log_factor(n_eps, n_m, area, n_labels, config) - math.lgamma(n_objects + 1)
+    """The scene factor (5.10, ``models.scene.scene_log_factor``) of a scene with these counts, less
+    log n_objects! (its poses on the table), remembered."""
+    return M.scene_log_factor(n_eps, n_m, area, n_labels, alpha_eps, alpha_c) - math.lgamma(n_objects + 1)
 
 
 @functools.lru_cache(maxsize=1 << 16)

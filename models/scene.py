@@ -123,11 +123,12 @@ def pose_on_table(pose, scene: Scene) -> bool:
 
 # --- the joint's factors (numpy, shared by the sampler and the reference joint) --------------------------------
 
-def scene_log_factor(n_eps: int, n_m: int, area: float, n_labels: int, config: SceneConfig) -> float:
+def scene_log_factor(n_eps: int, n_m: int, area: float, n_labels: int, alpha_eps: float, alpha_c: float) -> float:
     """log of n_eps! Pois(n_eps | alpha_eps) (L |A|)^-n_eps  n_m! Pois(n_m | alpha_c |A|) (2 pi |A|)^-n_m (5.10);
-    each n! cancels the 1 / n! of its Poisson pmf."""
-    lam = config.alpha_c * area
-    return (n_eps * math.log(config.alpha_eps) - config.alpha_eps - n_eps * math.log(n_labels * area)
+    each n! cancels the 1 / n! of its Poisson pmf. Scalars only (the config's two rates), so that the sampler can
+    remember it by its arguments."""
+    lam = alpha_c * area
+    return (n_eps * math.log(alpha_eps) - alpha_eps - n_eps * math.log(n_labels * area)
             + n_m * math.log(lam) - lam - n_m * math.log(2 * math.pi * area))
 
 
@@ -200,7 +201,8 @@ def log_joint(structure, data: SceneData, config: SceneConfig) -> float:
         off = np.any(np.abs(scene.xy) > np.array([scene.width, scene.depth]) / 2, axis=1)
         if any(off[i] and i not in used for i in range(scene.n_objects)):
             return -math.inf  # a noise object off the table: the noise process' density is zero there
-        total += scene_log_factor(scene.n_objects - n_assoc, len(sc), scene.area, n_labels, config)
+        total += scene_log_factor(scene.n_objects - n_assoc, len(sc), scene.area, n_labels, config.alpha_eps,
+                                  config.alpha_c)
         total -= float(gammaln(scene.n_objects + 1))
         for inst in sc:
             if not pose_on_table(inst["pose"], scene):
