@@ -14,6 +14,7 @@ distance to its proposed centre (a deterministic order, so q_b is evaluated exac
 chosen objects and part pairs is summed in closed form).
 """
 
+import dataclasses
 import functools
 import math
 import multiprocessing
@@ -104,6 +105,8 @@ def nw_args(config: M.SceneConfig) -> tuple:
     config object (remembered by identity: hashing the config would cost more than building the tuple)."""
     held = _NW_ARGS.get(id(config))
     if held is None or held[0] is not config:
+        if len(_NW_ARGS) >= _NW_ARGS_HELD:
+            _NW_ARGS.clear()  # a run uses a few configs (``NoiseAnnealing`` makes one a sweep while it cools)
         v0 = float(config.nw_nu0)
         held = _NW_ARGS[id(config)] = (config, (float(config.nw_kappa0), v0, float(config.nw_t0),
                                                 float(config.label_beta), M.nw_gamma_table(v0)))
@@ -111,6 +114,7 @@ def nw_args(config: M.SceneConfig) -> tuple:
 
 
 _NW_ARGS: dict = {}  # id(config) -> (config, nw_args); the config is kept so that its id is not reused
+_NW_ARGS_HELD = 256
 
 
 def _part_log_ml(n, sx, sxx, counts, config) -> float:
@@ -902,6 +906,68 @@ class ChainResult(SceneDraws):
         return self.extra.get("kept")
 
 
+class NoiseAnnealing(NamedTuple):
+    r"""A warm start of the chains from the all-noise state (not in the thesis; issue 10): for the first ``hot``
+    sweeps the noise rate alpha_eps (5.6, 5.10) is raised to ``start``, then it falls geometrically to the
+    config's value over ``cool`` sweeps,
+
+        alpha_i = start                                                  (i < hot),
+        alpha_i = start^(1 - f) alpha_eps^f,  f = (i - hot + 1) / cool   (hot <= i < hot + cool),
+
+    so that the last cooling sweep and every later one target the model itself.
+
+    Why: from the all-noise start, p(n_eps) = Pois(n_eps; alpha_eps) makes a table's tens of noise objects so
+    improbable that any cover taking objects away is accepted, however far apart they lie. On tables of many
+    covers (scripts/banquet_scene_generator.py) the first covers then span two or more place settings, and their
+    types held the chains 300-500 nats below the truth through all the 600 sweeps measured. At a noise rate near
+    a table's number of objects, covers form only where their parts explain objects well. Each sweep i is an
+    exact MH sweep for the model at alpha_i; only the sweeps after the schedule (the kept draws of
+    ``run_chains``, whose schedule ends within the first half of the warm-up) are read as posterior draws."""
+
+    hot: int
+    cool: int
+    start: float
+
+    @classmethod
+    def for_warmup(cls, problem: Problem, warmup: int) -> "NoiseAnnealing | None":
+        """``run_chains``' schedule: ``warmup // 4`` sweeps hot and as many cooling, from the mean number of
+        objects per movable table (None where that is not above alpha_eps or the warm-up is under 4 sweeps)."""
+        n = warmup // 4
+        start = np.mean([problem.data.scenes[s].n_objects for s in problem.movable]) if problem.movable else 0.0
+        return cls(n, n, float(start)) if n > 0 and start > problem.config.alpha_eps else None
+
+    def alpha_at(self, i: int, alpha_eps: float) -> float:
+        """The noise rate of sweep i (the config's ``alpha_eps`` before sweep 0 and after the schedule)."""
+        if i < 0 or i >= self.hot + self.cool:
+            return alpha_eps
+        if i < self.hot:
+            return self.start
+        f = (i - self.hot + 1) / self.cool
+        return alpha_eps if f >= 1 else math.exp((1 - f) * math.log(self.start) + f * math.log(alpha_eps))
+
+
+def rescored(problem: Problem, state: State) -> State:
+    """``state`` with its scene factors (the only terms that read alpha_eps or alpha_c) and its log joint
+    recomputed for ``problem``'s config."""
+    scenes = tuple(sc._replace(log_factor=_scene_factor(problem, s, sc.instances, sc.noise))
+                   for s, sc in enumerate(state.scenes))
+    total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in state.types.values()] + [state.crp])
+    return state._replace(scenes=scenes, log_joint=total)
+
+
+def annealed(problem: Problem, state: State, i: int, anneal: NoiseAnnealing | None) -> tuple[Problem, State]:
+    """(the problem of sweep i under ``anneal``, ``state`` scored for it), ``state`` being scored for sweep i - 1's
+    problem (as a chain's state is between its sweeps)."""
+    if anneal is None:
+        return problem, state
+    base = problem.config.alpha_eps
+    now, before = anneal.alpha_at(i, base), anneal.alpha_at(i - 1, base)
+    if now == base and before == base:
+        return problem, state
+    here = problem if now == base else problem._replace(config=dataclasses.replace(problem.config, alpha_eps=now))
+    return here, (rescored(here, state) if now != before else state)
+
+
 class _Chain(NamedTuple):
     """One chain between blocks: its generator and state."""
 
@@ -909,19 +975,22 @@ class _Chain(NamedTuple):
     state: State
 
 
-def _sweeps(problem, chain: _Chain, n: int, keep_from: int, keep, on_sweep=None, stop=None) -> tuple:
-    """``n`` sweeps of one chain -> (chain, records): per sweep ``summarize``'s variables, the [proposed, accepted]
-    counts of every move (MOVES order) and, from sweep ``keep_from`` of the block on, ``keep(state, problem)``
-    (None before, or without ``keep``). ``on_sweep(state)`` is called after each sweep; ``stop`` (an event) set
-    ends the block early (its records are then discarded by the caller)."""
+def _sweeps(problem, chain: _Chain, first: int, n: int, keep_from: int, keep, anneal=None, on_sweep=None,
+            stop=None) -> tuple:
+    """Sweeps ``first`` .. ``first + n - 1`` of one chain (under ``anneal``, see ``annealed``) -> (chain,
+    records): per sweep ``summarize``'s variables, the [proposed, accepted] counts of every move (MOVES order)
+    and, from sweep ``keep_from`` of the block on, ``keep(state, problem)`` (None before, or without ``keep``).
+    ``on_sweep(state)`` is called after each sweep; ``stop`` (an event) set ends the block early (its records
+    are then discarded by the caller)."""
     rng, state = chain
     out, counts, kept = [], [], []
     for i in range(n):
         if stop is not None and stop.is_set():
             break
         c: dict = {}
-        state = sweep(rng, problem, state, c)
-        out.append(summarize(state, problem))
+        here, state = annealed(problem, state, first + i, anneal)
+        state = sweep(rng, here, state, c)
+        out.append(summarize(state, here))
         counts.append([c.get(m, [0, 0]) for m in MOVES])
         kept.append(keep(state, problem) if keep is not None and i >= keep_from else None)
         if on_sweep is not None:
@@ -949,8 +1018,8 @@ def _init_worker(problem, stop) -> None:
     _WORKER.update(problem=problem, stop=stop)
 
 
-def _worker_sweeps(chain, n, keep_from, keep):
-    return _sweeps(_WORKER["problem"], chain, n, keep_from, keep, stop=_WORKER["stop"])
+def _worker_sweeps(chain, first, n, keep_from, keep, anneal):
+    return _sweeps(_WORKER["problem"], chain, first, n, keep_from, keep, anneal, stop=_WORKER["stop"])
 
 
 class _Pipeline:
@@ -958,15 +1027,17 @@ class _Pipeline:
     and a chain's next block is submitted as soon as its last one returns, so the chains never wait for each
     other; ``advance`` returns when every chain has finished the next block."""
 
-    def __init__(self, pool, block, warmup, total, keep):
+    def __init__(self, pool, block, warmup, total, keep, anneal):
         self.pool, self.block, self.warmup, self.total, self.keep = pool, block, warmup, total, keep
+        self.anneal = anneal
         self.pending: dict = {}  # chain -> future of its next block
         self.done = 0  # sweeps per chain that ``advance`` has returned
 
     def _submit(self, c, chain, start):
         n = min(self.block, self.total - start)
         if n > 0:
-            self.pending[c] = self.pool.submit(_worker_sweeps, chain, n, max(self.warmup - start, 0), self.keep)
+            self.pending[c] = self.pool.submit(_worker_sweeps, chain, start, n, max(self.warmup - start, 0),
+                                               self.keep, self.anneal)
 
     def __call__(self, chains):
         if not self.pending:
@@ -1022,9 +1093,12 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     With several, each chain's blocks of ``PARALLEL_BLOCK`` sweeps are tasks of a process pool (the chains do not
     wait for each other); with one, or with ``on_sweep(chain, state)`` (called after every sweep), the chains run
     round-robin in this process, one sweep a block. ``keep(state, problem)`` (picklable) is evaluated on every
-    kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps the draws of every finished block."""
+    kept draw into ``ChainResult.kept``. A KeyboardInterrupt keeps the draws of every finished block. Chains from
+    the all-noise state warm up under ``NoiseAnnealing.for_warmup`` (its sweeps end within the warm-up's first
+    half); chains from ``init_states`` (a resume, a parse) run the model throughout."""
     check_values({"workers": workers}, {"workers": WORKERS}, sep=" ")
     rngs = [np.random.default_rng(ss) for ss in numpy_seeds(seed, chains)]
+    anneal = NoiseAnnealing.for_warmup(problem, warmup) if init_states is None else None
     states = list(init_states) if init_states is not None else [empty_state(problem)] * chains
     if len(states) != chains:
         raise ValueError(f"init_states: expected {chains} states, got {len(states)}")
@@ -1040,7 +1114,7 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
     if parallel:
         pool, stop = _pool(problem, workers, keep)
         try:
-            run = run_with(_Pipeline(pool, PARALLEL_BLOCK, warmup, warmup + draws, keep), PARALLEL_BLOCK)
+            run = run_with(_Pipeline(pool, PARALLEL_BLOCK, warmup, warmup + draws, keep, anneal), PARALLEL_BLOCK)
         finally:
             stop.set()  # tasks still running (after an interrupt or a failure) end at their next sweep
             pool.shutdown(wait=True, cancel_futures=True)
@@ -1048,7 +1122,7 @@ def run_chains(problem: Problem, chains: int, draws: int, warmup: int, seed: int
         done = [0]
 
         def advance(chains_now):
-            results = [_sweeps(problem, ch, 1, max(warmup - done[0], 0), keep,
+            results = [_sweeps(problem, ch, done[0], 1, max(warmup - done[0], 0), keep, anneal,
                                None if on_sweep is None else functools.partial(on_sweep, c))
                        for c, ch in enumerate(chains_now)]
             done[0] += 1

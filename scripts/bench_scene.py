@@ -3,7 +3,8 @@ against a baseline checkout.
 
 One run of ``--chains`` (4) chains on the first ``--scenes`` (25) tables of the shipped training set (or
 ``--data``), every chain from the all-noise state, seeds ``np.random.SeedSequence(seed).spawn(chains)``, each chain
-advanced by ``spatialzoo.inference.scene.sweep(rng, problem, state)``: round-robin in one process, or with
+advanced by ``spatialzoo.inference.scene.sweep(rng, problem, state)`` (the first 2 ``--anneal`` sweeps under
+``inference.scene.NoiseAnnealing``, as ``run_chains`` warms up): round-robin in one process, or with
 ``--parallel`` one process per chain (same seeds, so the same chains). Per sweep and chain it records log_joint,
 n_types (types in the state), total_covers (instances in all scenes) and the number of *major* types (types that
 hold >= ``--major-fraction`` (10 %) of the instances owning objects). It reports
@@ -76,23 +77,25 @@ def load_data(path, scenes: int) -> sd.SceneData:
     return sd.SceneData(data.labels, data.scenes[:scenes])
 
 
-def _chain_worker(c, seed_seq, data_json, fraction, queue, go, stop, parent):
+def _chain_worker(c, seed_seq, data_json, fraction, anneal, queue, go, stop, parent):
     """One chain in its own process (``--parallel``): once ``go`` is set, sends (chain, record, sweep seconds)
     after every sweep, and its final structure when ``stop`` is set. It ends when the bench process ``parent``
     is gone (a killed bench does not run its daemon clean-up, and orphaned chains would load later timings)."""
     spatialzoo.enable_x64()  # a spawned process does not run the parent's __main__ block
     problem = I.make_problem(sd.validate(data_json), M.SceneConfig())
     rng = np.random.default_rng(seed_seq)
-    state = I.empty_state(problem)
+    state, i = I.empty_state(problem), 0
     queue.put(("ready", c, None, None))
     go.wait()
     while not stop.is_set():
         if os.getppid() != parent:
             return
         t = time.perf_counter()
-        state = I.sweep(rng, problem, state)
+        here, state = I.annealed(problem, state, i, anneal)
+        state = I.sweep(rng, here, state)
         dt = time.perf_counter() - t
         queue.put(("sweep", c, record(state, fraction), dt))
+        i += 1
     queue.put(("final", c, I.structure_of(state), None))
 
 
@@ -196,14 +199,15 @@ def time_code(base: Path, data_path: Path, states_path, args, tmp: Path) -> dict
 
 # --- main -----------------------------------------------------------------------------------------------------
 
-def run_serial(args, problem, seqs, trace, times, on_check, start):
+def run_serial(args, problem, seqs, trace, times, on_check, start, anneal):
     rngs = [np.random.default_rng(ss) for ss in seqs]
     states = [I.empty_state(problem)] * args.chains
     n = 0
     while n < args.max_sweeps and time.perf_counter() - start < args.max_seconds:
         for c in range(args.chains):
             t = time.perf_counter()
-            states[c] = I.sweep(rngs[c], problem, states[c])
+            here, states[c] = I.annealed(problem, states[c], n, anneal)
+            states[c] = I.sweep(rngs[c], here, states[c])
             times[c].append(time.perf_counter() - t)
             trace[c].append(record(states[c], args.major_fraction))
         n += 1
@@ -212,11 +216,11 @@ def run_serial(args, problem, seqs, trace, times, on_check, start):
     return [I.structure_of(s) for s in states]
 
 
-def run_parallel(args, data, seqs, trace, times, on_check, clock):
+def run_parallel(args, data, seqs, trace, times, on_check, clock, anneal):
     ctx = mp.get_context("spawn")
     queue, go, stop = ctx.Queue(), ctx.Event(), ctx.Event()
     procs = [ctx.Process(target=_chain_worker, daemon=True,
-                         args=(c, seqs[c], data.to_json(), args.major_fraction, queue, go, stop, os.getpid()))
+                         args=(c, seqs[c], data.to_json(), args.major_fraction, anneal, queue, go, stop, os.getpid()))
              for c in range(args.chains)]
     for p in procs:
         p.start()
@@ -264,6 +268,9 @@ def main():
     ap.add_argument("--target-types", type=int, default=2)
     ap.add_argument("--major-fraction", type=float, default=0.10)
     ap.add_argument("--within", type=int, default=200)
+    ap.add_argument("--anneal", type=int, default=25,
+                    help="sweeps hot and sweeps cooling of inference.scene.NoiseAnnealing (run_chains' schedule of a "
+                         "100-sweep warm-up; 0: none); R-hat is checked once the second half starts after it")
     ap.add_argument("--baseline-dir", type=Path, default=None,
                     help="checkout of the code before the changes (git worktree add /tmp/scene_baseline HEAD)")
     ap.add_argument("--speed-sweeps", type=int, default=10)
@@ -273,6 +280,9 @@ def main():
     args = ap.parse_args()
     data = load_data(args.data, args.scenes)
     problem = I.make_problem(data, M.SceneConfig())
+    if args.anneal < 0:
+        raise SystemExit(f"--anneal: must be >= 0, got {args.anneal}")
+    anneal = I.NoiseAnnealing.for_warmup(problem, 4 * args.anneal)  # run_chains' schedule of that warm-up
     seqs = np.random.SeedSequence(args.seed).spawn(args.chains)
     trace = [[] for _ in range(args.chains)]
     times = [[] for _ in range(args.chains)]
@@ -286,7 +296,7 @@ def main():
             if state["reached"][c] is None and trace[c][n - 1]["major"] == args.target_types:
                 state["reached"][c] = n
                 print(f"  chain {c}: {args.target_types} major types first at sweep {n}", flush=True)
-        if n % args.check_every or n < 8:
+        if n % args.check_every or n < max(8, 4 * args.anneal):
             return False
         diag = diagnostics(trace, n)
         state["diag"] = diag
@@ -299,10 +309,10 @@ def main():
         return state["converged"] is not None and n >= args.min_sweeps
 
     if args.parallel:
-        finals = run_parallel(args, data, seqs, trace, times, on_check, state)
+        finals = run_parallel(args, data, seqs, trace, times, on_check, state, anneal)
     else:
         state["start"] = time.perf_counter()
-        finals = run_serial(args, problem, seqs, trace, times, on_check, state["start"])
+        finals = run_serial(args, problem, seqs, trace, times, on_check, state["start"], anneal)
     wall = time.perf_counter() - state["start"]
     n = min(len(t) for t in trace)
     if n == 0:

@@ -20,15 +20,16 @@ Fits the training set, parses the test set and completes the incomplete set with
 
 ``--generator default`` uses the shipped data/default scene_{train,test,incomplete}.json (two cover types);
 ``--generator alt`` writes the second generator's sets (scripts/alt_scene_generator.py: three cover types, round
-and long tables) into OUT/alt_data from ``--alt-seed`` and uses them. The targets printed at the end: the true
-number of types as major types (2 default, 3 alt), cover ARI >= 0.9 on the training tables, removed plates
-recovered (>= ``--target-recovered``).
+and long tables) into OUT/alt_data from ``--alt-seed`` and uses them; ``--generator banquet`` the third's
+(scripts/banquet_scene_generator.py: one cover type in rows along long tables, 8-16 covers a table) into
+OUT/banquet_data from ``--banquet-seed``. The targets printed at the end: the true number of types as major types
+(2 default, 3 alt, 1 banquet), cover ARI >= 0.9 on the training tables, removed plates recovered (>=
+``--target-recovered``).
 
     .venv/bin/python scripts/quality_scene.py --generator alt --chains 2 --draws 100 --warmup 200 --out quality_alt
 """
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -47,6 +48,7 @@ from spatialzoo.zoo import scene as Z
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import alt_scene_generator as alt
+import banquet_scene_generator as banquet
 
 RADIUS = 0.10
 
@@ -128,9 +130,11 @@ def removed_recovered(entries, truth: dict, label: str = "plate", radius: float 
 
 # --- main -----------------------------------------------------------------------------------------------------
 
-def data_paths(generator: str, out: Path, alt_seed: int) -> dict:
+def data_paths(generator: str, out: Path, alt_seed: int, banquet_seed: int) -> dict:
     if generator == "default":
         return {name: default_path(f"scene_{name}.json") for name in ("train", "test", "incomplete")}
+    if generator == "banquet":
+        return banquet.write_sets(out / "banquet_data", banquet_seed)
     return alt.write_sets(out / "alt_data", alt_seed)
 
 
@@ -139,19 +143,15 @@ def true_types(truth: dict) -> int:
 
 
 def settings(args) -> RunSettings:
-    kw = {"progress": not args.no_progress}
-    if args.workers is not None:
-        if "workers" in {f.name for f in dataclasses.fields(RunSettings)}:
-            kw["workers"] = args.workers
-        else:
-            print(f"note: RunSettings has no `workers` yet; --workers {args.workers} ignored", flush=True)
-    return RunSettings(args.chains, args.draws, args.warmup, args.seed, **kw)
+    return RunSettings(args.chains, args.draws, args.warmup, args.seed, progress=not args.no_progress,
+                       workers=args.workers)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--generator", choices=("default", "alt"), default="default")
+    ap.add_argument("--generator", choices=("default", "alt", "banquet"), default="default")
     ap.add_argument("--alt-seed", type=int, default=alt.DEFAULT_SEED)
+    ap.add_argument("--banquet-seed", type=int, default=banquet.DEFAULT_SEED)
     ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--draws", type=int, default=100)
     ap.add_argument("--warmup", type=int, default=200)
@@ -171,7 +171,7 @@ def main():
     ap.add_argument("--out", type=Path, default=Path("quality_scene"))
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    paths = data_paths(args.generator, args.out, args.alt_seed)
+    paths = data_paths(args.generator, args.out, args.alt_seed, args.banquet_seed)
     report = {"generator": args.generator, "data": {k: str(v) for k, v in paths.items()}}
     train = sd.load(paths["train"])
     train_truth = sd.load_truth(paths["train"])

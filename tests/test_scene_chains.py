@@ -152,3 +152,53 @@ def test_posterior_completion_averages_over_the_kept_draws():
     assert C.plates_recovered(fewer, truth) == 0.0
     with pytest.raises(ValueError, match="complete=True"):
         Z.posterior_completion(res._replace(extra={"kept": None}))
+
+
+def _scored(state, problem):
+    """``keep`` of the annealing test: the kept state's log joint and the model's for its structure."""
+    from spatialzoo.models import scene as M
+
+    return state.log_joint, M.log_joint(I.structure_of(state), problem.data, problem.config)
+
+
+def test_annealed_warmup_keeps_draws_of_the_model_whatever_the_workers(problem):
+    """From all-noise, 12 warm-up sweeps anneal the noise rate over sweeps 0-5 (``NoiseAnnealing.for_warmup``),
+    across the workers' 5-sweep blocks: 1 and 2 processes give the same draws, those of a plain loop of
+    ``annealed`` + ``sweep``, and every kept draw is scored by the model itself (fails when the runner keeps the
+    last cooling rate's scene factors, or applies the schedule at other sweeps in the workers)."""
+    anneal = I.NoiseAnnealing.for_warmup(problem, 12)
+    assert (anneal.hot, anneal.cool) == (3, 3) and anneal.start == problem.data.n_objects / 2
+    a, b = (I.run_chains(problem, 2, 3, 12, seed=5, progress=False, workers=w, keep=_scored) for w in (1, 2))
+    _assert_same(a, b)
+    for chain in a.kept:
+        for ours, model in chain:
+            assert ours == pytest.approx(model, abs=1e-8)
+    rng = np.random.default_rng(I.numpy_seeds(5, 2)[0])
+    state = I.empty_state(problem)
+    for i in range(15):
+        here, state = I.annealed(problem, state, i, anneal)
+        state = I.sweep(rng, here, state)
+    assert state.log_joint == a.final_states[0].log_joint
+
+
+def test_noise_annealing_schedule():
+    """Hot at ``start``, then geometric to alpha_eps, reached exactly at sweep hot + cool; the model before and
+    after; no schedule for a warm-up under 4 sweeps or tables whose mean object count is not above alpha_eps; the
+    rescored state of another rate is the state built under it."""
+    a = I.NoiseAnnealing(2, 4, 8.0)
+    rates = [a.alpha_at(i, 0.5) for i in range(-1, 8)]
+    assert rates[:3] == [0.5, 8.0, 8.0] and rates[-3:] == [0.5, 0.5, 0.5]
+    assert np.allclose(np.diff(np.log(rates[2:7])), np.log(0.5 / 8.0) / 4)
+    full = sd.load(None)
+    small = I.make_problem(SceneData(full.labels, full.scenes[:2]), M.SceneConfig())
+    assert I.NoiseAnnealing.for_warmup(small, 3) is None
+    assert I.NoiseAnnealing.for_warmup(small._replace(config=M.SceneConfig(alpha_eps=50.0)), 40) is None
+    state = I.state_from_structure(small, [[{"pose": [0.0, 0.0, 0.0], "type": 0, "parts": {0: 0, 1: 1}}], []])
+    hot = small._replace(config=M.SceneConfig(alpha_eps=8.0))
+    assert I.rescored(hot, state).log_joint == pytest.approx(
+        I.state_from_structure(hot, I.structure_of(state)).log_joint, abs=1e-10)
+    assert I.rescored(hot, state).log_joint != pytest.approx(state.log_joint)
+    for i in range(-1, a.hot + a.cool + 2):  # ``annealed`` hands over the state scored for sweep i's problem
+        here, state = I.annealed(small, state, i, a)
+        assert here.config.alpha_eps == a.alpha_at(i, small.config.alpha_eps)
+        assert state.log_joint == pytest.approx(I.rescored(here, state).log_joint, abs=1e-10)
