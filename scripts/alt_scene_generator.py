@@ -235,9 +235,14 @@ def write_sets(folder, seed: int = DEFAULT_SEED, n_train: int = 25, n_test: int 
     folder.mkdir(parents=True, exist_ok=True)
     train = generate(n_train, seed, "train", clutter)
     test = generate(n_test, seed + 1, "test", clutter, min_dinner=1)
-    incomplete = remove_label(*test, seed=seed + 2)
+    return save_sets(folder, {"train": train, "test": test, "incomplete": remove_label(*test, seed=seed + 2)})
+
+
+def save_sets(folder: Path, sets: dict) -> dict:
+    """Write each name -> (data, truth) of ``sets`` as ``folder``/scene_NAME.json and scene_NAME.truth.json;
+    returns name -> path of the data file."""
     out = {}
-    for name, (data, truth) in (("train", train), ("test", test), ("incomplete", incomplete)):
+    for name, (data, truth) in sets.items():
         for suffix, obj in (("", data), (".truth", truth)):
             (folder / f"scene_{name}{suffix}.json").write_text(json.dumps(obj, indent=1))
         out[name] = folder / f"scene_{name}.json"

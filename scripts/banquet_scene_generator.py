@@ -27,7 +27,6 @@ Truth per object: ``cover`` (cover index within its table, None for clutter), ``
 """
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -37,7 +36,7 @@ import numpy as np
 from spatialzoo.data import scene as sd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import alt_scene_generator as alt  # its plate removal and its table figure
+import alt_scene_generator as alt  # its plate removal, its writer and its table figure
 
 LABELS = ("plate", "knife", "fork", "glass", "candle", "vase", "bread")
 DEFAULT_SEED = 20261217
@@ -113,15 +112,10 @@ def write_sets(folder, seed: int = DEFAULT_SEED, n_train: int = 6, n_test: int =
     name -> path of the data file."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    train = generate(n_train, seed, "train")
     test = generate(n_test, seed + 1, "test")
-    incomplete = alt.remove_label(*test, seed=seed + 2, label="plate", part_type="dinner")
-    out = {}
-    for name, (data, truth) in (("train", train), ("test", test), ("incomplete", incomplete)):
-        for suffix, obj in (("", data), (".truth", truth)):
-            (folder / f"scene_{name}{suffix}.json").write_text(json.dumps(obj, indent=1))
-        out[name] = folder / f"scene_{name}.json"
-    return out
+    return alt.save_sets(folder, {"train": generate(n_train, seed, "train"), "test": test,
+                                  "incomplete": alt.remove_label(*test, seed=seed + 2, label="plate",
+                                                                 part_type="dinner")})
 
 
 def main():
