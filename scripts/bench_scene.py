@@ -3,8 +3,9 @@ against a baseline checkout.
 
 One run of ``--chains`` (4) chains on the first ``--scenes`` (25) tables of the shipped training set (or
 ``--data``), every chain from the all-noise state, seeds ``np.random.SeedSequence(seed).spawn(chains)``, each chain
-advanced by ``spatialzoo.inference.scene.sweep(rng, problem, state)`` (the first 2 ``--anneal`` sweeps under
-``inference.scene.NoiseAnnealing``, as ``run_chains`` warms up): round-robin in one process, or with
+advanced by ``spatialzoo.inference.scene.sweep(rng, problem, state)`` (its first 2 x ``--anneal`` sweeps under
+``inference.scene.NoiseAnnealing``, the schedule ``run_chains`` gives a warm-up of 4 x ``--anneal`` sweeps; the
+R-hat checks start once the second half lies after it): round-robin in one process, or with
 ``--parallel`` one process per chain (same seeds, so the same chains). Per sweep and chain it records log_joint,
 n_types (types in the state), total_covers (instances in all scenes) and the number of *major* types (types that
 hold >= ``--major-fraction`` (10 %) of the instances owning objects). It reports
