@@ -182,8 +182,8 @@ def test_annealed_warmup_keeps_draws_of_the_model_whatever_the_workers(problem):
 
 
 def test_noise_annealing_schedule():
-    """Hot at ``start``, then geometric to alpha_eps, reached exactly at sweep hot + cool; the model before and
-    after; no schedule for a warm-up under 4 sweeps or tables whose mean object count is not above alpha_eps; the
+    """Hot at ``start``, then geometric to alpha_eps, reached exactly at the last cooling sweep (hot + cool - 1);
+    the model before and after; no schedule for a warm-up under 4 sweeps or tables whose mean object count is not above alpha_eps; the
     rescored state of another rate is the state built under it."""
     a = I.NoiseAnnealing(2, 4, 8.0)
     rates = [a.alpha_at(i, 0.5) for i in range(-1, 8)]
