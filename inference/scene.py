@@ -277,8 +277,12 @@ class Edit:
                 continue
             types[t] = TypeState(n_inst, parts, next_part, type_log_term(cfg, n_inst, parts), {})
         crp = _crp_term(tuple([ts.n_instances for ts in types.values()]), cfg.alpha_t) if self.types else old.crp
-        total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
-        return State(tuple(scenes), types, self.next_type, crp, total)
+        return State(tuple(scenes), types, self.next_type, crp, _total(scenes, types, crp))
+
+
+def _total(scenes, types: dict, crp: float) -> float:
+    """The log joint of a state: its scene factors, type terms and CRP term, summed exactly."""
+    return math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in types.values()] + [crp])
 
 
 def type_log_term(config: M.SceneConfig, n_instances: int, parts: dict) -> float:
@@ -951,8 +955,7 @@ def rescored(problem: Problem, state: State) -> State:
     recomputed for ``problem``'s config."""
     scenes = tuple(sc._replace(log_factor=_scene_factor(problem, s, sc.instances, sc.noise))
                    for s, sc in enumerate(state.scenes))
-    total = math.fsum([sc.log_factor for sc in scenes] + [ts.log_term for ts in state.types.values()] + [state.crp])
-    return state._replace(scenes=scenes, log_joint=total)
+    return state._replace(scenes=scenes, log_joint=_total(scenes, state.types, state.crp))
 
 
 def annealed(problem: Problem, state: State, i: int, anneal: NoiseAnnealing | None) -> tuple[Problem, State]:

@@ -34,17 +34,13 @@ from pathlib import Path
 import numpy as np
 
 from spatialzoo.data import scene as sd
+from spatialzoo.models.scene import rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import alt_scene_generator as alt  # its plate removal, its writer and its table figure
 
 LABELS = ("plate", "knife", "fork", "glass", "candle", "vase", "bread")
 DEFAULT_SEED = 20261217
-
-
-def _rot(theta: float) -> np.ndarray:
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
 
 
 def _seats(rng, width: float, depth: float) -> list[tuple[np.ndarray, float]]:
@@ -78,10 +74,10 @@ def generate_scene(rng, sid: str, empty_seats: float = 0.1):
     objects, truth = [], []
     laid = [seat for seat in _seats(rng, width, depth) if rng.random() >= empty_seats]
     for cov, (seat, face) in enumerate(laid):
-        centre = seat + _rot(face) @ np.array([rng.uniform(-0.03, 0.03), 0.0])
+        centre = seat + rotation(face) @ np.array([rng.uniform(-0.03, 0.03), 0.0])
         theta = face + rng.uniform(-0.1, 0.1)
         for part, off in _dinner(rng):
-            objects.append(centre + _rot(theta) @ np.asarray(off) + rng.uniform(-0.005, 0.005, 2))
+            objects.append(centre + rotation(theta) @ np.asarray(off) + rng.uniform(-0.005, 0.005, 2))
             truth.append({"cover": cov, "type": "dinner", "part": part, "label": part})
     for _ in range(int(rng.integers(0, 4))):
         lab = str(rng.choice(("candle", "vase")))
