@@ -7,6 +7,10 @@ Fits the training set, parses the test set and completes the incomplete set with
   variables ``cover_of`` and ``type_of`` (the type id of an object's cover, -1 for noise); where the run has no
   ``type_of``, from the final state of every chain stored in the run (``zoo.scene.run_of(idata)["states"]``, one
   state per chain, so a much thinner posterior; the report says which source it used);
+* the learned types against the true ones (``scene_compare.type_recovery``): per true type, the share of its
+  covers in its commonest learned type and that type's purity, and the kinds of the major types per draw, so that
+  a major type of clutter covers (the model's explanation of clutter that lies in groups) is told apart from a
+  true type split in two;
 * cover ARI on the training tables (``scene_compare.mean_ari``: sklearn's adjusted Rand index of ``cover_of``
   against the true covers, noise and clutter as singletons, per draw and scene, averaged) and on the test tables;
   and the same over the true covers' objects only (clutter left out);
@@ -40,7 +44,13 @@ import numpy as np
 import spatialzoo
 from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
-from spatialzoo.experiments.scene_compare import mean_ari, plates_recovered, plot_truth_score, truth_log_joint
+from spatialzoo.experiments.scene_compare import (
+    mean_ari,
+    plates_recovered,
+    plot_truth_score,
+    truth_log_joint,
+    type_recovery,
+)
 from spatialzoo.figures import save
 from spatialzoo.inference import arviz_bridge
 from spatialzoo.zoo import RunSettings
@@ -186,6 +196,9 @@ def main():
     report["major_types_mode"] = max(counts, key=counts.get)
     report["major_types_source"] = source
     report["true_types"] = true_types(train_truth)
+    if "type_of" in idata.posterior:
+        report["type_recovery"] = type_recovery(idata.posterior["cover_of"].values, idata.posterior["type_of"].values,
+                                                train, train_truth, args.major_fraction)
     report["train_ari"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth)
     report["train_ari_covers"] = mean_ari(idata.posterior["cover_of"].values, train, train_truth, covers_only=True)
     report["posterior_log_joint"] = float(idata.posterior["log_joint"].values.mean())
@@ -223,6 +236,13 @@ def main():
     t = report["targets"]
     print(f"major types: mode {t['major_types']['mode']} (P = {p_target:.2f} at {report['true_types']}), target "
           f"{report['true_types']}: {'MET' if t['major_types']['met'] else 'MISSED'}   [{source}]")
+    if "type_recovery" in report:
+        rec = report["type_recovery"]
+        print("learned types against the true ones (share of a true type's covers in its commonest learned type, "
+              "that type's purity): " + ", ".join(f"{t} {v['recall']:.2f} ({v['purity']:.2f})"
+                                                  for t, v in rec["types"].items()))
+        print(f"  every true type the kind of exactly one major type: P = {rec['p_true_types_major']:.2f}; kinds "
+              "of the major types: " + ", ".join(f"{k} {p:.2f}" for k, p in rec["major_kinds"].items()))
     print(f"cover ARI train {report['train_ari']:.3f} (test {report['test_ari']:.3f}), target >= {args.target_ari}: "
           f"{'MET' if t['train_ari']['met'] else 'MISSED'}")
     gap = report["posterior_log_joint"] - report["truth_log_joint"]

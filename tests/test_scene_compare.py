@@ -100,6 +100,80 @@ def test_true_structure_is_the_truth_and_its_score_keeps_the_covers_and_types():
     plt.close(ax.figure)
 
 
+def _true_draw(truth, types):
+    """cover_of / type_of of the true structure of ``truth`` (object-flattened), true type T as ``types[T]``,
+    clutter as noise."""
+    cover_of, type_of = [], []
+    for sc in truth["scenes"]:
+        for o in sc["objects"]:
+            cover_of.append(o["cover"] if o["cover"] is not None else -1)
+            type_of.append(types[o["type"]] if o["cover"] is not None else -1)
+    return np.array(cover_of), np.array(type_of)
+
+
+def test_type_recovery_tells_clutter_types_from_split_or_lost_true_types():
+    """The learned types against the true ones: the truth itself, clutter explained by a type of its own (a
+    major type of kind clutter, every true type still found), a true type split in two (recall 0.5, two major
+    types of one kind), one cover in a type of its own (a minor type: not a major one), a true type lost to noise (recall and purity 0), a learned cover holding a plate and a
+    cereal cover, and the mean over draws."""
+    full = sd.load(None)
+    data = SceneData(full.labels, full.scenes[:5])
+    truth = {"scenes": sd.load_truth(default_path("scene_train.json"))["scenes"][:5]}
+    kind = np.array([o["type"] if o["cover"] is not None else "clutter" for sc in truth["scenes"]
+                     for o in sc["objects"]])
+    cover_of, type_of = _true_draw(truth, {"plate": 0, "cereal": 1})
+    n_plate = len({(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]
+                   if o["type"] == "plate"})
+    assert n_plate >= 4 and np.sum(kind == "clutter") >= 2  # the cases below need them
+
+    def recovery(*draws):
+        return C.type_recovery(np.array([d[0] for d in draws])[None], np.array([d[1] for d in draws])[None],
+                               data, truth)
+
+    exact = recovery((cover_of, type_of))
+    assert exact["types"] == {"cereal": {"recall": 1.0, "purity": 1.0}, "plate": {"recall": 1.0, "purity": 1.0}}
+    assert exact["p_true_types_major"] == 1.0 and exact["major_kinds"] == {"cereal+plate": 1.0}
+
+    keys = [(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]]
+    clutter = np.flatnonzero(kind == "clutter")  # each its own cover, all of one type
+    as_covers = (np.where(kind == "clutter", 100 + np.arange(len(kind)), cover_of), np.where(kind == "clutter", 2,
+                                                                                            type_of))
+    found = recovery(as_covers)
+    assert found["types"] == exact["types"] and found["p_true_types_major"] == 1.0
+    n_covers = len({k for k, c in zip(keys, cover_of) if c >= 0})
+    assert len(clutter) >= 0.1 * (n_covers + len(clutter)) and found["major_kinds"] == {"cereal+clutter+plate": 1.0}
+
+    plates = sorted({(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]
+                     if o["type"] == "plate"})
+    half = set(plates[::2])  # every other plate cover in a type 3 of its own
+    split_types = np.array([3 if k in half else t for k, t in zip(keys, type_of)])
+    split = recovery((cover_of, split_types))
+    assert split["types"]["plate"]["recall"] == pytest.approx(1 - len(half) / len(plates))
+    assert split["types"]["plate"]["purity"] == 1.0 and split["types"]["cereal"] == exact["types"]["cereal"]
+    assert split["p_true_types_major"] == 0.0 and split["major_kinds"] == {"cereal+plate+plate": 1.0}
+
+    one = np.array([5 if k == plates[0] else t for k, t in zip(keys, type_of)])  # a minor type: not counted
+    minor = recovery((cover_of, one))
+    assert minor["types"]["plate"]["recall"] == pytest.approx(1 - 1 / len(plates))
+    assert 1 < 0.1 * n_covers and minor["major_kinds"] == {"cereal+plate": 1.0} and minor["p_true_types_major"] == 1
+
+    lost = recovery((np.where(kind == "cereal", -1, cover_of), np.where(kind == "cereal", -1, type_of)))
+    assert lost["types"]["cereal"] == {"recall": 0.0, "purity": 0.0} and lost["p_true_types_major"] == 0.0
+
+    scene1 = np.concatenate([np.full(sc.n_objects, s) for s, sc in enumerate(data.scenes)]) == 1
+    cereal1 = scene1 & (kind == "cereal") & (cover_of == min(cover_of[scene1 & (kind == "cereal")]))
+    plate1 = min(cover_of[scene1 & (kind == "plate")])
+    merged = (np.where(cereal1, plate1, cover_of), np.where(cereal1, 0, type_of))  # one cereal cover joins a plate
+    n_cereal = len({k for k, c in zip(keys, kind) if c == "cereal"})
+    assert recovery(merged)["types"]["cereal"]["recall"] == pytest.approx(1 - 1 / n_cereal)
+
+    both = recovery((cover_of, type_of), (cover_of, split_types))
+    assert both["types"]["plate"]["recall"] == pytest.approx((1 + split["types"]["plate"]["recall"]) / 2)
+    assert both["p_true_types_major"] == 0.5
+    with pytest.raises(ValueError, match="truth"):
+        C.type_recovery(cover_of[None, None, 1:], type_of[None, None, 1:], data, truth)
+
+
 def test_plates_recovered_counts_hits_per_chain():
     truth = {"scenes": [{"id": "a", "removed": [{"x": 0.5, "y": 0.0, "label": "plate"}]},
                         {"id": "b", "removed": [{"x": 0.0, "y": 0.3, "label": "plate"}]}]}

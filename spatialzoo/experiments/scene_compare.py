@@ -11,6 +11,7 @@ saying where the two posteriors differ (covers merged or split).
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -60,6 +61,67 @@ def mean_ari(cover_of: np.ndarray, data: sd.SceneData, truth: dict, covers_only:
             scores.append(adjusted_rand_score(true, pred) if len(idx) > 1 else 1.0)
         off += n
     return float(np.mean(scores))
+
+
+def _majority(values):
+    """The most frequent of ``values`` (ties: the first by ``repr``, so the same for every run)."""
+    counts = Counter(values)
+    best = max(counts.values())
+    return min((v for v, c in counts.items() if c == best), key=repr)
+
+
+def type_recovery(cover_of: np.ndarray, type_of: np.ndarray, data: sd.SceneData, truth: dict,
+                  fraction: float = 0.1) -> dict:
+    """The learned cover types against the true ones, per draw of ``cover_of`` / ``type_of`` (chain, draw,
+    object), averaged over draws. A true cover's learned type is that of the learned instance holding most of its
+    objects (none: most are noise); a learned instance's kind is the true type of most of its objects ("clutter"
+    for the truth's clutter). Per true type T (``"types"``): ``recall``, the fraction of T's covers in T's
+    commonest learned type (0 where all are noise), and ``purity``, the fraction of that learned type's instances
+    of kind T. Per draw, the
+    major types (at least ``fraction`` of the instances, as ``scripts/quality_scene.py`` counts them) are
+    labelled by the kind of most of their instances: ``p_true_types_major`` is the fraction of draws in which
+    every true type is the kind of exactly one major type, and ``major_kinds`` the posterior of the sorted kinds
+    of the major types (e.g. "breakfast+cereal+clutter+dinner": a type of clutter covers holds >= ``fraction``
+    of the instances)."""
+    cover_of, type_of = np.asarray(cover_of), np.asarray(type_of)
+    flat_c = cover_of.reshape(-1, cover_of.shape[-1]).astype(np.int64)
+    flat_t = type_of.reshape(-1, type_of.shape[-1]).astype(np.int64)
+    objects = [o for sc in truth["scenes"] for o in sc["objects"]]
+    scene_of = np.concatenate([np.full(sc.n_objects, s) for s, sc in enumerate(data.scenes)])
+    if len(objects) != flat_c.shape[1]:
+        raise ValueError(f"truth: {len(objects)} objects against {flat_c.shape[1]} in the draws")
+    kind = np.array([o["type"] if o["cover"] is not None else "clutter" for o in objects], dtype=object)
+    true_key = [(int(s), o["cover"]) if o["cover"] is not None else None for s, o in zip(scene_of, objects)]
+    covers: dict = {}  # true cover -> its objects
+    for i, k in enumerate(true_key):
+        if k is not None:
+            covers.setdefault(k, []).append(i)
+    true_types = sorted({kind[objs[0]] for objs in covers.values()})
+    recall, purity, own, kinds = {t: [] for t in true_types}, {t: [] for t in true_types}, [], {}
+    for cv, tp in zip(flat_c, flat_t):
+        learned: dict = {}  # (scene, learned cover) -> its objects
+        for i in np.flatnonzero(cv >= 0):
+            learned.setdefault((int(scene_of[i]), int(cv[i])), []).append(i)
+        type_kinds: dict = {}  # learned type -> kinds of its instances
+        for objs in learned.values():
+            type_kinds.setdefault(int(tp[objs[0]]), []).append(_majority(kind[objs]))
+        of_true: dict = {t: [] for t in true_types}  # true type -> learned type of each of its covers
+        for objs in covers.values():
+            owner = _majority([(int(scene_of[i]), int(cv[i])) if cv[i] >= 0 else None for i in objs])
+            of_true[kind[objs[0]]].append(-1 if owner is None else int(tp[learned[owner][0]]))
+        for t in true_types:
+            found = [u for u in of_true[t] if u >= 0]
+            best = _majority(found) if found else None
+            recall[t].append(float(np.mean(np.array(of_true[t]) == best)) if found else 0.0)
+            purity[t].append(float(np.mean(np.array(type_kinds[best]) == t)) if found else 0.0)
+        n = sum(len(v) for v in type_kinds.values())
+        major = sorted(_majority(v) for v in type_kinds.values() if len(v) >= fraction * n)
+        own.append(all(major.count(t) == 1 for t in true_types))
+        kinds["+".join(major)] = kinds.get("+".join(major), 0) + 1
+    return {"types": {t: {"recall": float(np.mean(recall[t])), "purity": float(np.mean(purity[t]))}
+                      for t in true_types},
+            "p_true_types_major": float(np.mean(own)),
+            "major_kinds": {k: v / len(flat_c) for k, v in sorted(kinds.items(), key=lambda kv: -kv[1])}}
 
 
 def true_structure(data: sd.SceneData, truth: dict) -> list:
