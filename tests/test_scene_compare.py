@@ -172,6 +172,8 @@ def test_type_recovery_tells_clutter_types_from_split_or_lost_true_types():
     assert both["p_true_types_major"] == 0.5
     with pytest.raises(ValueError, match="truth"):
         C.type_recovery(cover_of[None, None, 1:], type_of[None, None, 1:], data, truth)
+    with pytest.raises(ValueError, match="type_of"):
+        C.type_recovery(cover_of[None, None], type_of[None, None, 1:], data, truth)
 
 
 def test_plates_recovered_counts_hits_per_chain():

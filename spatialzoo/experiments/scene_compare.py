@@ -84,6 +84,8 @@ def type_recovery(cover_of: np.ndarray, type_of: np.ndarray, data: sd.SceneData,
     of the major types (e.g. "breakfast+cereal+clutter+dinner": a type of clutter covers holds >= ``fraction``
     of the instances)."""
     cover_of, type_of = np.asarray(cover_of), np.asarray(type_of)
+    if type_of.shape != cover_of.shape:
+        raise ValueError(f"type_of: shape {type_of.shape} differs from cover_of's {cover_of.shape}")
     flat_c = cover_of.reshape(-1, cover_of.shape[-1]).astype(np.int64)
     flat_t = type_of.reshape(-1, type_of.shape[-1]).astype(np.int64)
     objects = [o for sc in truth["scenes"] for o in sc["objects"]]
