@@ -239,8 +239,8 @@ def main():
     if "type_recovery" in report:
         rec = report["type_recovery"]
         print("learned types against the true ones (share of a true type's covers in its commonest learned type, "
-              "that type's purity): " + ", ".join(f"{t} {v['recall']:.2f} ({v['purity']:.2f})"
-                                                  for t, v in rec["types"].items()))
+              "that type's purity): " + ", ".join(f"{name} {v['recall']:.2f} ({v['purity']:.2f})"
+                                                  for name, v in rec["types"].items()))
         print(f"  every true type the kind of exactly one major type: P = {rec['p_true_types_major']:.2f}; kinds "
               "of the major types: " + ", ".join(f"{k} {p:.2f}" for k, p in rec["major_kinds"].items()))
     print(f"cover ARI train {report['train_ari']:.3f} (test {report['test_ari']:.3f}), target >= {args.target_ari}: "
