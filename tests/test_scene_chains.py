@@ -1,9 +1,7 @@
 """Chains of the exact scene sampler in parallel processes (same seed, same draws for any number of workers),
 the --workers refusals, the canonical type_of variable, and completion averaged over the kept draws."""
 
-import _thread
 import functools
-import threading
 
 import numpy as np
 import pytest
@@ -54,14 +52,22 @@ def test_keep_collects_a_value_per_kept_draw_in_every_process(problem):
     assert entries and {e["scene"] for e in entries} == {problem.data.scenes[1].id}
 
 
-def test_an_interrupt_keeps_the_finished_blocks_of_every_worker(problem):
-    timer = threading.Timer(8.0, _thread.interrupt_main)  # Ctrl-C, after the pool has started and run blocks
-    timer.start()
-    try:
-        res = I.run_chains(problem, 3, 100_000, 2, seed=2, progress=False, workers=2)
-    finally:
-        timer.cancel()
+def test_an_interrupt_keeps_the_finished_blocks_of_every_worker(problem, monkeypatch):
+    """Ctrl-C while the parent collects the workers' third round of blocks, raised where it stacks them. (A timer's
+    ``_thread.interrupt_main`` here was once lost when it fired while the pool was starting under load, and the
+    run of 100,000 draws went on.)"""
+    stack, calls = I._stack_chains, []
+
+    def interrupted_third(results):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return stack(results)
+
+    monkeypatch.setattr(I, "_stack_chains", interrupted_third)
+    res = I.run_chains(problem, 3, 1_000, 2, seed=2, progress=False, workers=2)
     n = res.draws["log_joint"].shape[1]
+    assert n == 2 * I.PARALLEL_BLOCK - 2
     assert res.interrupted and n > 0 and (n + 2) % I.PARALLEL_BLOCK == 0
     # every chain stops at the same finished block, and its final state is the one of its last draw
     assert [s.log_joint for s in res.final_states] == list(res.draws["log_joint"][:, -1])
