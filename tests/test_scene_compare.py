@@ -122,9 +122,12 @@ def test_type_recovery_tells_clutter_types_from_split_or_lost_true_types():
     kind = np.array([o["type"] if o["cover"] is not None else "clutter" for sc in truth["scenes"]
                      for o in sc["objects"]])
     cover_of, type_of = _true_draw(truth, {"plate": 0, "cereal": 1})
-    n_plate = len({(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]
-                   if o["type"] == "plate"})
-    assert n_plate >= 4 and np.sum(kind == "clutter") >= 2  # the cases below need them
+    keys = [(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]]
+    plates = sorted({k for k, c in zip(keys, kind) if c == "plate"})
+    n_covers = len({k for k, c in zip(keys, cover_of) if c >= 0})
+    clutter = np.flatnonzero(kind == "clutter")
+    # the data the cases below need: clutter covers that make a major type, one cover that does not
+    assert len(plates) >= 4 and len(clutter) >= 0.1 * (n_covers + len(clutter)) and 1 < 0.1 * n_covers
 
     def recovery(*draws):
         return C.type_recovery(np.array([d[0] for d in draws])[None], np.array([d[1] for d in draws])[None],
@@ -134,17 +137,13 @@ def test_type_recovery_tells_clutter_types_from_split_or_lost_true_types():
     assert exact["types"] == {"cereal": {"recall": 1.0, "purity": 1.0}, "plate": {"recall": 1.0, "purity": 1.0}}
     assert exact["p_true_types_major"] == 1.0 and exact["major_kinds"] == {"cereal+plate": 1.0}
 
-    keys = [(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]]
-    clutter = np.flatnonzero(kind == "clutter")  # each its own cover, all of one type
+    # each clutter object its own cover, all of one type
     as_covers = (np.where(kind == "clutter", 100 + np.arange(len(kind)), cover_of), np.where(kind == "clutter", 2,
                                                                                             type_of))
     found = recovery(as_covers)
     assert found["types"] == exact["types"] and found["p_true_types_major"] == 1.0
-    n_covers = len({k for k, c in zip(keys, cover_of) if c >= 0})
-    assert len(clutter) >= 0.1 * (n_covers + len(clutter)) and found["major_kinds"] == {"cereal+clutter+plate": 1.0}
+    assert found["major_kinds"] == {"cereal+clutter+plate": 1.0}
 
-    plates = sorted({(s, o["cover"]) for s, sc in enumerate(truth["scenes"]) for o in sc["objects"]
-                     if o["type"] == "plate"})
     half = set(plates[::2])  # every other plate cover in a type 3 of its own
     split_types = np.array([3 if k in half else t for k, t in zip(keys, type_of)])
     split = recovery((cover_of, split_types))
@@ -155,7 +154,7 @@ def test_type_recovery_tells_clutter_types_from_split_or_lost_true_types():
     one = np.array([5 if k == plates[0] else t for k, t in zip(keys, type_of)])  # a minor type: not counted
     minor = recovery((cover_of, one))
     assert minor["types"]["plate"]["recall"] == pytest.approx(1 - 1 / len(plates))
-    assert 1 < 0.1 * n_covers and minor["major_kinds"] == {"cereal+plate": 1.0} and minor["p_true_types_major"] == 1
+    assert minor["major_kinds"] == {"cereal+plate": 1.0} and minor["p_true_types_major"] == 1.0
 
     lost = recovery((np.where(kind == "cereal", -1, cover_of), np.where(kind == "cereal", -1, type_of)))
     assert lost["types"]["cereal"] == {"recall": 0.0, "purity": 0.0} and lost["p_true_types_major"] == 0.0
