@@ -20,7 +20,8 @@ Fits the training set, parses the test set and completes the incomplete set with
   low ARI is not the sampler's failure;
 * completion: the fraction of removed objects of ``--recover-label`` (default: plate) recovered, i.e. a predicted
   missing object with p_missing >= 0.5 and that label with probability >= 0.5 within 10 cm of the true place,
-  per chain, averaged over chains (``scene_compare.plates_recovered`` too, where every scene lost one object).
+  per chain, averaged over chains (``scene_compare.removed_recovered``), and the same by the number of objects
+  left of the removed object's cover.
 
 ``--generator default`` uses the shipped data/default scene_{train,test,incomplete}.json (two cover types);
 ``--generator alt`` writes the second generator's sets (scripts/alt_scene_generator.py: three cover types, round
@@ -46,8 +47,8 @@ from spatialzoo.data import default_path
 from spatialzoo.data import scene as sd
 from spatialzoo.experiments.scene_compare import (
     mean_ari,
-    plates_recovered,
     plot_truth_score,
+    removed_recovered,
     truth_log_joint,
     type_recovery,
 )
@@ -59,9 +60,6 @@ from spatialzoo.zoo import scene as Z
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import alt_scene_generator as alt
 import banquet_scene_generator as banquet
-
-RADIUS = 0.10
-
 
 # --- major types ----------------------------------------------------------------------------------------------
 
@@ -117,25 +115,6 @@ def major_types(idata, fraction: float) -> tuple[np.ndarray, str]:
 def posterior_counts(values) -> dict:
     vals, counts = np.unique(np.asarray(values).ravel(), return_counts=True)
     return {int(v): int(c) for v, c in zip(vals, counts)}
-
-
-# --- completion -----------------------------------------------------------------------------------------------
-
-def removed_recovered(entries, truth: dict, label: str = "plate", radius: float = RADIUS) -> dict:
-    """Per chain, the fraction of the removed objects with ``label`` (truth ``removed`` lists) recovered by a
-    completion entry of their scene with p_missing >= 0.5, ``label`` probability >= 0.5 and mean within
-    ``radius`` of the true place; the mean over chains and the per-chain fractions."""
-    removed = [(tr["id"], r) for tr in truth["scenes"] for r in tr.get("removed", []) if r["label"] == label]
-    chains = sorted({e["chain"] for e in entries})
-    per_chain = []
-    for c in chains:
-        mine = [e for e in entries if e["chain"] == c and e["p_missing"] >= 0.5
-                and e["label_probabilities"].get(label, 0.0) >= 0.5]
-        hits = sum(any(e["scene"] == sid and np.hypot(e["mean"][0] - r["x"], e["mean"][1] - r["y"]) <= radius
-                       for e in mine) for sid, r in removed)
-        per_chain.append(hits / len(removed) if removed else float("nan"))
-    return {"mean": float(np.mean(per_chain)) if per_chain else float("nan"), "per_chain": per_chain,
-            "n_removed": len(removed), "label": label}
 
 
 # --- main -----------------------------------------------------------------------------------------------------
@@ -217,8 +196,6 @@ def main():
             entries = Z.posterior_completion(res)  # averaged over the kept draws
             (args.out / "completion.json").write_text(json.dumps({"entries": entries}))
             report["recovered"] = removed_recovered(entries, truth, args.recover_label)
-            if all(len(tr["removed"]) == 1 and tr["removed"][0]["label"] == "plate" for tr in truth["scenes"]):
-                report["plates_recovered"] = plates_recovered(entries, truth)
         report[f"{name}_seconds"] = time.perf_counter() - t1
     p_target = counts.get(report["true_types"], 0) / sum(counts.values())
     report["targets"] = {
@@ -256,6 +233,9 @@ def main():
     print(f"removed {args.recover_label}s recovered {report['recovered']['mean']:.2f} of "
           f"{report['recovered']['n_removed']}, target >= {args.target_recovered}: "
           f"{'MET' if t['recovered']['met'] else 'MISSED'}")
+    print("  by the objects left of its cover: " + ", ".join(
+        f"{n} left {hits}/{tries}" for n, (hits, tries) in report["recovered"]["by_objects_left"].items())
+        + " (hits/tries summed over chains)")
 
 
 if __name__ == "__main__":

@@ -188,6 +188,35 @@ def test_plates_recovered_counts_hits_per_chain():
     misses = [entry(1, "a", 0.7, 0.0), entry(1, "b", 0.0, 0.3, p_missing=0.3), entry(1, "b", 0.0, 0.3, p_plate=0.2)]
     assert C.plates_recovered(misses, truth) == 0.0
     assert C.plates_recovered(hits + misses, truth) == 0.5
+    assert C.removed_recovered(hits + misses, truth)["by_objects_left"] == {}  # no cover named: left out of it
+
+
+def test_removed_recovered_tallies_by_the_objects_left_of_the_cover():
+    """Scene a lost the plate of cover 0 (two objects left, one of cover 1 and a clutter object beside them),
+    scene b the cup of cover 3 (one left) and the plate of cover 4 (none left); chain 0 predicts a's plate and
+    b's cup, chain 1 only b's plate, in a second entry behind one too far away."""
+    def obj(cover):
+        return {"cover": cover, "type": "t", "part": "p"}
+
+    truth = {"scenes": [
+        {"id": "a", "objects": [obj(0), obj(1), obj(0), obj(None)],
+         "removed": [{"x": 0.5, "y": 0.0, "label": "plate", "cover": 0}]},
+        {"id": "b", "objects": [obj(3), obj(5)],
+         "removed": [{"x": 0.0, "y": 0.3, "label": "cup", "cover": 3},
+                     {"x": -0.2, "y": 0.1, "label": "plate", "cover": 4}]}]}
+
+    def entry(chain, scene, x, y, label):
+        return {"chain": chain, "scene": scene, "p_missing": 0.8, "mean": [x, y],
+                "label_probabilities": {label: 0.9, "other": 0.1}}
+
+    entries = [entry(0, "a", 0.52, 0.01, "plate"), entry(0, "b", 0.0, 0.31, "cup"),
+               entry(1, "b", -0.2, 0.3, "plate"), entry(1, "b", -0.21, 0.12, "plate")]
+    plates = C.removed_recovered(entries, truth)
+    assert plates["per_chain"] == [0.5, 0.5] and plates["n_removed"] == 2
+    assert plates["by_objects_left"] == {0: [1, 2], 2: [1, 2]}
+    cups = C.removed_recovered(entries, truth, "cup")
+    assert cups["per_chain"] == [1.0, 0.0] and cups["by_objects_left"] == {1: [1, 2]}
+    assert C.removed_recovered(entries, truth, "plate", radius=0.001)["by_objects_left"] == {0: [0, 2], 2: [0, 2]}
 
 
 def test_variable_table_has_the_rows_and_columns_asked(small):

@@ -184,21 +184,44 @@ def plot_truth_score(log_joint: np.ndarray, truth_score: float, ax=None):
     return ax
 
 
-def plates_recovered(entries, truth) -> float:
-    """Per chain, the fraction of the removed plates (every ``removed`` entry labelled plate, over the scenes of
-    ``truth``; a scene without one counts for nothing) that is predicted: an entry of the completion with
-    p_missing >= 0.5, plate probability >= 0.5, within 10 cm of the true place. Averaged over chains; NaN when
-    nothing is removed or nothing predicted."""
-    removed = [(tr["id"], r) for tr in truth["scenes"] for r in tr.get("removed", []) if r.get("label") == "plate"]
+RECOVERY_RADIUS = 0.10  # m: a predicted object this near a removed one's true place recovers it
+
+
+def removed_recovered(entries, truth: dict, label: str = "plate", radius: float = RECOVERY_RADIUS) -> dict:
+    """Per chain, the fraction of the removed objects labelled ``label`` (the ``removed`` entries of ``truth``'s
+    scenes) that the completion ``entries`` (``posterior_completion``) predict: an entry of their scene with
+    p_missing >= 0.5, ``label`` probability >= 0.5 and mean within ``radius`` of the true place.
+
+    Returns ``mean`` (over chains; NaN when nothing is removed or nothing predicted), ``per_chain``,
+    ``n_removed``, ``label`` and ``by_objects_left``: {n: [hits, tries]} summed over chains, n being the number
+    of objects of the removed object's true cover still on the table (its ``cover`` in ``removed`` against the
+    ``cover`` of the truth's ``objects``; removed entries without a cover are left out of it). A cover left with
+    one object gives the model little to see a cover in."""
+    removed = [(tr["id"], r, sum(o.get("cover") == r["cover"] for o in tr.get("objects", []))
+                if r.get("cover") is not None else None)
+               for tr in truth["scenes"] for r in tr.get("removed", []) if r.get("label") == label]
     chains = sorted({e["chain"] for e in entries})
-    fractions = []
+    per_chain, by_left = [], {}
     for c in chains:
-        hits = sum(any(e["chain"] == c and e["scene"] == sid and e["p_missing"] >= 0.5
-                       and e["label_probabilities"].get("plate", 0) >= 0.5
-                       and np.hypot(e["mean"][0] - r["x"], e["mean"][1] - r["y"]) <= 0.10 for e in entries)
-                   for sid, r in removed)
-        fractions.append(hits / len(removed) if removed else float("nan"))
-    return float(np.mean(fractions)) if fractions else float("nan")
+        mine = [e for e in entries if e["chain"] == c and e["p_missing"] >= 0.5
+                and e["label_probabilities"].get(label, 0.0) >= 0.5]
+        hits = 0
+        for sid, r, left in removed:
+            hit = any(e["scene"] == sid and np.hypot(e["mean"][0] - r["x"], e["mean"][1] - r["y"]) <= radius
+                      for e in mine)
+            hits += hit
+            if left is not None:
+                tally = by_left.setdefault(left, [0, 0])
+                tally[0] += hit
+                tally[1] += 1
+        per_chain.append(hits / len(removed) if removed else float("nan"))
+    return {"mean": float(np.mean(per_chain)) if per_chain else float("nan"), "per_chain": per_chain,
+            "n_removed": len(removed), "label": label, "by_objects_left": dict(sorted(by_left.items()))}
+
+
+def plates_recovered(entries, truth) -> float:
+    """``removed_recovered``'s mean for the removed plates."""
+    return removed_recovered(entries, truth, "plate")["mean"]
 
 
 # --- tables ---------------------------------------------------------------------------------------------------
