@@ -18,7 +18,9 @@ hold >= ``--major-fraction`` (10 %) of the instances owning objects). It reports
     log_joint, n_types and total_covers (arviz ``az.rhat(method="rank")``, ``az.ess(method="bulk")`` over the
     chains' second halves, checked every ``--check-every`` sweeps), and the wall time; the run stops there (after
     ``--min-sweeps``) or at ``--max-sweeps`` / ``--max-seconds``. A variable constant and equal in every chain
-    counts as agreed (arviz gives R-hat NaN there); the report flags it;
+    counts as agreed (arviz gives R-hat NaN there); the report flags it. Per chain, the mean and bulk ESS of
+    each variable over its second half (the chain that sits apart is the one holding R-hat up), and an arviz
+    trace plot of the whole run (OUT with the suffix .png);
 (d) sweeps per second per chain (from the time spent inside ``sweep``, leaving out each chain's first sweep,
     which may hold JIT compilation) and, with ``--baseline-dir PATH`` (e.g.
     ``git worktree add /tmp/scene_baseline HEAD``: the code before the changes), the same figure for the
@@ -46,6 +48,7 @@ import numpy as np
 
 import spatialzoo
 from spatialzoo.data import scene as sd
+from spatialzoo.figures import save
 from spatialzoo.inference import scene as I
 from spatialzoo.models import scene as M
 
@@ -76,6 +79,28 @@ def load_data(path, scenes: int) -> sd.SceneData:
     if scenes > len(data.scenes):
         raise SystemExit(f"--scenes {scenes}: the data have {len(data.scenes)} scenes")
     return sd.SceneData(data.labels, data.scenes[:scenes])
+
+
+def per_chain_second_half(trace, n: int) -> dict:
+    """Per variable of VARS and chain: the mean and the bulk ESS (arviz) of the chain's second half. A chain whose
+    mean lies apart from the others' (e.g. in total_covers: a chain that explains the clutter as covers of their
+    own, not as parts of the cover types) is what holds R-hat up."""
+    out = {}
+    for var in VARS:
+        x = np.array([[r[var] for r in ch[n // 2:n]] for ch in trace], dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):  # ESS of a constant chain: nan, said by arviz
+            ess = [float(az.ess(row[None], method="bulk")) for row in x]
+        out[var] = {"mean": [float(v) for v in x.mean(axis=1)], "ess_bulk": ess}
+    return out
+
+
+def plot_bench_traces(trace, n: int):
+    """arviz trace plot of VARS over all n sweeps, one line per chain (the R-hat checks use the second half);
+    the counts as integers, so that arviz draws their histograms."""
+    posterior = {var: np.array([[r[var] for r in ch[:n]] for ch in trace], dtype=float if var == "log_joint" else int)
+                 for var in VARS}
+    return az.plot_trace(az.from_dict(posterior=posterior), var_names=list(VARS), compact=False,
+                         figsize=(10, 2.2 * len(VARS)))
 
 
 def _chain_worker(c, seed_seq, data_json, fraction, anneal, queue, go, stop, parent):
@@ -338,7 +363,8 @@ def main():
         "c_convergence": {"criterion": f"rank R-hat < {args.rhat} and bulk ESS >= {args.ess} on {', '.join(VARS)}",
                           "seconds": None if state["converged"] is None else state["converged"]["seconds"],
                           "sweeps": None if state["converged"] is None else state["converged"]["sweeps"],
-                          "last": diagnostics(trace, n) if n >= 8 else state["diag"]},
+                          "last": diagnostics(trace, n) if n >= 8 else state["diag"],
+                          "per_chain_second_half": per_chain_second_half(trace, n) if n >= 8 else None},
         "d_speed": {"sweeps_per_second_per_chain": float(np.mean(per_chain_rate)),
                     "per_chain": per_chain_rate, "note": "time inside sweep(), first sweep of each chain left out",
                     "including_first_sweep": float(np.mean([len(t) / sum(t) for t in times])),
@@ -375,6 +401,7 @@ def main():
     result["sweep_seconds"] = times
     with open(args.out, "w") as f:  # with the per-sweep trace and sweep times of every chain
         json.dump(result, f)
+    figure = save(plot_bench_traces(trace, n), Path(args.out).with_suffix(".png"))
     a, b, c, d = (result[k] for k in ("a_first_sweep_with_target_major_types",
                                       "b_fraction_second_half_with_target_major_types", "c_convergence", "d_speed"))
     print(f"\n== summary ({n} sweeps x {args.chains} chains, {wall:.1f} s wall) ==")
@@ -384,6 +411,10 @@ def main():
           f"(per chain {[round(v, 2) for v in b['per_chain']]})")
     met = "not met" if c["seconds"] is None else f"{c['seconds']:.1f} s (sweep {c['sweeps']})"
     print(f"(c) R-hat/ESS criterion met at: {met}; last: {_fmt(c['last'])}")
+    if c["per_chain_second_half"] is not None:
+        for var, v in c["per_chain_second_half"].items():
+            print(f"    {var} per chain (second half): mean {' / '.join(f'{m:.1f}' for m in v['mean'])}, "
+                  f"ESS {' / '.join(f'{e:.0f}' for e in v['ess_bulk'])}")
     line = f"(d) {d['sweeps_per_second_per_chain']:.3f} sweeps/s per chain"
     if "comparison" in d:
         cmp_ = d["comparison"]
@@ -391,6 +422,7 @@ def main():
                  f"{cmp_['baseline']['sweeps_per_second_per_chain']:.3f}, ratio "
                  f"{cmp_['ratio_current_over_baseline']:.2f}x")
     print(line + f"; load average {os.getloadavg()}")
+    print(f"traces: {figure}")
 
 
 if __name__ == "__main__":
