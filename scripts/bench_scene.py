@@ -20,7 +20,7 @@ hold >= ``--major-fraction`` (10 %) of the instances owning objects). It reports
     ``--min-sweeps``) or at ``--max-sweeps`` / ``--max-seconds``. A variable constant and equal in every chain
     counts as agreed (arviz gives R-hat NaN there); the report flags it. Per chain, the mean and bulk ESS of
     each variable over its second half (the chain that sits apart is the one holding R-hat up), and an arviz
-    trace plot of the whole run (OUT with the suffix .png);
+    trace plot of that half (OUT with the suffix .png);
 (d) sweeps per second per chain (from the time spent inside ``sweep``, leaving out each chain's first sweep,
     which may hold JIT compilation) and, with ``--baseline-dir PATH`` (e.g.
     ``git worktree add /tmp/scene_baseline HEAD``: the code before the changes), the same figure for the
@@ -95,10 +95,10 @@ def per_chain_second_half(trace, n: int) -> dict:
 
 
 def plot_bench_traces(trace, n: int):
-    """arviz trace plot of VARS over all n sweeps, one line per chain (the R-hat checks use the second half);
-    the counts as integers, so that arviz draws their histograms."""
-    posterior = {var: np.array([[r[var] for r in ch[:n]] for ch in trace], dtype=float if var == "log_joint" else int)
-                 for var in VARS}
+    """arviz trace plot of VARS over the second half of the n sweeps (the draws of the R-hat checks), one line per
+    chain; the counts as integers, so that arviz draws their histograms."""
+    posterior = {var: np.array([[r[var] for r in ch[n // 2:n]] for ch in trace],
+                               dtype=float if var == "log_joint" else int) for var in VARS}
     return az.plot_trace(az.from_dict(posterior=posterior), var_names=list(VARS), compact=False,
                          figsize=(10, 2.2 * len(VARS)))
 
