@@ -81,13 +81,18 @@ def load_data(path, scenes: int) -> sd.SceneData:
     return sd.SceneData(data.labels, data.scenes[:scenes])
 
 
+def _second_half(trace, n: int, var: str, dtype=float) -> np.ndarray:
+    """(chains, sweeps) of ``var`` over the second half of the first ``n`` sweeps: the draws the R-hat checks use."""
+    return np.array([[r[var] for r in ch[n // 2:n]] for ch in trace], dtype=dtype)
+
+
 def per_chain_second_half(trace, n: int) -> dict:
     """Per variable of VARS and chain: the mean and the bulk ESS (arviz) of the chain's second half. A chain whose
     mean lies apart from the others' (e.g. in total_covers: a chain that explains the clutter as covers of their
     own, not as parts of the cover types) is what holds R-hat up."""
     out = {}
     for var in VARS:
-        x = np.array([[r[var] for r in ch[n // 2:n]] for ch in trace], dtype=float)
+        x = _second_half(trace, n, var)
         with np.errstate(divide="ignore", invalid="ignore"):  # ESS of a constant chain: nan, said by arviz
             ess = [float(az.ess(row[None], method="bulk")) for row in x]
         out[var] = {"mean": [float(v) for v in x.mean(axis=1)], "ess_bulk": ess}
@@ -97,8 +102,7 @@ def per_chain_second_half(trace, n: int) -> dict:
 def plot_bench_traces(trace, n: int):
     """arviz trace plot of VARS over the second half of the n sweeps (the draws of the R-hat checks), one line per
     chain; the counts as integers, so that arviz draws their histograms."""
-    posterior = {var: np.array([[r[var] for r in ch[n // 2:n]] for ch in trace],
-                               dtype=float if var == "log_joint" else int) for var in VARS}
+    posterior = {var: _second_half(trace, n, var, float if var == "log_joint" else int) for var in VARS}
     return az.plot_trace(az.from_dict(posterior=posterior), var_names=list(VARS), compact=False,
                          figsize=(10, 2.2 * len(VARS)))
 
@@ -129,10 +133,9 @@ def _chain_worker(c, seed_seq, data_json, fraction, anneal, queue, go, stop, par
 
 def diagnostics(trace, n: int) -> dict:
     """R-hat (rank) and bulk ESS of each variable over the second half of the first ``n`` sweeps."""
-    half = n // 2
     out = {}
     for var in VARS:
-        x = np.array([[r[var] for r in ch[half:n]] for ch in trace], dtype=float)
+        x = _second_half(trace, n, var)
         constant = bool(np.all(x == x.flat[0]))
         if constant:
             rhat, ess = 1.0, float(x.size)
