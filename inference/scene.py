@@ -719,22 +719,26 @@ def mh_accept(rng, log_a: float) -> bool:
 
 MERGE_SPLIT_PER_INSTANCES = 10
 SWITCH_FRACTION = 0.25  # of the instances get a switch (5.18) each sweep; every one gets a re-typing
+# Tries of the clutter moves: single-object birth-or-death per scene and sweep, single-type birth-or-death per
+# global round. Raised to 4 and 2, they showed no clear gain in how soon chains leave the clutter-as-covers state
+# (``scripts/bench_scene_regimes.py``, README), so each runs once.
+SINGLE_TRIES = 1
+SINGLE_TYPE_TRIES = 1
 
 
 def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves=MOVES) -> State:
     """One iteration of every move, each fed to ``accept``. Per movable scene: two birth-or-death moves (5.17),
-    a cover split-or-merge, a divide-or-unite, a single-object birth-or-death and a shed-or-absorb
-    (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
+    a cover split-or-merge, a divide-or-unite, ``SINGLE_TRIES`` single-object birth-or-death moves and a
+    shed-or-absorb (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
     re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
     association of every existing part (5.20) and a new-part +/- move (5.21). Then one blocked pose update of
     every instance of the movable scenes through explicit part parameters (``scene_part_params``). Then, only
     when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one part
-    merge-or-split, one part detach-or-attach and one single-type birth-or-death (``scene_singletons``) and one
-    collective group shed-or-absorb (``scene_groups``) per ``MERGE_SPLIT_PER_INSTANCES`` instances (at least
-    one; "merge" and "split" name one move, as do "part_merge" and "part_split", "detach" and "attach") and a
-    frame move of every type
-    (``scene_merge``) and a scale move of every single-object type (``scene_singletons``).
-    ``counts`` accumulates [proposed, accepted] per move."""
+    merge-or-split, one part detach-or-attach and ``SINGLE_TYPE_TRIES`` single-type birth-or-death moves
+    (``scene_singletons``) and one collective group shed-or-absorb (``scene_groups``) per
+    ``MERGE_SPLIT_PER_INSTANCES`` instances (at least one; "merge" and "split" name one move, as do "part_merge"
+    and "part_split", "detach" and "attach") and a frame move of every type (``scene_merge``) and a scale move
+    of every single-object type (``scene_singletons``). ``counts`` accumulates [proposed, accepted] per move."""
     from spatialzoo.inference import (  # built on this module
         scene_groups,
         scene_merge,
@@ -778,11 +782,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
         elif "cover_merge" in moves:
             run("cover_merge", propose_cover_merge(rng, problem, state, s))
         either("divide", scene_retype.propose_divide, "unite", scene_retype.propose_unite, s)
-        if rng.random() < 0.5:
-            if "single_birth" in moves:
-                run("single_birth", scene_retype.propose_single_birth(rng, problem, state, s))
-        elif "single_death" in moves:
-            run("single_death", scene_retype.propose_single_death(rng, problem, state, s))
+        for _ in range(SINGLE_TRIES):
+            either("single_birth", scene_retype.propose_single_birth, "single_death",
+                   scene_retype.propose_single_death, s)
         if rng.random() < 0.5:
             if "shed" in moves:
                 run("shed", scene_retype.propose_shed(rng, problem, state, s))
@@ -820,8 +822,9 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             run(*scene_merge.propose_part_merge_split(rng, problem, state))
         if "detach" in moves or "attach" in moves:
             run(*scene_singletons.propose_detach_attach(rng, problem, state))
-        either("single_type_birth", scene_singletons.propose_single_type_birth,
-               "single_type_death", scene_singletons.propose_single_type_death)
+        for _ in range(SINGLE_TYPE_TRIES):
+            either("single_type_birth", scene_singletons.propose_single_type_birth,
+                   "single_type_death", scene_singletons.propose_single_type_death)
         either("group_shed", scene_groups.propose_group_shed, "group_absorb", scene_groups.propose_group_absorb)
     if "type_frame" in moves:
         for t in sorted(state.types):
