@@ -1,13 +1,17 @@
 """The single-type birth / death pair of inference/scene_singletons.py: its ratios scored as sampled and undone
-exactly, and a chain of it (with the pose moves) against the exact posterior of a five-object table."""
+exactly, and a chain of it (with the pose moves) against the exact posterior of a five-object table; the
+clutter-as-covers state that scripts/bench_scene_regimes.py starts from."""
 
 import itertools
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from test_scene_helpers import trained_state
 
+from spatialzoo.data import scene as sd
 from spatialzoo.data.scene import Scene, SceneData
 from spatialzoo.inference import _scene_kernels as K
 from spatialzoo.inference import scene as I
@@ -136,3 +140,22 @@ def test_single_type_death_refuses_a_type_it_cannot_take():
                                        I.state_from_structure(problem, _structure(()))) is None
     with pytest.raises(ValueError, match="t: type 7"):
         S.propose_single_type_death(None, problem, state, t=7)
+
+
+def test_clutter_as_covers_fixture_is_that_state_on_the_default_tables():
+    """scripts/bench_scene_regimes.py starts from scripts/fixtures/scene_clutter_as_covers.json: on the 25 default
+    training tables it must be a valid state (finite log joint) whose cover types own no clutter part and whose
+    clutter-only types hold covers of their own (the explanation the script measures chains leaving)."""
+    data = sd.load(None)
+    problem = I.make_problem(SceneData(data.labels, data.scenes[:25]), M.SceneConfig())
+    fixture = Path(__file__).parents[1] / "scripts" / "fixtures" / "scene_clutter_as_covers.json"
+    state = I.state_from_structure(problem, json.loads(fixture.read_text()))
+    assert np.isfinite(state.log_joint)
+    clutter = {data.labels.index("salt"), data.labels.index("vase")}
+    total = sum(ts.n_instances for ts in state.types.values())
+    major = {t for t, ts in state.types.items() if ts.n_instances >= 0.1 * total}
+    in_major = [int(problem.data.scenes[s].labels[i]) in clutter for s, sc in enumerate(state.scenes)
+                for inst in sc.instances if inst.type in major for _, i in inst.parts]
+    assert len(major) == 2 and not any(in_major)
+    assert sum(len(sc.instances) for sc in state.scenes) >= 97  # the script's default threshold
+    assert any(S._is_singleton(ts) and ts.n_instances >= 5 for ts in state.types.values())
