@@ -110,18 +110,17 @@ def main(argv=None):
             out[s]["covers"][c], out[s]["seconds"][c] = covers, secs
     load["end"] = os.getloadavg()
     report = {"settings": {}, "load_average": load, "args": {k: str(v) for k, v in vars(args).items()}}
-    first = settings[0]
+    first, fractions = settings[0], {}
     for s in settings:
         tc = np.array(out[s]["covers"], dtype=float)
         above = tc[:, args.skip:] >= args.threshold
-        frac = above.mean(axis=1)
+        frac = fractions[s] = above.mean(axis=1)
         row = {"fraction_per_chain": frac.round(3).tolist(), "fraction_mean": float(frac.mean()),
                "up_crossings_mean": float(np.sum(above[:, 1:] & ~above[:, :-1], axis=1).mean()),
                "block_means": [float(tc[:, a:a + args.block].mean()) for a in range(0, args.sweeps, args.block)],
                "seconds_per_sweep": float(np.mean(out[s]["seconds"])), "covers": out[s]["covers"]}
         if s != first:
-            base = (np.array(out[first]["covers"])[:, args.skip:] >= args.threshold).mean(axis=1)
-            row["p_smaller_than_first"] = float(mannwhitneyu(base, frac, alternative="greater").pvalue)
+            row["p_smaller_than_first"] = float(mannwhitneyu(fractions[first], frac, alternative="greater").pvalue)
         report["settings"][f"{s[0]}:{s[1]}"] = row
     args.out.write_text(json.dumps(report, indent=1))
     fig = _figure(settings, out, args.threshold, args.out.with_suffix(".png"))
