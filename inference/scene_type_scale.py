@@ -17,8 +17,9 @@ For a type t (an augmented-space Metropolis-Hastings step):
 (3) log lambda ~ N(0, ``SCALE_SD``^2) and a uniform one of three maps, the same for every moved instance:
     "all": T_j' = m_j + lambda (T_j - m_j) (the angle's deviation wrapped); "shift": the centre's deviation
     from m_j, in m_j's frame, scaled by lambda along a uniform direction n (the angle kept); "turn": the angle's
-    deviation scaled by lambda, the cover turning about its objects' centroid. Each is an involution with
-    1 / lambda; zero density where a centre leaves its table or a deviation would wrap. The scatter of the
+    deviation scaled by lambda, the cover turning about its objects' centroid. Each is undone by the same map
+    with 1 / lambda; zero density where a centre leaves its table or a scaled angle's deviation would wrap (a
+    test that the image passes for 1 / lambda exactly when the pose passes it for lambda). The scatter of the
     2-object cereal covers found wide lay across the bowl-spoon axis, which "shift" scales on its own.
 
 With n_moved such instances and d the pose coordinates each map scales (3 for "all", else 1),
@@ -90,7 +91,7 @@ def _scaled(pose, m, xbar, g: Scaling):
     angle's deviation, turning the cover about xbar. None where the angle's deviation would wrap."""
     lam = math.exp(g.log_lam)
     dth = float(wrap_angle(pose[2] - m[2]))
-    if abs(lam * dth) >= math.pi:
+    if g.mode != "shift" and abs(lam * dth) >= math.pi:  # the same test for 1 / lambda from the image
         return None
     c = np.asarray(pose[:2], dtype=float)
     if g.mode == "all":

@@ -64,6 +64,26 @@ def test_scale_and_its_inverse_restore_the_state_with_the_opposite_log_ratio(tra
 
 
 @pytest.mark.parametrize("mode", TS.MODES)
+def test_each_map_is_undone_by_its_inverse_wherever_it_is_defined(mode):
+    """For poses at any angle from their fit: where the map with lambda is defined, the map with 1 / lambda is
+    defined at the image and gives the pose back (so no pose is reached by a move whose reverse is refused)."""
+    rng = np.random.default_rng(5)
+    done = 0
+    for _ in range(2000):
+        m = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(-np.pi, np.pi)])
+        pose = (*rng.uniform(-0.4, 0.4, 2), rng.uniform(-np.pi, np.pi))
+        g = TS.Scaling(mode, float(rng.normal(0, 0.5)), (0.6, 0.8))
+        image = TS._scaled(pose, m, np.zeros(2), g)
+        if image is None:
+            continue
+        back = TS._scaled(image, m, np.zeros(2), g._replace(log_lam=-g.log_lam))
+        assert back is not None
+        assert np.allclose(back[:2], pose[:2], atol=1e-9) and abs(np.angle(np.exp(1j * (back[2] - pose[2])))) < 1e-9
+        done += 1
+    assert done > 1000
+
+
+@pytest.mark.parametrize("mode", TS.MODES)
 def test_each_map_has_the_jacobian_its_log_ratio_uses(mode):
     """The determinant of step (3)'s map for one instance, by central differences, is exp of the log Jacobian
     that the move adds per instance (lambda^3 for "all", lambda otherwise)."""
