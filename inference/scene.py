@@ -39,7 +39,7 @@ NEW = -1  # a proposed instance's type (or part) that does not exist yet
 MOVES = ("birth", "death", "switch", "shift", "assoc_existing", "assoc_new", "pose", "merge", "split", "type_frame",
          "part_merge", "part_split", "cover_split", "cover_merge", "retype", "shed", "absorb",
          "detach", "attach", "single_birth", "single_death", "group_shed", "group_absorb", "divide", "unite",
-         "single_scale", "single_type_birth", "single_type_death", "part_params", "type_scale")
+         "single_scale", "single_type_birth", "single_type_death", "part_params")
 
 
 class Instance(NamedTuple):
@@ -732,8 +732,7 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
     shed-or-absorb (``scene_retype``). Per instance: a switch (5.18) for a ``SWITCH_FRACTION`` of them, a data-driven
     re-typing (``scene_retype``), a shift (5.19), a Laplace pose proposal (``scene_pose``), the Gibbs
     association of every existing part (5.20) and a new-part +/- move (5.21). Then one blocked pose update of
-    every instance of the movable scenes through explicit part parameters (``scene_part_params``) and a scale
-    move of every type's pose scatter about the poses' fits (``scene_type_scale``). Then, only
+    every instance of the movable scenes through explicit part parameters (``scene_part_params``). Then, only
     when every scene is movable (a parse holds scenes fixed), one type merge-or-split and one part
     merge-or-split, one part detach-or-attach and ``SINGLE_TYPE_TRIES`` single-type birth-or-death moves
     (``scene_singletons``) and one collective group shed-or-absorb (``scene_groups``) per
@@ -747,7 +746,6 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
         scene_pose,
         scene_retype,
         scene_singletons,
-        scene_type_scale,
     )
 
     counts = {} if counts is None else counts
@@ -814,9 +812,6 @@ def sweep(rng, problem: Problem, state: State, counts: dict | None = None, moves
             j += 1
     if "part_params" in moves:
         run("part_params", scene_part_params.propose_part_params(rng, problem, state))
-    if "type_scale" in moves:
-        for t in sorted(state.types):
-            run("type_scale", scene_type_scale.propose_type_scale(rng, problem, state, t))
     if len(problem.movable) < len(problem.data.scenes):
         return state  # the type-level moves would change the scenes held fixed
     n_global = max(1, sum(len(sc.instances) for sc in state.scenes) // MERGE_SPLIT_PER_INSTANCES)
